@@ -17,6 +17,16 @@ def _csv(s: str) -> tuple[str, ...]:
     return tuple(x for x in s.split(",") if x)
 
 
+def _widths(s: str) -> tuple[int, ...]:
+    try:
+        out = tuple(int(x) for x in s.split(",") if x)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated channel widths such as 8,16,32,64, got {s!r}") from None
+    if not out or min(out) < 1:
+        raise argparse.ArgumentTypeError(f"channel widths must be positive integers, got {s!r}")
+    return out
+
+
 def _ints(s: str) -> list[int]:
     out = []
     for part in s.split(","):
@@ -106,12 +116,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--latent-channels", type=int, default=4, help="latent channels (16: higher fidelity, same grid)")
+    p.add_argument("--block-out", type=_widths, default=None,
+                   help="encoder widths, e.g. 8,16,32,64 (the default; n widths = 2^(n-1) downsampling)")
 
     p = sub.add_parser("pretrain", help="stage 1: video diffusion pretraining")
     p.add_argument("--data", nargs="+", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--vae", default=None, help="VAE dir (default DATA/vae from `vidman train-vae`)")
     p.add_argument("--loss-frames", default="future", choices=["future", "all"])
+    p.add_argument("--prediction-type", default="epsilon", choices=["epsilon", "v_prediction", "sample"],
+                   help="what the STDiT predicts (epsilon: the paper; v_prediction: better samples in short runs)")
+    p.add_argument("--residual", action="store_true",
+                   help="diffuse each future frame's change from the last history frame (starts at the copy baseline)")
     _train_args(p)
     _window_args(p)
 
@@ -203,12 +220,14 @@ def _run(a) -> int:
         from vidman.pipelines.steps import train_vae_on_dataset
 
         print(json.dumps(train_vae_on_dataset(a.data, a.out or str(Path(a.data) / "vae"), a.cameras, a.image_size,
-                                              a.steps, a.batch_size, a.seed, lr=a.lr), indent=2))
+                                              a.steps, a.batch_size, a.seed, lr=a.lr, latent_channels=a.latent_channels,
+                                              block_out_channels=a.block_out), indent=2))
     elif a.cmd == "pretrain":
         from vidman.training.stages import pretrain
 
         pretrain(a.data, a.out, _default_vae(a), a.preset, a.steps, a.batch_size, a.seed, _window(a), a.loss_frames,
-                 a.text_encoder_path, a.val_every, a.ckpt_every)
+                 a.text_encoder_path, a.val_every, a.ckpt_every, prediction_type=a.prediction_type,
+                 residual=a.residual)
         print(f"stage-1 model: {Path(a.out) / 'model'}")
     elif a.cmd == "finetune":
         from vidman.training.stages import finetune

@@ -3,12 +3,13 @@ from vidman.models.stdit import stdit_config
 from vidman.models.world_model import WorldModelConfig
 
 
-def tiny_world(cameras=("corner",), loss_frames="future", **kw):
+def tiny_world(cameras=("corner",), loss_frames="future", prediction_type="epsilon", residual=False, **kw):
     """A 2-block, 32-wide world model over 4x4 latents: fast enough for unit tests."""
     w = WindowConfig(cameras=cameras, chunk=4)
     s = stdit_config("tiny", input_size=(len(cameras) * 4, 4, 4), hidden_size=32, depth=2, num_heads=2,
                      caption_channels=8, model_max_length=1, dropout=0.0, **kw)
-    return WorldModelConfig(stdit=s, window=w, loss_frames=loss_frames)
+    return WorldModelConfig(stdit=s, window=w, loss_frames=loss_frames, prediction_type=prediction_type,
+                            residual=residual, residual_scale=3.0 if residual else 1.0)
 
 
 def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV",), seed=0, **policy_kw):

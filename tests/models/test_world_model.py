@@ -79,3 +79,65 @@ def test_sample_keeps_history_and_is_deterministic():
     assert torch.equal(out1, out2)
     assert torch.equal(out1[:, :, :2], b["video"][:, :, :2])
     assert out1.shape == b["video"].shape and torch.isfinite(out1).all()
+
+
+def test_prediction_type_is_checked():
+    with pytest.raises(ValueError, match="prediction_type"):
+        tiny_world(prediction_type="x0")
+
+
+@pytest.mark.parametrize("residual", [False, True])
+@pytest.mark.parametrize("prediction_type", ["epsilon", "v_prediction", "sample"])
+def test_oracle_prediction_samples_the_true_future(prediction_type, residual):
+    """A network that returns the exact target of its parametrisation makes DDIM land on the true latents."""
+    torch.manual_seed(0)
+    m = VideoWorldModel(tiny_world(prediction_type=prediction_type, residual=residual, cameras=("a", "b"))).eval()
+    b = batch(m.cfg, b=2)
+    x0 = m.to_diffused(b["video"])
+    abar = m.scheduler.alphas_cumprod
+
+    def oracle(noisy, cond, k, text, text_mask, drop_caption=None):
+        a = abar[k].view(-1, 1, 1, 1, 1)
+        eps = (noisy - a.sqrt() * x0) / (1 - a).sqrt()
+        return m.target(x0, eps, k)
+
+    m.denoise = oracle
+    out = m.sample(b["video"], b["text"], b["text_mask"], steps=10, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(out, b["video"], atol=1e-3)
+
+
+@pytest.mark.parametrize("prediction_type", ["v_prediction", "sample"])
+def test_training_target_matches_parametrisation(prediction_type):
+    m = VideoWorldModel(tiny_world(prediction_type=prediction_type))
+    g = torch.Generator().manual_seed(0)
+    x0, noise = torch.randn(2, 4, 4, 4, 4, generator=g), torch.randn(2, 4, 4, 4, 4, generator=g)
+    k = torch.tensor([10, 900])
+    a = m.scheduler.alphas_cumprod[k].view(-1, 1, 1, 1, 1)
+    want = a.sqrt() * noise - (1 - a).sqrt() * x0 if prediction_type == "v_prediction" else x0
+    assert torch.allclose(m.target(x0, noise, k), want, atol=1e-6)
+    # and the training loss regresses onto it: the exact target gives zero loss
+    bt = {**batch(m.cfg, b=2), "video": x0}
+    m.denoise = lambda noisy, cond, kk, *a_, **kw: m.target(x0, (noisy - m.scheduler.alphas_cumprod[kk].view(-1, 1, 1, 1, 1).sqrt() * x0)
+                                                         / (1 - m.scheduler.alphas_cumprod[kk].view(-1, 1, 1, 1, 1)).sqrt(), kk)
+    loss, _ = m(bt)
+    assert loss.item() < 1e-8
+
+
+def test_residual_anchors_on_each_cameras_last_history_frame():
+    m = VideoWorldModel(tiny_world(residual=True, cameras=("a", "b")))
+    v = torch.arange(8.0).view(1, 1, 8, 1, 1).expand(1, 4, 8, 4, 4)  # frame t holds the value t
+    assert m.anchor(v)[0, 0, :, 0, 0].tolist() == [1, 1, 1, 1, 5, 5, 5, 5]
+    r = m.to_diffused(v)[0, 0, :, 0, 0]
+    assert r.tolist() == [-3, 0, 3, 6, -3, 0, 3, 6]  # (t - anchor) * residual_scale 3
+    assert torch.equal(m.from_diffused(m.to_diffused(v), v), v)
+    with pytest.raises(ValueError, match="residual_scale"):
+        WorldModelConfig(stdit=m.cfg.stdit, window=m.cfg.window, residual=True, residual_scale=0.0)
+
+
+def test_fresh_residual_model_predicts_no_change():
+    """The zero-initialised STDiT (x0-prediction) gives residual 0: the copy-last-frame baseline exactly."""
+    torch.manual_seed(0)
+    m = VideoWorldModel(tiny_world(residual=True, prediction_type="sample")).eval()
+    b = batch(m.cfg, b=2)
+    out = m.sample(b["video"], b["text"], b["text_mask"], steps=5, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(out[:, :, 2:], b["video"][:, :, 1:2].expand(-1, -1, 2, -1, -1), atol=1e-6)

@@ -60,3 +60,29 @@ def test_finetune_from_stage1_and_from_scratch_then_evaluate(data, tmp_path):
         from vidman.config import WindowConfig
 
         finetune([str(root)], tmp_path / "bad", init=str(s1), window=WindowConfig(interval=2), steps=1, progress=False)
+
+
+def test_predict_video_scores_dynamics_apart_from_the_vae(data, tmp_path, monkeypatch):
+    """A world model that predicts "no change" (the last history latent copied forward) scores exactly
+    the copy baseline in latent space and under history-anchored decoding; a v-prediction run records
+    its parametrisation and residual scale."""
+    import torch
+
+    from vidman.models.world_model import VideoWorldModel
+
+    root, vae = data
+    s1 = pretrain([str(root)], tmp_path / "s1", str(vae), "tiny", steps=2, batch_size=4, progress=False,
+                  prediction_type="v_prediction", residual=True)
+    world = json.loads((s1 / "run.json").read_text())["config"]["world"]
+    assert world["prediction_type"] == "v_prediction" and world["residual"] and world["residual_scale"] > 0
+
+    def no_change(self, video, *a, **k):
+        m = self.cfg.window.history
+        return torch.cat([video[:, :, :m], video[:, :, m - 1:m].expand_as(video[:, :, m:])], dim=2)
+
+    monkeypatch.setattr(VideoWorldModel, "sample", no_change)
+    pred = predict_video(str(s1), str(root), samples=2, steps=2)
+    assert pred["latent_mse"] == pytest.approx(pred["latent_mse_copy_last_frame"])
+    assert pred["psnr_anchored"] == pytest.approx(pred["psnr_copy_last_frame"], abs=1e-4)
+    saved = json.loads((s1 / "video_pred" / "metrics.json").read_text())
+    assert len(saved["latent_mse"]["model"]) == 2 and "anchored" in saved

@@ -117,8 +117,8 @@ class VidManNet(nn.Module):
             x = torch.randn(video.shape, generator=generator, device=video.device, dtype=video.dtype)
         elif self.cfg.future_input == "zeros":
             x = torch.zeros_like(video)
-        else:  # "clean": the true latents of all frames (the paper's leakage ablation)
-            x = video
+        else:  # "clean": the true latents of all frames (the paper's leakage ablation), as stage 1 diffused them
+            x = self.world.to_diffused(video)
         return torch.cat([x, cond], dim=1)
 
     def context_tokens(self, batch: dict) -> torch.Tensor:

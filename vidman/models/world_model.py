@@ -2,7 +2,8 @@
 
 Video latents ``V_s = [V_h, V_f]`` (m history + n future frames per camera, cameras stacked along
 time) are noised to ``V_s^k``; the history latents, zero-padded to all frames, are concatenated on
-the channel axis, and the STDiT predicts the noise: ``|| eps - eps_theta([V_s^k ; V_h], y, k) ||^2``.
+the channel axis, and the STDiT predicts the noise: ``|| eps - eps_theta([V_s^k ; V_h], y, k) ||^2``
+(the paper's loss; ``prediction_type`` also offers v- and x0-prediction).
 The network (``STDiT``), the noise process (diffusers' ``DDPMScheduler``) and the sampler
 (``sample``: numbered DDIM steps with classifier-free guidance) are kept apart.
 """
@@ -20,6 +21,9 @@ from vidman.config import WindowConfig
 from vidman.models.stdit import STDiT, STDiTConfig
 
 
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+
+
 @dataclass
 class WorldModelConfig:
     stdit: STDiTConfig  # the denoiser; input_size[0] must equal frames_per_sample
@@ -28,10 +32,27 @@ class WorldModelConfig:
     num_train_timesteps: int = 1000  # K (paper: 1000)
     beta_schedule: str = "linear"  # Open-Sora v1.0: linear betas 1e-4..2e-2
     caption_dropout: float = 0.1  # replace the caption by the learned null embedding (CFG)
+    # what the STDiT predicts: "epsilon" (the paper's loss), "v_prediction" (Salimans & Ho 2022) or
+    # "sample" (x0). With history conditioning the future is nearly determined, and an epsilon network
+    # must then be exact at high noise, where an error e becomes an x0 error e*sqrt((1-a)/a) (~100x at
+    # k=900): short CPU runs sample much better with "v_prediction" (README, stage 1). The stage-2 policy
+    # only reads the backbone's features, so any of the three fine-tunes the same way.
+    prediction_type: str = "epsilon"
+    # residual diffusion (after Yang et al. 2022, "Diffusion probabilistic modeling for video
+    # generation"): diffuse the change of every frame from its camera's last history frame, times
+    # ``residual_scale`` (``pretrain`` sets it to 1/std of the training residuals), instead of the
+    # latents themselves. The freshly zero-initialised STDiT then predicts "no change", i.e. starts
+    # at the copy-last-frame baseline. Off = the paper.
+    residual: bool = False
+    residual_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.loss_frames not in ("future", "all"):
             raise ValueError(f"WorldModelConfig.loss_frames must be 'future' or 'all', got {self.loss_frames!r}")
+        if not self.residual_scale > 0:
+            raise ValueError(f"WorldModelConfig.residual_scale must be > 0, got {self.residual_scale}")
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"WorldModelConfig.prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
         if self.stdit.input_size[0] != self.frames_per_sample:
             raise ValueError(
                 f"STDiT input_size[0]={self.stdit.input_size[0]} but the window gives "
@@ -53,6 +74,13 @@ def history_condition(video: torch.Tensor, hist_mask: torch.Tensor) -> torch.Ten
     return video * hist_mask.to(video.device, video.dtype).view(1, 1, -1, 1, 1)
 
 
+def history_anchor(video: torch.Tensor, window: WindowConfig) -> torch.Tensor:
+    """Each frame's camera's last history frame (cameras stacked along time), (B, C, T, H, W) -> same shape."""
+    m, per = window.history, window.num_frames
+    cams = video.unflatten(2, (-1, per))  # (B, C, cams, per, H, W)
+    return cams[:, :, :, m - 1:m].expand_as(cams).flatten(2, 3)
+
+
 class VideoWorldModel(nn.Module):
     """STDiT + DDPM noise process; ``forward(batch) -> (loss, metrics)`` for the trainer."""
 
@@ -63,30 +91,55 @@ class VideoWorldModel(nn.Module):
         # latents are scaled to unit variance, so x0 must not be clipped to [-1, 1] while sampling
         # (diffusers' default clip_sample=True silently destroys ~30% of the values)
         self.scheduler = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule,
-                                       clip_sample=False)
+                                       clip_sample=False, prediction_type=cfg.prediction_type)
         self.register_buffer("hist_mask", cfg.history_mask(), persistent=False)
 
     def denoise(self, noisy: torch.Tensor, cond: torch.Tensor, k: torch.Tensor, text, text_mask, drop_caption=None):
-        """eps prediction for noisy (B, C, T, H, W) given the history condition (B, C, T, H, W)."""
+        """The network's prediction (eps, v or x0, per ``prediction_type``) for noisy (B, C, T, H, W) given
+        the history condition (B, C, T, H, W)."""
         out = self.net(torch.cat([noisy, cond], dim=1), k, text, text_mask, drop_caption=drop_caption)
         return out[:, : noisy.shape[1]]  # drop the learned-sigma half when present
+
+    def anchor(self, video: torch.Tensor) -> torch.Tensor:
+        return history_anchor(video, self.cfg.window)
+
+    def to_diffused(self, video: torch.Tensor) -> torch.Tensor:
+        """What the noise process runs on: the latents, or their scaled residual when ``residual``."""
+        if not self.cfg.residual:
+            return video
+        return (video - self.anchor(video)) * self.cfg.residual_scale
+
+    def from_diffused(self, x: torch.Tensor, video: torch.Tensor) -> torch.Tensor:
+        """Inverse of ``to_diffused``, anchored on ``video``'s history frames."""
+        if not self.cfg.residual:
+            return x
+        return x / self.cfg.residual_scale + self.anchor(video)
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         video = batch["video"]  # (B, C, T, H, W) clean latents
         b = video.shape[0]
         cond = history_condition(video, self.hist_mask)
-        noise = torch.randn_like(video)
+        x0 = self.to_diffused(video)
+        noise = torch.randn_like(x0)
         k = torch.randint(0, self.cfg.num_train_timesteps, (b,), device=video.device)
-        noisy = self.scheduler.add_noise(video, noise, k)
+        noisy = self.scheduler.add_noise(x0, noise, k)
         drop = torch.rand(b, device=video.device) < self.cfg.caption_dropout if self.training else None
-        eps = self.denoise(noisy, cond, k, batch["text"], batch.get("text_mask"), drop)
-        err = ((eps.float() - noise.float()) ** 2).mean(dim=(1, 3, 4))  # (B, T)
+        pred = self.denoise(noisy, cond, k, batch["text"], batch.get("text_mask"), drop)
+        err = ((pred.float() - self.target(x0, noise, k).float()) ** 2).mean(dim=(1, 3, 4))  # (B, T)
         weight = ~batch["video_is_pad"]  # (B, T) padded (clamped) frames carry no signal
         if self.cfg.loss_frames == "future":
             weight = weight & ~self.hist_mask.view(1, -1)
         weight = weight.float()
         loss = (err * weight).sum() / weight.sum().clamp_min(1.0)
         return loss, {}
+
+    def target(self, video: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """The regression target of ``prediction_type``: the noise, the velocity or the clean latents."""
+        if self.cfg.prediction_type == "epsilon":
+            return noise
+        if self.cfg.prediction_type == "v_prediction":
+            return self.scheduler.get_velocity(video, noise, k)
+        return video
 
     @torch.no_grad()
     def sample(
@@ -112,15 +165,15 @@ class VideoWorldModel(nn.Module):
         for k in sched.timesteps:  # 1. denoise from pure noise, newest step first
             kk = k.expand(b).to(video.device)
             if guidance == 1.0:
-                eps = self.denoise(x, cond, kk, text, text_mask)
+                pred = self.denoise(x, cond, kk, text, text_mask)
             else:  # 2. classifier-free guidance: conditional and null-caption passes in one batch
                 drop = torch.cat([torch.zeros(b, dtype=torch.bool), torch.ones(b, dtype=torch.bool)]).to(video.device)
                 tm = None if text_mask is None else text_mask.repeat(2, 1)
                 e = self.denoise(x.repeat(2, 1, 1, 1, 1), cond.repeat(2, 1, 1, 1, 1), kk.repeat(2), text.repeat(2, 1, 1), tm, drop)
-                eps = e[b:] + guidance * (e[:b] - e[b:])
-            x = sched.step(eps, k, x).prev_sample
+                pred = e[b:] + guidance * (e[:b] - e[b:])
+            x = sched.step(pred, k, x).prev_sample
         hist = self.hist_mask.view(1, 1, -1, 1, 1)
-        return torch.where(hist, video, x)  # 3. keep the true history
+        return torch.where(hist, video, self.from_diffused(x, video))  # 3. keep the true history
 
 
 def mse_per_frame(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

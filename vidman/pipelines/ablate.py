@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from vidman.config import WindowConfig
-from vidman.pipelines.quickstart import PROFILES, Phases, Profile, _eval_summary, _expand, _offline_summary, prepare_data
+from vidman.pipelines.quickstart import MT10_EXTRA, PROFILES, Phases, Profile, _eval_summary, _expand, _offline_summary, prepare_data
 from vidman.pipelines.steps import eval_metaworld, eval_offline
 from vidman.training.stages import finetune, pretrain
 
@@ -48,6 +48,13 @@ ABLATE_PROFILES: dict[str, Profile] = {
     "ablate": Profile(tasks=["pick-place-v3", "push-v3", "peg-insert-side-v3", "door-open-v3"], pretrain_tasks=["mt50"],
                       demos_per_task=10, pretrain_episodes_per_task=5, stage1_steps=3000, stage2_steps=2000,
                       eval_episodes=10, vae_steps=1500, max_steps=300),
+    # ~2 hours on one CPU core (OMP_NUM_THREADS=1 --workers 1): every variant at a small budget on the
+    # quickstart's data (same tasks, demos, videos and VAE, so a quickstart run's data phases can be reused).
+    # Short stage 1 (300 steps) and stage 2 (400 steps), 5 held-out episodes per task: a smoke-level
+    # estimate of each axis, not a replication (docs/results/README.md).
+    "ablate-cpu": Profile(tasks=["door-open-v3", "drawer-open-v3", "push-v3"], pretrain_tasks=MT10_EXTRA,
+                          demos_per_task=15, pretrain_episodes_per_task=8, stage1_steps=300, stage2_steps=400,
+                          eval_episodes=5),
     # Minutes: proves the wiring end to end, numbers mean nothing.
     "ablate-smoke": Profile(tasks=["drawer-close-v3"], pretrain_tasks=["drawer-open-v3"], demos_per_task=5,
                             pretrain_episodes_per_task=2, stage1_steps=20, stage2_steps=20, eval_episodes=2,

@@ -24,8 +24,13 @@ def _run_json(run_dir: str | Path) -> dict:
 
 def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64, steps: int = 1500,
                          batch_size: int = 32, seed: int = 0, max_frames: int = 20000, progress: bool = True,
-                         lr: float = 1e-3) -> dict:
-    """Train the small offline VAE on (a subsample of) a dataset's camera frames."""
+                         lr: float = 1e-3, latent_channels: int = 4,
+                         block_out_channels: tuple[int, ...] | None = None) -> dict:
+    """Train the small offline VAE on (a subsample of) a dataset's camera frames.
+
+    ``latent_channels`` and ``block_out_channels`` (encoder widths; their count sets the downsampling)
+    trade fidelity for cost: 16 latent channels keep the 8x8 latent grid (so the STDiT's token count)
+    and raise the reconstruction PSNR a few dB."""
     from vidman.models.vae import VAEConfig
     from vidman.training.vae import train_vae
 
@@ -40,7 +45,8 @@ def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64
         take = np.sort(rng.choice(len(f), size=min(len(f), max_frames // len(keys)), replace=False))
         x = resize_frames(torch.from_numpy(f[take]), image_size)  # (N, 3, S, S) in [0, 1]
         frames.append((x.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy())
-    cfg = VAEConfig(image_size=image_size)
+    cfg = VAEConfig(image_size=image_size, latent_channels=latent_channels,
+                    **({"block_out_channels": tuple(block_out_channels)} if block_out_channels else {}))
     return train_vae(np.concatenate(frames), cfg, out, steps=steps, batch_size=batch_size, lr=lr, seed=seed, progress=progress)
 
 
@@ -113,6 +119,17 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     metrics = video_prediction_metrics(decoded[:, m:], truth[:, m:], truth[:, :m])
     metrics["copy_last_frame_decoded"] = video_prediction_metrics(decoded[:, m:], truth[:, m:], recon[:, :m])["copy_last_frame"]
     metrics["vae_reconstruction"] = video_prediction_metrics(recon[:, m:], truth[:, m:])["model"]
+    # the dynamics alone, free of the VAE's reconstruction error: future latents vs the true ones,
+    # beside the last history latent copied forward
+    z_true, z_pred = batch["video"][:, :, :per], pred[:, :, :per]  # (B, C, T, h, w), first camera
+    per_frame = lambda a, b: ((a - b) ** 2).mean(dim=(0, 1, 3, 4)).tolist()  # noqa: E731
+    lat_model, lat_copy = per_frame(z_pred[:, :, m:], z_true[:, :, m:]), per_frame(z_true[:, :, m - 1:m], z_true[:, :, m:])
+    metrics["latent_mse"] = {"model": lat_model, "copy_last_frame": lat_copy,
+                             "model_mean": float(np.mean(lat_model)), "copy_last_frame_mean": float(np.mean(lat_copy))}
+    # history-anchored decoding: the real last history frame plus the decoded change D(z_future) - D(z_last),
+    # so the VAE's static reconstruction error cancels; predicting "no change" gives exactly the copy baseline
+    anchored = (truth[:, m - 1:m] + decoded[:, m:] - recon[:, m - 1:m]).clamp(0, 1)
+    metrics["anchored"] = video_prediction_metrics(anchored, truth[:, m:])["model"]
     from vidman.evaluation.video import fid, fvd
 
     # FID / FVD need feature-extractor weights that cannot ship here: computed only when given
@@ -125,6 +142,9 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
             "psnr_copy_last_frame": (metrics["copy_last_frame"] or {}).get("psnr_mean"),
             "psnr_copy_last_frame_decoded": metrics["copy_last_frame_decoded"].get("psnr_mean"),
             "psnr_vae_reconstruction": metrics["vae_reconstruction"].get("psnr_mean"),
+            "psnr_anchored": metrics["anchored"].get("psnr_mean"),
+            "latent_mse": metrics["latent_mse"]["model_mean"],
+            "latent_mse_copy_last_frame": metrics["latent_mse"]["copy_last_frame_mean"],
             "ssim": metrics["model"].get("ssim_mean"), "ssim_copy_last_frame": (metrics["copy_last_frame"] or {}).get("ssim_mean"),
             "fid": metrics["fid"] if fid_weights else "not computed: pass --fid-weights (a TorchScript Inception feature extractor)",
             "fvd": metrics["fvd"] if fvd_weights else "not computed: pass --fvd-weights (a TorchScript I3D feature extractor)"}

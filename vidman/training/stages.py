@@ -12,6 +12,7 @@ import json
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
@@ -19,7 +20,7 @@ from vidman.config import WindowConfig, from_dict, to_dict
 from vidman.io import atomic_dir, read_model_config, save_json
 from vidman.data.normalize import Normalizer
 from vidman.models.stdit import stdit_config
-from vidman.models.world_model import VideoWorldModel, WorldModelConfig
+from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
 from vidman.training.data import WindowSource, action_stats, encode_datasets, split_episodes
 from vidman.training.presets import run_preset
 from vidman.training.trainer import TrainConfig, latest_checkpoint, train
@@ -52,14 +53,15 @@ def _text_encoder(name: str, path: str | None):
     return TextEncoder(cfg), cfg
 
 
-def _world_config(window: WindowConfig, preset, tokenizer, text, loss_frames: str) -> WorldModelConfig:
+def _world_config(window: WindowConfig, preset, tokenizer, text, loss_frames: str,
+                  prediction_type: str = "epsilon") -> WorldModelConfig:
     with torch.inference_mode():
         lat = tokenizer.encode(torch.zeros(1, 3, preset.image_size, preset.image_size))  # (1, C, h, w)
     emb, _ = text.encode(["probe"])
     stdit = stdit_config(preset.stdit, in_channels=lat.shape[1],
                          input_size=(len(window.cameras) * window.num_frames, lat.shape[2], lat.shape[3]),
                          caption_channels=emb.shape[2], model_max_length=emb.shape[1], **preset.stdit_overrides)
-    return WorldModelConfig(stdit=stdit, window=window, loss_frames=loss_frames)
+    return WorldModelConfig(stdit=stdit, window=window, loss_frames=loss_frames, prediction_type=prediction_type)
 
 
 def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
@@ -77,8 +79,13 @@ def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
 def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: int | None = None,
              batch_size: int | None = None, seed: int = 0, window: WindowConfig | None = None,
              loss_frames: str = "future", text_path: str | None = None, val_every: int = 5,
-             ckpt_every: int = 500, progress: bool = True) -> Path:
-    """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config)."""
+             ckpt_every: int = 500, progress: bool = True, prediction_type: str = "epsilon",
+             residual: bool = False) -> Path:
+    """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
+
+    ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
+    change from the last history frame, scaled to unit variance over the training windows
+    (``WorldModelConfig``)."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
@@ -88,7 +95,10 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     text, text_cfg = _text_encoder(p.text_encoder, text_path)
     encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False)
     train_eps, val_eps = split_episodes(encoded, val_every)
-    wcfg = _world_config(window, p, tokenizer, text, loss_frames)
+    wcfg = _world_config(window, p, tokenizer, text, loss_frames, prediction_type)
+    source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False)
+    if residual:
+        wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, seed))
     tcfg = TrainConfig(steps=steps or p.stage1_steps, batch_size=batch_size or p.batch_size, lr=p.stage1_lr,
                        seed=seed, ckpt_every=ckpt_every, grad_accum=p.grad_accum, ema_decay=p.ema_decay,
                        progress=progress)
@@ -97,12 +107,26 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
                    vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist())
     torch.manual_seed(seed)
     model = VideoWorldModel(wcfg)
-    source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False)
     result = train(model, source, tcfg, out, desc="stage 1: video pretraining")
     _ema_into(model, out)
     save_world_model(model, out / "model", tokenizer, text_cfg, p.image_size)
     save_json(out / "train_result.json", result)
     return out
+
+
+def _residual_scale(wcfg: WorldModelConfig, source, seed: int, windows: int = 512) -> float:
+    """1 / std of the future frames' change from the last history frame over up to ``windows`` training windows."""
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(source), size=min(windows, len(source)), replace=False)
+    batch = source.batch(np.sort(idx))
+    fut = ~wcfg.history_mask()
+    res = (batch["video"] - history_anchor(batch["video"], wcfg.window))[:, :, fut]
+    keep = ~batch["video_is_pad"][:, fut]  # (B, T_future): padded frames repeat the episode's last frame
+    std = res.permute(0, 2, 1, 3, 4)[keep].std().item() if keep.any() else 0.0
+    if not std > 0:
+        raise ValueError("residual diffusion: the training windows' future frames never differ from the last history "
+                         "frame (static video?); train without --residual")
+    return 1.0 / std
 
 
 def save_world_model(model: VideoWorldModel, path: Path, tokenizer, text_cfg, image_size: int) -> None:
