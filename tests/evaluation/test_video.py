@@ -102,3 +102,16 @@ def test_missing_weights_errors_name_file_and_flag(tmp_path):
     bad.write_bytes(b"not a model")
     with pytest.raises(ValueError, match="garbage.pt is not a loadable TorchScript"):
         vm.load_feature_extractor(bad, "fid")
+
+
+def test_paired_psnr_gain_over_the_copy_baseline():
+    g = torch.Generator().manual_seed(0)
+    truth = torch.rand(4, 2, 3, 8, 8, generator=g)
+    good = (truth + 0.01 * torch.randn(truth.shape, generator=g)).clamp(0, 1)  # ~40 dB
+    bad = (truth + 0.1 * torch.randn(truth.shape, generator=g)).clamp(0, 1)  # ~20 dB
+    gain = vm.paired_psnr_gain(vm.frame_metrics(good, truth), vm.frame_metrics(bad, truth))
+    assert gain["frames"] == 8 and gain["frames_better"] == 1.0
+    assert 15 < gain["gain_db"] < 25 and 0 < gain["stderr_db"] < 1
+    assert vm.paired_psnr_gain(vm.frame_metrics(bad, truth), vm.frame_metrics(good, truth))["frames_better"] == 0.0
+    with pytest.raises(ValueError, match="baseline frames"):
+        vm.paired_psnr_gain(vm.frame_metrics(good, truth), vm.frame_metrics(good[:2], truth[:2]))

@@ -141,3 +141,19 @@ def test_fresh_residual_model_predicts_no_change():
     b = batch(m.cfg, b=2)
     out = m.sample(b["video"], b["text"], b["text_mask"], steps=5, generator=torch.Generator().manual_seed(0))
     assert torch.allclose(out[:, :, 2:], b["video"][:, :, 1:2].expand(-1, -1, 2, -1, -1), atol=1e-6)
+
+
+def test_one_step_sampling_is_the_x0_estimate_from_pure_noise_at_k_max():
+    torch.manual_seed(0)
+    m = VideoWorldModel(tiny_world(prediction_type="v_prediction"))
+    for p in m.net.final_layer.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    m.eval()
+    b = batch(m.cfg, b=2)
+    out = m.sample(b["video"], b["text"], b["text_mask"], steps=1, generator=torch.Generator().manual_seed(0))
+    x = torch.randn(b["video"].shape, generator=torch.Generator().manual_seed(0))
+    k = torch.full((2,), m.cfg.num_train_timesteps - 1)
+    v = m.denoise(x, history_condition(b["video"], m.hist_mask), k, b["text"], b["text_mask"])
+    a = m.scheduler.alphas_cumprod[-1]
+    x0 = a.sqrt() * x - (1 - a).sqrt() * v
+    assert torch.allclose(out[:, :, 2:], x0[:, :, 2:], atol=1e-5)

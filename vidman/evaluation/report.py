@@ -354,9 +354,18 @@ def _video_pred_section(run_dir: Path) -> str:
         if not isinstance(model, dict):
             raise ValueError(f"{vp / 'metrics.json'}: missing the 'model' metrics object")
         rows = [["model", _fmt(model.get("psnr_mean"), digits=2), _fmt(model.get("ssim_mean"))]]
-        if base:
-            rows.append(["copy last frame (baseline)", _fmt(base.get("psnr_mean"), digits=2), _fmt(base.get("ssim_mean"))])
+        extra = [("anchored", "model, history-anchored (real last frame + decoded change)"),
+                 ("copy_last_frame", "copy last frame (baseline)"),
+                 ("copy_last_frame_decoded", "copy last frame through the VAE"),
+                 ("vae_reconstruction", "VAE reconstruction of the true future (ceiling)")]
+        for key, label in extra:
+            if isinstance(metrics.get(key), dict):
+                rows.append([label, _fmt(metrics[key].get("psnr_mean"), digits=2), _fmt(metrics[key].get("ssim_mean"))])
         body += _table(["prediction", "PSNR (dB)", "SSIM"], rows, {0})
+        lat = metrics.get("latent_mse")
+        if isinstance(lat, dict):
+            body += (f'<p>Future-latent MSE: model {_fmt(lat.get("model_mean"), digits=4)}, '
+                     f'copy last frame {_fmt(lat.get("copy_last_frame_mean"), digits=4)} (lower is better).</p>')
         per = []
         for i, (ps, ss) in enumerate(zip(model.get("psnr", []), model.get("ssim", []))):
             ref = [_fmt(base["psnr"][i], digits=2), _fmt(base["ssim"][i])] if base else ["&ndash;", "&ndash;"]

@@ -65,7 +65,21 @@ def frame_metrics(pred: Any, target: Any, kernel_size: int = 11) -> dict[str, An
         "psnr_mean": float(psnr.mean()),
         "ssim_mean": float(ssim.mean()),
         "num_samples": int(b),
+        "psnr_per_sample": psnr.tolist(),  # (B, T): for paired comparisons against a baseline
     }
+
+
+def paired_psnr_gain(model: dict, baseline: dict) -> dict[str, float]:
+    """Per-frame paired comparison of two :func:`frame_metrics` results on the same frames:
+    mean PSNR gain (dB) with its standard error, and the fraction of frames where ``model`` is better."""
+    a, b = np.asarray(model["psnr_per_sample"], np.float64), np.asarray(baseline["psnr_per_sample"], np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"paired_psnr_gain: model frames {a.shape} != baseline frames {b.shape}")
+    d = (a - b)[np.isfinite(a - b)]
+    if d.size == 0:
+        return {"gain_db": float("nan"), "stderr_db": float("nan"), "frames_better": float("nan"), "frames": 0}
+    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
+    return {"gain_db": float(d.mean()), "stderr_db": se, "frames_better": float((d > 0).mean()), "frames": int(d.size)}
 
 
 def copy_last_frame_baseline(history: Any, future: Any, kernel_size: int = 11) -> dict[str, Any]:

@@ -153,11 +153,15 @@ class VideoWorldModel(nn.Module):
     ) -> torch.Tensor:
         """Predict the future frames of ``video`` (B, C, T, H, W) from its history frames.
 
-        Only the history frames of ``video`` are read. DDIM with ``steps`` steps; classifier-free
+        Only the history frames of ``video`` are read. DDIM with ``steps`` steps (1 = the one-shot
+        posterior-mean estimate, the best in PSNR; 50 = a sample); classifier-free
         guidance with scale ``guidance`` (1.0 = conditional only). Returns (B, C, T, H, W) with the
         history frames copied from the input and the future frames predicted.
         """
-        sched = DDIMScheduler.from_config(self.scheduler.config)
+        # "trailing" spacing starts at k = K-1 for any step count (diffusers' default "leading" starts at
+        # K - K/steps: k = 0 for one step), so steps=1 returns the network's estimate of the
+        # posterior-mean future, E[V_f | V_h, y], and more steps draw a sharper sample (Lin et al. 2024)
+        sched = DDIMScheduler.from_config(self.scheduler.config, timestep_spacing="trailing")
         sched.set_timesteps(steps, device=video.device)
         cond = history_condition(video, self.hist_mask)
         x = torch.randn(video.shape, generator=generator, device=video.device, dtype=video.dtype)

@@ -79,7 +79,7 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
                   seed: int = 0, out: str | None = None, fid_weights: str | None = None,
                   fvd_weights: str | None = None) -> dict:
     """Sample future frames for held-out windows; write a PNG grid and PSNR/SSIM vs the copy baseline."""
-    from vidman.evaluation.video import video_prediction_metrics
+    from vidman.evaluation.video import paired_psnr_gain, video_prediction_metrics
     from vidman.models.text import TextEncoder
     from vidman.training.stages import load_world_model
 
@@ -130,13 +130,17 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     # so the VAE's static reconstruction error cancels; predicting "no change" gives exactly the copy baseline
     anchored = (truth[:, m - 1:m] + decoded[:, m:] - recon[:, m - 1:m]).clamp(0, 1)
     metrics["anchored"] = video_prediction_metrics(anchored, truth[:, m:])["model"]
+    copy = metrics["copy_last_frame"]
+    metrics["gain_over_copy"] = {"decoded": paired_psnr_gain(metrics["model"], copy),
+                                 "anchored": paired_psnr_gain(metrics["anchored"], copy)}
     from vidman.evaluation.video import fid, fvd
 
     # FID / FVD need feature-extractor weights that cannot ship here: computed only when given
     metrics["fid"] = fid(truth[:, m:].flatten(0, 1), decoded[:, m:].flatten(0, 1), fid_weights) if fid_weights else None
     metrics["fvd"] = fvd(truth, torch.cat([truth[:, :m], decoded[:, m:]], 1), fvd_weights) if fvd_weights else None
     metrics["settings"] = {"ddim_steps": steps, "guidance": guidance, "samples": int(len(cur)), "episodes": eps.tolist(), "seed": seed}
-    _write_grid(truth[:, :m], truth[:, m:], decoded[:, m:], out / "grid.png")
+    # columns: true history | true future | predicted future, decoded | the same, history-anchored
+    _write_grid(truth[:, :m], truth[:, m:], decoded[:, m:], anchored, path=out / "grid.png")
     save_json(out / "metrics.json", _jsonable(metrics))
     return {"grid": str(out / "grid.png"), "psnr": metrics["model"].get("psnr_mean"),
             "psnr_copy_last_frame": (metrics["copy_last_frame"] or {}).get("psnr_mean"),
@@ -145,6 +149,8 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
             "psnr_anchored": metrics["anchored"].get("psnr_mean"),
             "latent_mse": metrics["latent_mse"]["model_mean"],
             "latent_mse_copy_last_frame": metrics["latent_mse"]["copy_last_frame_mean"],
+            "gain_over_copy_db": metrics["gain_over_copy"]["decoded"]["gain_db"],
+            "gain_over_copy_anchored_db": metrics["gain_over_copy"]["anchored"]["gain_db"],
             "ssim": metrics["model"].get("ssim_mean"), "ssim_copy_last_frame": (metrics["copy_last_frame"] or {}).get("ssim_mean"),
             "fid": metrics["fid"] if fid_weights else "not computed: pass --fid-weights (a TorchScript Inception feature extractor)",
             "fvd": metrics["fvd"] if fvd_weights else "not computed: pass --fvd-weights (a TorchScript I3D feature extractor)"}
@@ -162,8 +168,8 @@ def _jsonable(x):
     return x
 
 
-def _write_grid(history: torch.Tensor, future: torch.Tensor, pred: torch.Tensor, path: Path, scale: int = 2) -> None:
-    """Rows: samples; columns: true history | true future | predicted future (white gutters)."""
+def _write_grid(history: torch.Tensor, future: torch.Tensor, *preds: torch.Tensor, path: Path, scale: int = 2) -> None:
+    """Rows: samples; column groups: true history | true future | each predicted future (white gutters)."""
     from PIL import Image
 
     def row(frames):  # (T, 3, S, S) -> (S, T*(S+2), 3)
@@ -173,9 +179,10 @@ def _write_grid(history: torch.Tensor, future: torch.Tensor, pred: torch.Tensor,
 
     gutter = lambda h: np.full((h, 8, 3), 255, np.uint8)  # noqa: E731
     rows = []
-    for h, f, p in zip(history, future, pred):
-        a, b, c = row(h), row(f), row(p)
-        rows.append(np.concatenate([a, gutter(a.shape[0]), b, gutter(a.shape[0]), c], 1))
+    for groups in zip(history, future, *preds):
+        parts = [row(g) for g in groups]
+        sep = gutter(parts[0].shape[0])
+        rows.append(np.concatenate([x for p in parts for x in (p, sep)][:-1], 1))
         rows.append(np.full((4, rows[-1].shape[1], 3), 255, np.uint8))
     img = Image.fromarray(np.concatenate(rows, 0))
     img.resize((img.width * scale, img.height * scale), Image.NEAREST).save(path)
