@@ -125,10 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--vae", default=None, help="VAE dir (default DATA/vae from `vidman train-vae`)")
     p.add_argument("--loss-frames", default="future", choices=["future", "all"])
-    p.add_argument("--prediction-type", default="epsilon", choices=["epsilon", "v_prediction", "sample"],
-                   help="what the STDiT predicts (epsilon: the paper; v_prediction: better samples in short runs)")
-    p.add_argument("--residual", action="store_true",
-                   help="diffuse each future frame's change from the last history frame (starts at the copy baseline)")
+    p.add_argument("--prediction-type", default=None, choices=["epsilon", "v_prediction", "sample"],
+                   help="what the STDiT predicts (default: the preset's; epsilon is the paper's)")
+    p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=None,
+                   help="diffuse each future frame's change from the last history frame (default: the preset's)")
     _train_args(p)
     _window_args(p)
 

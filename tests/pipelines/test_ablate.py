@@ -326,3 +326,11 @@ def test_budget_steps():
         bcmod.budget_steps(0.0, 10.0)
     with pytest.raises(ValueError, match="exactly one of steps"):
         bcmod.train_bc(["d"], "o", steps=10, seconds=5.0)
+
+
+def test_ablate_cpu_pins_the_papers_stage1_parametrisation():
+    """The recorded ablate-cpu run used epsilon-prediction without residual: the profile says so
+    explicitly, so re-running its command reproduces it whatever the preset defaults become."""
+    prof = ab.ablate_profile("ablate-cpu")
+    kw = ab.pretrain_kwargs(ab.VARIANTS["vidman"], prof, 0)
+    assert kw["prediction_type"] == "epsilon" and kw["residual"] is False

@@ -51,10 +51,11 @@ ABLATE_PROFILES: dict[str, Profile] = {
     # ~2 hours on one CPU core (OMP_NUM_THREADS=1 --workers 1): every variant at a small budget on the
     # quickstart's data (same tasks, demos, videos and VAE, so a quickstart run's data phases can be reused).
     # Short stage 1 (300 steps) and stage 2 (400 steps), 5 held-out episodes per task: a smoke-level
-    # estimate of each axis, not a replication (docs/results/README.md).
+    # estimate of each axis, not a replication (docs/results/README.md). Stage 1 is the paper's
+    # epsilon-prediction, as in the recorded run.
     "ablate-cpu": Profile(tasks=["door-open-v3", "drawer-open-v3", "push-v3"], pretrain_tasks=MT10_EXTRA,
                           demos_per_task=15, pretrain_episodes_per_task=8, stage1_steps=300, stage2_steps=400,
-                          eval_episodes=5),
+                          eval_episodes=5, stage1_prediction_type="epsilon", stage1_residual=False),
     # Minutes: proves the wiring end to end, numbers mean nothing.
     "ablate-smoke": Profile(tasks=["drawer-close-v3"], pretrain_tasks=["drawer-open-v3"], demos_per_task=5,
                             pretrain_episodes_per_task=2, stage1_steps=20, stage2_steps=20, eval_episodes=2,
@@ -175,7 +176,8 @@ def pretrain_kwargs(v: Variant, prof: Profile, seed: int) -> dict | None:
     if v.kind != "two_stage":
         return None
     return dict(preset=prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=seed,
-                window=window_of(v, prof), ckpt_every=250)
+                window=window_of(v, prof), ckpt_every=250, prediction_type=prof.stage1_prediction_type,
+                residual=prof.stage1_residual)
 
 
 def finetune_kwargs(v: Variant, prof: Profile, seed: int, stage1: Path | None, vae: Path) -> dict | None:

@@ -39,6 +39,8 @@ class Profile:
     batch_size: int = 32  # per-step batch
     max_steps: int = 300  # episode step limit (closed loop and collection)
     seed: int = 0  # one seed for data, training and evaluation
+    stage1_prediction_type: str | None = None  # None: the preset's (vidman.training.presets)
+    stage1_residual: bool | None = None  # None: the preset's
 
 
 MT10_EXTRA = ["reach-v3", "pick-place-v3", "drawer-close-v3", "button-press-topdown-v3", "peg-insert-side-v3",
@@ -139,7 +141,7 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
     targets, tgt, video_data = prepare_data(out, prof, phases, console, workers)
     phases.run("stage 1: video pretraining", lambda: str(pretrain(
         video_data, out / "stage1", str(out / "vae"), prof.preset, prof.stage1_steps, prof.batch_size, prof.seed,
-        window, ckpt_every=250)), console)
+        window, ckpt_every=250, prediction_type=prof.stage1_prediction_type, residual=prof.stage1_residual)), console)
     s2 = dict(preset=prof.preset, batch_size=prof.batch_size, seed=prof.seed, wrist_cameras=prof.wrist_cameras, ckpt_every=250)
     phases.run("stage 2: action fine-tuning", lambda: str(finetune(
         [str(tgt)], out / "stage2", init=str(out / "stage1"), steps=prof.stage2_steps, **s2)), console)

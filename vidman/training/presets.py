@@ -25,6 +25,8 @@ class RunPreset:
     grad_accum: int = 1  # micro-batches per step
     head_hidden: int = 128  # diffusion action head width
     ema_decay: float = 0.99  # EMA horizon ~1/(1-decay) steps: short CPU runs need a short one
+    prediction_type: str = "epsilon"  # stage-1 target (WorldModelConfig.prediction_type)
+    residual: bool = False  # stage 1 diffuses the change from the last history frame (WorldModelConfig.residual)
     stdit_overrides: dict = field(default_factory=dict)  # e.g. {"grad_checkpointing": True}
 
 

@@ -79,13 +79,13 @@ def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
 def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: int | None = None,
              batch_size: int | None = None, seed: int = 0, window: WindowConfig | None = None,
              loss_frames: str = "future", text_path: str | None = None, val_every: int = 5,
-             ckpt_every: int = 500, progress: bool = True, prediction_type: str = "epsilon",
-             residual: bool = False) -> Path:
+             ckpt_every: int = 500, progress: bool = True, prediction_type: str | None = None,
+             residual: bool | None = None) -> Path:
     """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
 
     ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
     change from the last history frame, scaled to unit variance over the training windows
-    (``WorldModelConfig``)."""
+    (``WorldModelConfig``); None takes the preset's."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
@@ -95,6 +95,8 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     text, text_cfg = _text_encoder(p.text_encoder, text_path)
     encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False)
     train_eps, val_eps = split_episodes(encoded, val_every)
+    prediction_type = p.prediction_type if prediction_type is None else prediction_type
+    residual = p.residual if residual is None else residual
     wcfg = _world_config(window, p, tokenizer, text, loss_frames, prediction_type)
     source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False)
     if residual:
