@@ -335,7 +335,9 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
     results = {"budget": budget, "profile": asdict(prof), "tasks": targets, "pretrain_tasks": extra,
                "seeds": [prof.seed + k for k in range(seeds)], "variants": summary, "runs": records,
                "command": command, "argv": sys.argv, "machine": machine_info(),
-               "seconds": time.time() - t_start, "paper": [{"axis": a, "metric": m, "rows": rows} for a, m, rows in AXES]}
+               "seconds": time.time() - t_start,
+               # a resumed run's own wall time says little: the sum of every phase's recorded time does
+               "phase_seconds": float(sum(v["seconds"] for v in phases.done.values())), "paper": [{"axis": a, "metric": m, "rows": rows} for a, m, rows in AXES]}
     write_results(out, results)
     console.print(render_markdown(results))
     return results
@@ -399,6 +401,10 @@ def table_rows(results: dict) -> list[dict]:
     return rows
 
 
+def _phase_minutes(results: dict) -> float:
+    return results.get("phase_seconds", results["seconds"]) / 60
+
+
 def render_markdown(results: dict) -> str:
     rows = table_rows(results)
     header = rows[0]["header"]
@@ -416,7 +422,8 @@ def render_markdown(results: dict) -> str:
             lines.append("| " + " | ".join(r["cells"]) + " |")
     m = results["machine"]
     lines += ["", f"Machine: {m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, python {m['python']}. "
-              f"Total time {results['seconds'] / 60:.1f} min.", "", f"Command: `{results['command']}`", ""]
+              f"Compute: {_phase_minutes(results):.1f} min, the sum of every phase's time (data, VAE, training, "
+              "evaluation; over all resumptions).", "", f"Command: `{results['command']}`", ""]
     return "\n".join(lines)
 
 
@@ -444,7 +451,8 @@ def render_html(results: dict) -> str:
             f"offline metrics on held-out episodes; paper column from the VidMan paper.</p>"
             f"<table>{''.join(body)}</table>"
             f"<p>Machine: {e(m['platform'])}, {m['cpu_count']} CPUs, torch {e(m['torch'])}. "
-            f"Total time {results['seconds'] / 60:.1f} min.</p><p>Command: <code>{e(results['command'])}</code></p>"
+            f"Compute: {_phase_minutes(results):.1f} min, the sum of every phase's time.</p>"
+            f"<p>Command: <code>{e(results['command'])}</code></p>"
             "</body></html>")
 
 
