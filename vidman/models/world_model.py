@@ -34,7 +34,7 @@ class WorldModelConfig:
     caption_dropout: float = 0.1  # replace the caption by the learned null embedding (CFG)
     # what the STDiT predicts: "epsilon" (the paper's loss), "v_prediction" (Salimans & Ho 2022) or
     # "sample" (x0). With history conditioning the future is nearly determined, and an epsilon network
-    # must then be exact at high noise, where an error e becomes an x0 error e*sqrt((1-a)/a) (~100x at
+    # must then be exact at high noise, where an error e becomes an x0 error e*sqrt((1-a)/a) (61x at
     # k=900): short CPU runs sample much better with "v_prediction" (README, stage 1). The stage-2 policy
     # only reads the backbone's features, so any of the three fine-tunes the same way.
     prediction_type: str = "epsilon"
