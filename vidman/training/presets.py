@@ -3,7 +3,9 @@
 ``tiny`` and ``small`` train on a 2-core CPU; ``paper`` is the paper's configuration (12-layer
 STDiT, hidden 1152, 256 px, sd-vae-ft-ema, T5 captions, batch 384) and trains on GPUs. The paper's
 learning rates (2e-5 stage 1, 1e-4 stage 2) are tuned for batch 384 and 100k steps; the CPU presets
-use larger rates because they run a few thousand steps at batch 32.
+use larger rates because they run a few thousand steps at batch 32, and their stage 1 uses
+v-prediction of the residual from the last history frame instead of the paper's epsilon-prediction
+(README, "Stage 1 against the copy-last-frame baseline": 26.2 against 20.5 dB after 1000 steps).
 """
 
 from __future__ import annotations
@@ -32,9 +34,11 @@ class RunPreset:
 
 PRESETS: dict[str, RunPreset] = {
     "tiny": RunPreset(stdit="tiny", image_size=64, text_encoder="minilm", stage1_lr=3e-4, stage1_steps=1500,
-                      stage2_lr=3e-4, stage2_steps=1500, batch_size=32, head_hidden=128),
+                      stage2_lr=3e-4, stage2_steps=1500, batch_size=32, head_hidden=128,
+                      prediction_type="v_prediction", residual=True),
     "small": RunPreset(stdit="small", image_size=128, text_encoder="minilm", stage1_lr=2e-4, stage1_steps=5000,
-                       stage2_lr=2e-4, stage2_steps=5000, batch_size=32, head_hidden=256, ema_decay=0.995),
+                       stage2_lr=2e-4, stage2_steps=5000, batch_size=32, head_hidden=256, ema_decay=0.995,
+                       prediction_type="v_prediction", residual=True),
     "paper": RunPreset(stdit="paper", image_size=256, text_encoder="t5", stage1_lr=2e-5, stage1_steps=100_000,
                        stage2_lr=1e-4, stage2_steps=300_000, batch_size=384, warmup_steps=1000, head_hidden=512,
                        ema_decay=0.9999, stdit_overrides={"grad_checkpointing": True}),
