@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--latent-channels", type=int, default=4, help="latent channels (16: higher fidelity, same grid)")
+    p.add_argument("--latent-channels", type=int, default=4, help="latent channels (more keep the same 8x8 grid)")
     p.add_argument("--block-out", type=_widths, default=None,
                    help="encoder widths, e.g. 8,16,32,64 (the default; n widths = 2^(n-1) downsampling)")
 

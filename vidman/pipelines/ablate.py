@@ -48,7 +48,8 @@ ABLATE_PROFILES: dict[str, Profile] = {
     "ablate": Profile(tasks=["pick-place-v3", "push-v3", "peg-insert-side-v3", "door-open-v3"], pretrain_tasks=["mt50"],
                       demos_per_task=10, pretrain_episodes_per_task=5, stage1_steps=3000, stage2_steps=2000,
                       eval_episodes=10, vae_steps=1500, max_steps=300),
-    # ~2 hours on one CPU core (OMP_NUM_THREADS=1 --workers 1): every variant at a small budget on the
+    # ~3.5 hours of one CPU core (212 min recorded; OMP_NUM_THREADS=1 --workers 1, two processes on
+    # disjoint --variants halve the wall time): every variant at a small budget on the
     # quickstart's data (same tasks, demos, videos and VAE, so a quickstart run's data phases can be reused).
     # Short stage 1 (300 steps) and stage 2 (400 steps), 5 held-out episodes per task: a smoke-level
     # estimate of each axis, not a replication (docs/results/README.md). Stage 1 is the paper's

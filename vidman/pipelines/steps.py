@@ -29,8 +29,8 @@ def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64
     """Train the small offline VAE on (a subsample of) a dataset's camera frames.
 
     ``latent_channels`` and ``block_out_channels`` (encoder widths; their count sets the downsampling)
-    trade fidelity for cost: 16 latent channels keep the 8x8 latent grid (so the STDiT's token count)
-    and raise the reconstruction PSNR a few dB."""
+    shape the VAE: more latent channels keep the 8x8 latent grid (so the STDiT's token count), and
+    wider blocks cost more per step. (16 latent channels for 900 steps gave no clear PSNR gain here.)"""
     from vidman.models.vae import VAEConfig
     from vidman.training.vae import train_vae
 
@@ -81,6 +81,7 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     """Sample future frames for held-out windows; write a PNG grid and PSNR/SSIM vs the copy baseline."""
     from vidman.evaluation.video import paired_psnr_gain, video_prediction_metrics
     from vidman.models.text import TextEncoder
+    from vidman.models.world_model import history_anchor, mse_per_frame
     from vidman.training.stages import load_world_model
 
     out = Path(out) if out else Path(run_dir) / "video_pred"
@@ -122,8 +123,9 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     # the dynamics alone, free of the VAE's reconstruction error: future latents vs the true ones,
     # beside the last history latent copied forward
     z_true, z_pred = batch["video"][:, :, :per], pred[:, :, :per]  # (B, C, T, h, w), first camera
-    per_frame = lambda a, b: ((a - b) ** 2).mean(dim=(0, 1, 3, 4)).tolist()  # noqa: E731
-    lat_model, lat_copy = per_frame(z_pred[:, :, m:], z_true[:, :, m:]), per_frame(z_true[:, :, m - 1:m], z_true[:, :, m:])
+    z_copy = history_anchor(z_true, w)  # every frame replaced by the last history frame
+    lat_model = mse_per_frame(z_pred[:, :, m:], z_true[:, :, m:]).tolist()
+    lat_copy = mse_per_frame(z_copy[:, :, m:], z_true[:, :, m:]).tolist()
     metrics["latent_mse"] = {"model": lat_model, "copy_last_frame": lat_copy,
                              "model_mean": float(np.mean(lat_model)), "copy_last_frame_mean": float(np.mean(lat_copy))}
     # history-anchored decoding: the real last history frame plus the decoded change D(z_future) - D(z_last),

@@ -96,17 +96,10 @@ _POLICY: dict[str, Any] = {}
 def _init_worker(make_policy: Callable[[], Any], threads: int = 1) -> None:
     # one torch thread per worker: N workers x default threads on N cores oversubscribe the CPU and
     # made rollouts several times slower here
-    if "torch" in sys.modules or _has_torch():
-        import torch
+    import torch
 
-        torch.set_num_threads(threads)
+    torch.set_num_threads(threads)
     _POLICY["policy"] = make_policy()
-
-
-def _has_torch() -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec("torch") is not None
 
 
 def run_episode(policy: Any, task: str, config: tuple[int, int], cameras: tuple[str, ...], size: int,
@@ -185,8 +178,6 @@ def _with_progress(results, total: int, enabled: bool) -> list[EpisodeResult]:
     """Collect results in order, with a progress bar (ETA and running success rate) when enabled."""
     if not enabled:
         return list(results)
-    import sys
-
     from tqdm.auto import tqdm
 
     out: list[EpisodeResult] = []
