@@ -118,7 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--latent-channels", type=int, default=4, help="latent channels (more keep the same 8x8 grid)")
     p.add_argument("--block-out", type=_widths, default=None,
-                   help="encoder widths, e.g. 8,16,32,64 (the default; n widths = 2^(n-1) downsampling)")
+                   help="encoder widths, e.g. 8,16,32,64 (the default; n widths = 2^(n-1) downsampling); "
+                        "8,16,32 gives 4x, 16x16 latents at 64 px, and stage 1 then uses patch 4 to keep the "
+                        "preset's token grid")
 
     p = sub.add_parser("pretrain", help="stage 1: video diffusion pretraining")
     p.add_argument("--data", nargs="+", required=True)

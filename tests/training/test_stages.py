@@ -86,3 +86,27 @@ def test_predict_video_scores_dynamics_apart_from_the_vae(data, tmp_path, monkey
     assert pred["psnr_anchored"] == pytest.approx(pred["psnr_copy_last_frame"], abs=1e-4)
     saved = json.loads((s1 / "video_pred" / "metrics.json").read_text())
     assert len(saved["latent_mse"]["model"]) == 2 and "anchored" in saved
+
+
+def test_the_preset_token_grid_sets_the_patch_whatever_the_vae_downsampling(data, tmp_path):
+    """A 4x VAE gives the tiny preset 16x16 latents: patch 4 keeps its 4x4 token grid (and cost)."""
+    root, _ = data
+    vae4 = tmp_path / "vae4"
+    train_vae_on_dataset(str(root), str(vae4), None, 64, steps=1, batch_size=2, progress=False,
+                         block_out_channels=(8, 16, 32))
+    s1 = pretrain([str(root)], tmp_path / "s1", str(vae4), "tiny", steps=1, batch_size=2, progress=False, val_every=0)
+    stdit = json.loads((s1 / "run.json").read_text())["config"]["world"]["stdit"]
+    assert stdit["input_size"][1:] == [16, 16] and stdit["patch_size"] == [1, 4, 4]
+    s2 = finetune([str(root)], tmp_path / "s2", init=str(s1), steps=1, batch_size=2, wrist_cameras=("gripperPOV",),
+                  progress=False, val_every=0)
+    pol = VidManPolicy.from_pretrained(s2 / "model")
+    assert pol.cfg.wrist_patch == 4  # wrist tokens follow the backbone's patch: 16 of them, as with an 8x VAE
+
+
+def test_a_latent_grid_the_token_grid_does_not_divide_is_refused():
+    from vidman.training.presets import run_preset
+    from vidman.training.stages import _patch_for
+
+    assert _patch_for(run_preset("tiny"), 8, 8) == (1, 2, 2) and _patch_for(run_preset("paper"), 32, 32) == (1, 2, 2)
+    with pytest.raises(ValueError, match="6x6 latents do not divide into the preset's 4x4 token grid"):
+        _patch_for(run_preset("tiny"), 6, 6)

@@ -55,7 +55,7 @@ class PolicyConfig:
     cotrain_weight: float = 1.0  # weight of the video loss for variant="cotrain"
     n_action_steps: int = 0  # actions executed per chunk in closed loop; 0 = the frame interval s
     temporal_ensemble: float = 0.0  # >0: ACT-style exponential temporal ensembling with this coefficient
-    wrist_patch: int = 2  # patch size of the wrist-camera latent tokenizer
+    wrist_patch: int = 0  # patch size of the wrist-camera latent tokenizer; 0 = the STDiT's spatial patch
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -64,6 +64,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.future_input must be one of {FUTURE_INPUTS}, got {self.future_input!r}")
         s = self.world.stdit
         w = self.world.window
+        if self.wrist_patch == 0:
+            self.wrist_patch = s.patch_size[1]
         if self.head is None:
             self.head = ActionHeadConfig(action_dim=self.action_dim, chunk=w.chunk, cond_dim=s.hidden_size)
         if self.adapter is None:

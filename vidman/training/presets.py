@@ -6,6 +6,10 @@ learning rates (2e-5 stage 1, 1e-4 stage 2) are tuned for batch 384 and 100k ste
 use larger rates because they run a few thousand steps at batch 32, and their stage 1 uses
 v-prediction of the residual from the last history frame instead of the paper's epsilon-prediction
 (README, "Stage 1 against the copy-last-frame baseline": 26.2 against 20.5 dB after 1000 steps).
+
+``token_grid`` fixes the STDiT's spatial tokens per side, so a preset's cost does not depend on the
+VAE: the patch is the latent side divided by it (an 8x VAE at 64 px gives 8x8 latents and patch 2,
+as Open-Sora; a 4x VAE gives 16x16 latents and patch 4).
 """
 
 from __future__ import annotations
@@ -29,19 +33,20 @@ class RunPreset:
     ema_decay: float = 0.99  # EMA horizon ~1/(1-decay) steps: short CPU runs need a short one
     prediction_type: str = "epsilon"  # stage-1 target (WorldModelConfig.prediction_type)
     residual: bool = False  # stage 1 diffuses the change from the last history frame (WorldModelConfig.residual)
+    token_grid: int = 0  # spatial tokens per side; the STDiT patch is latent side // token_grid (0: the STDiT preset's patch)
     stdit_overrides: dict = field(default_factory=dict)  # e.g. {"grad_checkpointing": True}
 
 
 PRESETS: dict[str, RunPreset] = {
     "tiny": RunPreset(stdit="tiny", image_size=64, text_encoder="minilm", stage1_lr=3e-4, stage1_steps=1500,
                       stage2_lr=3e-4, stage2_steps=1500, batch_size=32, head_hidden=128,
-                      prediction_type="v_prediction", residual=True),
+                      prediction_type="v_prediction", residual=True, token_grid=4),
     "small": RunPreset(stdit="small", image_size=128, text_encoder="minilm", stage1_lr=2e-4, stage1_steps=5000,
                        stage2_lr=2e-4, stage2_steps=5000, batch_size=32, head_hidden=256, ema_decay=0.995,
-                       prediction_type="v_prediction", residual=True),
+                       prediction_type="v_prediction", residual=True, token_grid=8),
     "paper": RunPreset(stdit="paper", image_size=256, text_encoder="t5", stage1_lr=2e-5, stage1_steps=100_000,
                        stage2_lr=1e-4, stage2_steps=300_000, batch_size=384, warmup_steps=1000, head_hidden=512,
-                       ema_decay=0.9999, stdit_overrides={"grad_checkpointing": True}),
+                       ema_decay=0.9999, token_grid=16, stdit_overrides={"grad_checkpointing": True}),
 }
 
 

@@ -53,14 +53,29 @@ def _text_encoder(name: str, path: str | None):
     return TextEncoder(cfg), cfg
 
 
+def _patch_for(preset, h: int, w: int) -> tuple[int, int, int]:
+    """STDiT patch that gives the preset's token grid on an h x w latent: the compute of a preset
+    stays the same whatever the VAE's downsampling (8x latents at 64 px: patch 2; 4x: patch 4)."""
+    from vidman.models.stdit import PRESETS as STDIT_PRESETS
+
+    if not preset.token_grid:
+        return STDIT_PRESETS[preset.stdit].patch_size
+    g = preset.token_grid
+    if h % g or w % g:
+        raise ValueError(f"the VAE's {h}x{w} latents do not divide into the preset's {g}x{g} token grid "
+                         f"(RunPreset.token_grid); use a VAE whose latent side is a multiple of {g}")
+    return (1, h // g, w // g)
+
+
 def _world_config(window: WindowConfig, preset, tokenizer, text, loss_frames: str,
                   prediction_type: str = "epsilon") -> WorldModelConfig:
     with torch.inference_mode():
         lat = tokenizer.encode(torch.zeros(1, 3, preset.image_size, preset.image_size))  # (1, C, h, w)
     emb, _ = text.encode(["probe"])
+    overrides = {"patch_size": _patch_for(preset, lat.shape[2], lat.shape[3]), **preset.stdit_overrides}
     stdit = stdit_config(preset.stdit, in_channels=lat.shape[1],
                          input_size=(len(window.cameras) * window.num_frames, lat.shape[2], lat.shape[3]),
-                         caption_channels=emb.shape[2], model_max_length=emb.shape[1], **preset.stdit_overrides)
+                         caption_channels=emb.shape[2], model_max_length=emb.shape[1], **overrides)
     return WorldModelConfig(stdit=stdit, window=window, loss_frames=loss_frames, prediction_type=prediction_type)
 
 
