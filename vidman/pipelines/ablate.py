@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from vidman.config import WindowConfig
-from vidman.pipelines.quickstart import MT10_EXTRA, PROFILES, Phases, Profile, _eval_summary, _expand, _offline_summary, prepare_data
+from vidman.pipelines.quickstart import MT10_EXTRA, PROFILES, Phases, Profile, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
 from vidman.pipelines.steps import eval_metaworld, eval_offline
 from vidman.training.stages import finetune, pretrain
 
@@ -50,13 +50,14 @@ ABLATE_PROFILES: dict[str, Profile] = {
                       eval_episodes=10, vae_steps=1500, max_steps=300),
     # ~3.5 hours of one CPU core (212 min recorded; OMP_NUM_THREADS=1 --workers 1, two processes on
     # disjoint --variants halve the wall time): every variant at a small budget on the
-    # quickstart's data (same tasks, demos, videos and VAE, so a quickstart run's data phases can be reused).
+    # quickstart's data (same tasks, demos and videos, so a quickstart run's collection phases can be
+    # reused; the VAE is the 800-step one of the recorded run, 26.4 dB, not the quickstart's 2000-step one).
     # Short stage 1 (300 steps) and stage 2 (400 steps), 5 held-out episodes per task: a smoke-level
     # estimate of each axis, not a replication (docs/results/README.md). Stage 1 is the paper's
     # epsilon-prediction, as in the recorded run.
     "ablate-cpu": Profile(tasks=["door-open-v3", "drawer-open-v3", "push-v3"], pretrain_tasks=MT10_EXTRA,
                           demos_per_task=15, pretrain_episodes_per_task=8, stage1_steps=300, stage2_steps=400,
-                          eval_episodes=5, stage1_prediction_type="epsilon", stage1_residual=False),
+                          eval_episodes=5, vae_steps=800, stage1_prediction_type="epsilon", stage1_residual=False),
     # Minutes: proves the wiring end to end, numbers mean nothing.
     "ablate-smoke": Profile(tasks=["drawer-close-v3"], pretrain_tasks=["drawer-open-v3"], demos_per_task=5,
                             pretrain_episodes_per_task=2, stage1_steps=20, stage2_steps=20, eval_episodes=2,
@@ -319,7 +320,7 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
     console = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "profile.json").write_text(json.dumps({"budget": budget, **asdict(prof)}, indent=2))
+    write_profile(out, budget, prof)
     phases = Phases(out)
     t_start = time.time()
     targets, tgt, video_data = prepare_data(out, prof, phases, console, workers)

@@ -33,7 +33,7 @@ class Profile:
     size: int = 64  # rendered frame size (the tiny preset's image size)
     cameras: tuple[str, ...] = ("corner",)  # video cameras (stage 1 and 2)
     wrist_cameras: tuple[str, ...] = ("gripperPOV",)  # stage-2-only cameras
-    vae_steps: int = 800  # VAE training steps
+    vae_steps: int = 2000  # VAE training steps (held-out PSNR at 64 px: 26.4 dB after 800, 30.8 dB after 4000)
     vae_batch_size: int = 16  # VAE batch (small: the VAE's full-resolution convolutions dominate its cost)
     vae_lr: float = 2e-3  # VAE AdamW peak LR
     batch_size: int = 32  # per-step batch
@@ -58,11 +58,11 @@ PROFILES: dict[str, Profile] = {
     # a few hours on a CPU: more tasks, more steps
     "full": Profile(tasks=["door-open-v3", "drawer-open-v3", "push-v3", "pick-place-v3", "window-open-v3"],
                     pretrain_tasks=MT10_EXTRA, demos_per_task=25, pretrain_episodes_per_task=25,
-                    stage1_steps=8000, stage2_steps=8000, eval_episodes=25, max_steps=500),
+                    stage1_steps=8000, stage2_steps=8000, eval_episodes=25, max_steps=500, vae_steps=4000),
     # a GPU: MT10 targets, all of MT50 as pretraining video, the small preset at 128 px
     "gpu": Profile(tasks=["mt10"], pretrain_tasks=["mt50"], demos_per_task=25, pretrain_episodes_per_task=25,
                    stage1_steps=30000, stage2_steps=30000, eval_episodes=50, preset="small", size=128,
-                   batch_size=64, max_steps=500),
+                   batch_size=64, max_steps=500, vae_steps=4000),
 }
 
 
@@ -100,6 +100,21 @@ def _expand(tasks: list[str]) -> list[str]:
     return resolve_tasks(",".join(tasks))
 
 
+def write_profile(out: Path, budget: str, prof: Profile) -> None:
+    """Record the budget in OUT/profile.json; refuse to resume a run made with different settings
+    (its finished phases would be silently mixed with the new ones)."""
+    path = out / "profile.json"
+    now = json.loads(json.dumps({"budget": budget, **asdict(prof)}))  # tuples -> lists, as read back
+    if path.exists():
+        before = json.loads(path.read_text())
+        changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+        if changed:
+            raise ValueError(f"{out} holds a run with other settings ({path}): "
+                             + ", ".join(f"{k}={before.get(k)!r} there, {now.get(k)!r} now" for k in changed)
+                             + "; use a new --out directory (or delete that one)")
+    path.write_text(json.dumps(now, indent=2))
+
+
 def prepare_data(out: Path, prof: Profile, phases: Phases, console, workers: int = 2):
     """Phases shared by quickstart and ablate: target demos, extra pretraining videos, the VAE.
 
@@ -134,7 +149,7 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     prof = profile(budget)
-    (out / "profile.json").write_text(json.dumps({"budget": budget, **asdict(prof)}, indent=2))
+    write_profile(out, budget, prof)
     phases = Phases(out)
     t_start = time.time()
     window = WindowConfig(cameras=prof.cameras)
