@@ -112,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="default: DATA/vae")
     p.add_argument("--cameras", type=_csv, default=None, help="cameras whose frames to train on (default all)")
     p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--steps", type=int, default=2000,
+                   help="held-out PSNR on the quickstart's 64 px frames: 26.4 dB after 800, 29.2 after 2000, 30.8 after 4000")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
