@@ -86,6 +86,18 @@ def test_prediction_type_is_checked():
         tiny_world(prediction_type="x0")
 
 
+def _oracle(m, x0):
+    """A denoiser that returns the exact target of ``m``'s parametrisation for clean (diffused) ``x0``."""
+    abar = m.scheduler.alphas_cumprod
+
+    def denoise(noisy, cond, k, text, text_mask, drop_caption=None):
+        a = abar[k].view(-1, 1, 1, 1, 1)
+        eps = (noisy - a.sqrt() * x0) / (1 - a).sqrt()
+        return m.target(x0, eps, k)
+
+    return denoise
+
+
 @pytest.mark.parametrize("residual", [False, True])
 @pytest.mark.parametrize("prediction_type", ["epsilon", "v_prediction", "sample"])
 def test_oracle_prediction_samples_the_true_future(prediction_type, residual):
@@ -93,15 +105,7 @@ def test_oracle_prediction_samples_the_true_future(prediction_type, residual):
     torch.manual_seed(0)
     m = VideoWorldModel(tiny_world(prediction_type=prediction_type, residual=residual, cameras=("a", "b"))).eval()
     b = batch(m.cfg, b=2)
-    x0 = m.to_diffused(b["video"])
-    abar = m.scheduler.alphas_cumprod
-
-    def oracle(noisy, cond, k, text, text_mask, drop_caption=None):
-        a = abar[k].view(-1, 1, 1, 1, 1)
-        eps = (noisy - a.sqrt() * x0) / (1 - a).sqrt()
-        return m.target(x0, eps, k)
-
-    m.denoise = oracle
+    m.denoise = _oracle(m, m.to_diffused(b["video"]))
     out = m.sample(b["video"], b["text"], b["text_mask"], steps=10, generator=torch.Generator().manual_seed(0))
     assert torch.allclose(out, b["video"], atol=1e-3)
 
@@ -117,8 +121,7 @@ def test_training_target_matches_parametrisation(prediction_type):
     assert torch.allclose(m.target(x0, noise, k), want, atol=1e-6)
     # and the training loss regresses onto it: the exact target gives zero loss
     bt = {**batch(m.cfg, b=2), "video": x0}
-    m.denoise = lambda noisy, cond, kk, *a_, **kw: m.target(x0, (noisy - m.scheduler.alphas_cumprod[kk].view(-1, 1, 1, 1, 1).sqrt() * x0)
-                                                         / (1 - m.scheduler.alphas_cumprod[kk].view(-1, 1, 1, 1, 1)).sqrt(), kk)
+    m.denoise = _oracle(m, x0)
     loss, _ = m(bt)
     assert loss.item() < 1e-8
 

@@ -33,7 +33,7 @@ class Profile:
     size: int = 64  # rendered frame size (the tiny preset's image size)
     cameras: tuple[str, ...] = ("corner",)  # video cameras (stage 1 and 2)
     wrist_cameras: tuple[str, ...] = ("gripperPOV",)  # stage-2-only cameras
-    vae_steps: int = 2000  # VAE training steps (held-out PSNR at 64 px: 26.4 dB after 800, 30.8 dB after 4000)
+    vae_steps: int = 2000  # VAE training steps (held-out PSNR at 64 px: 26.4 dB after 800, 29.2 after 2000, 30.8 after 4000)
     vae_batch_size: int = 16  # VAE batch (small: the VAE's full-resolution convolutions dominate its cost)
     vae_lr: float = 2e-3  # VAE AdamW peak LR
     batch_size: int = 32  # per-step batch
