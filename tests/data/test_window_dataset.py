@@ -69,7 +69,7 @@ def test_window_dataloader_two_workers(tiny_dataset: Path):
 
 
 def test_window_bad_camera(tiny_dataset: Path):
-    with pytest.raises(DatasetError, match=r"camera 'top'.*observation\.images\.top"):
+    with pytest.raises(DatasetError, match=r"info\.json: no camera 'top'\. Cameras here: corner \(observation\.images\.corner\)"):
         WindowDataset(tiny_dataset, WindowConfig(cameras=("top",)))
     with pytest.raises(DatasetError, match=r"unknown feature key 'observation\.joints'"):
         WindowDataset(tiny_dataset, WindowConfig(state_key="observation.joints"))

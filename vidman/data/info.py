@@ -1,4 +1,4 @@
-"""Human-readable summary of a LeRobot v3.0 dataset (``vidman dataset info ROOT``)."""
+"""Human-readable summary of a LeRobot v3.0 dataset (``vidman dataset info ROOT``): what to pass to ``--cameras``."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vidman.data.lerobot import LeRobotMeta
+from vidman.data.lerobot import LeRobotMeta, camera_name
 
 
 def _fmt(v: np.ndarray) -> str:
@@ -33,6 +33,15 @@ def dataset_info(root: str | Path) -> str:
             vi = ft.get("info", {})
             extra = f"codec {vi.get('video.codec', '?')} {vi.get('video.pix_fmt', '')}"
         lines.append(f"  {key:<{width}}  {ft['dtype']:<8} shape {tuple(ft['shape'])}  {extra}".rstrip())
+    lines += ["", "cameras (--cameras / --wrist-cameras take the short name or the full key)"]
+    for key in meta.camera_keys:
+        h, w = meta.image_size(key)
+        lines.append(f"  {camera_name(key):<16} {key}  {meta.features[key]['dtype']} {h}x{w}")
+    if not meta.camera_keys:
+        lines.append("  none")
+    state = meta.features.get("observation.state")
+    lines.append(f"proprio   observation.state {tuple(state['shape'])}" if state else
+                 "proprio   none (no observation.state: stage 2 trains without proprioception)")
     lines += ["", f"tasks ({len(meta.tasks)})"]
     lines += [f"  {i:>4}  {t}" for i, t in enumerate(meta.tasks)]
     lines += ["", "stats (vector features)"]

@@ -18,6 +18,7 @@ staged episodes into the v3.0 files, so an interrupted collection is recognisabl
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import os
 import shutil
@@ -161,6 +162,7 @@ class LeRobotMeta:
         for name, ft in info["features"].items():
             if "dtype" not in ft or "shape" not in ft:
                 raise DatasetError(f"{info_path}: feature {name!r} lacks 'dtype' or 'shape'")
+        _check_fps(info_path, info)
         tasks = _load_tasks(root / TASKS_PATH)
         episodes, episode_stats = _load_episodes(root)
         stats_path = root / STATS_PATH
@@ -186,7 +188,7 @@ class LeRobotMeta:
     # lerobot LeRobotDatasetMetadata properties
     @property
     def fps(self) -> int:
-        return self.info["fps"]
+        return int(self.info["fps"])  # validated on load: a positive whole number
 
     @property
     def features(self) -> dict[str, dict]:
@@ -242,6 +244,46 @@ class LeRobotMeta:
         if key not in self.features:
             raise DatasetError(f"unknown feature key {key!r} for dataset {self.root}; "
                                f"features: {sorted(self.features)}")
+
+    def camera_key(self, camera: str) -> str:
+        """Feature key of a camera given by its full key or its short name (``camera_name``):
+        "top" -> "observation.images.top", "image" -> "observation.image"."""
+        if camera in self.features:
+            dtype = self.features[camera]["dtype"]
+            if dtype not in VISUAL_DTYPES:
+                raise DatasetError(f"{self.root / INFO_PATH}: feature {camera!r} has dtype {dtype!r}; a camera must be "
+                                   f"one of {VISUAL_DTYPES}. Cameras here: {self.camera_list()}")
+            return camera
+        hits = [k for k in self.camera_keys if camera_name(k) == camera]
+        if len(hits) == 1:
+            return hits[0]
+        if hits:
+            raise DatasetError(f"{self.root / INFO_PATH}: camera name {camera!r} is ambiguous ({hits}); pass the full key")
+        raise DatasetError(f"{self.root / INFO_PATH}: no camera {camera!r}. Cameras here: {self.camera_list()}")
+
+    def camera_list(self) -> str:
+        """"short (full key)" for every camera, what ``--cameras`` accepts."""
+        return ", ".join(f"{camera_name(k)} ({k})" for k in self.camera_keys) or "none"
+
+
+def camera_name(key: str) -> str:
+    """Short name of a camera feature: the key without "observation.images." or "observation."."""
+    for prefix in ("observation.images.", "observation."):
+        if key.startswith(prefix) and len(key) > len(prefix):
+            return key[len(prefix):]
+    return key
+
+
+def _check_fps(info_path: Path, info: dict) -> None:
+    """fps is a positive whole number (LeRobot stores an int), and every video's own fps agrees."""
+    fps = info["fps"]
+    ok = isinstance(fps, (int, float)) and not isinstance(fps, bool) and np.isfinite(fps) and fps > 0 and fps == int(fps)
+    if not ok:
+        raise DatasetError(f"{info_path}: fps must be a positive whole number of frames per second, got {fps!r}")
+    for key, ft in info["features"].items():
+        vfps = (ft.get("info") or {}).get("video.fps") if ft.get("dtype") == "video" else None
+        if vfps is not None and not (isinstance(vfps, (int, float)) and abs(float(vfps) - fps) < 1e-3):
+            raise DatasetError(f"{info_path}: feature {key!r} has video.fps {vfps!r}, the dataset's fps is {fps!r}")
 
 
 def _load_tasks(path: Path) -> list[str]:
@@ -355,6 +397,114 @@ def decode_video(meta: LeRobotMeta, key: str, episodes: list[int] | None = None)
                                f"episodes parquet says {want}")
         out.append(frames)
     return np.concatenate(out)
+
+
+def _video_runs(meta: LeRobotMeta, key: str, eps: list[int]) -> list[list[int]]:
+    """Consecutive episodes stored back to back in one video file: each run decodes in one pass."""
+    runs: list[list[int]] = []
+    for e in eps:
+        prev = runs[-1][-1] if runs else None
+        if prev is not None and e == prev + 1 and meta.video_file(e, key) == meta.video_file(prev, key):
+            runs[-1].append(e)
+        else:
+            runs.append([e])
+    return runs
+
+
+def camera_files(meta: LeRobotMeta, key: str, episodes: list[int] | None = None) -> list[Path]:
+    """The files the frames of camera ``key`` are read from: its mp4s, or the data parquets of an image feature."""
+    key = meta.camera_key(key)
+    eps = range(meta.total_episodes) if episodes is None else episodes
+    if meta.features[key]["dtype"] == "video":
+        return sorted({meta.video_file(e, key) for e in eps})
+    return sorted({meta.data_file(e) for e in eps})
+
+
+def _check_frames(frames: np.ndarray, meta: LeRobotMeta, key: str, path: Path) -> np.ndarray:
+    h, w = meta.image_size(key)
+    if frames.shape[1:] != (h, w, 3):
+        raise DatasetError(f"{path}: frames of {key!r} are {frames.shape[1]}x{frames.shape[2]}x{frames.shape[3]}, but "
+                           f"{meta.root / INFO_PATH} declares {h}x{w}x3")
+    return frames
+
+
+def _decode_image(raw: bytes | None, path: Path, key: str, index: int) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    if raw is None:
+        raise DatasetError(f"{path}: image feature {key!r} has no bytes at frame index {index}")
+    try:
+        return np.asarray(Image.open(io.BytesIO(raw)).convert("RGB"))
+    except (UnidentifiedImageError, OSError) as e:
+        raise DatasetError(f"{path}: image feature {key!r} at frame index {index} is not a readable image: {e}") from e
+
+
+def iter_frames(root_or_meta: str | Path | LeRobotMeta, key: str, episodes: list[int] | None = None):
+    """Yield (episode, uint8 (T, H, W, 3)) for every episode in order, for a ``video`` or an ``image`` camera.
+
+    Memory holds one episode's frames: a video file's consecutive episodes are decoded in one
+    sequential pass (the frames ``decode_video`` returns), an image feature's PNG/JPEG bytes are read
+    one data file at a time. ``key`` may be a full key or a short camera name."""
+    meta = _as_meta(root_or_meta)
+    key = meta.camera_key(key)
+    eps = list(range(meta.total_episodes)) if episodes is None else list(episodes)
+    if meta.features[key]["dtype"] == "video":
+        for run in _video_runs(meta, key, eps):
+            path = meta.video_file(run[0], key)
+            first, last = meta.episodes[run[0]], meta.episodes[run[-1]]
+            stream = _video.iter_decode(path, first[f"videos/{key}/from_timestamp"], last[f"videos/{key}/to_timestamp"])
+            try:
+                for e in run:
+                    n = meta.episodes[e]["length"]
+                    block = list(itertools.islice(stream, n))
+                    if len(block) != n:
+                        raise DatasetError(f"{path}: episode {e} of {key!r} decodes to {len(block)} frames, the "
+                                           f"episodes parquet says {n}")
+                    yield e, _check_frames(np.stack(block), meta, key, path)
+                if next(stream, None) is not None:
+                    raise DatasetError(f"{path}: episodes {run[0]}..{run[-1]} of {key!r} decode to more frames than "
+                                       f"the episodes parquet says ({sum(meta.episodes[e]['length'] for e in run)})")
+            except _video.VideoError as err:
+                raise DatasetError(f"{key!r}: {err}") from err
+            finally:
+                stream.close()
+        return
+    by_file: dict[Path, list[int]] = {}
+    for e in eps:
+        by_file.setdefault(meta.data_file(e), []).append(e)
+    for path, file_eps in by_file.items():
+        t = _read_columns_of(path, [key, "index"])
+        index = _column_to_numpy(t.column("index"), (1,)).astype(np.int64)
+        col = t.column(key).combine_chunks()
+        data = col.field("bytes") if pa.types.is_struct(col.type) else col
+        for e in file_eps:
+            row = meta.episodes[e]
+            rows = np.flatnonzero((index >= row["dataset_from_index"]) & (index < row["dataset_to_index"]))
+            rows = rows[np.argsort(index[rows], kind="stable")]
+            if len(rows) != row["length"]:
+                raise DatasetError(f"{path}: episode {e} has {len(rows)} rows of {key!r}, the episodes parquet says "
+                                   f"{row['length']}")
+            frames = np.stack([_decode_image(data[int(r)].as_py(), path, key, int(index[r])) for r in rows])
+            yield e, _check_frames(frames, meta, key, path)
+
+
+def decode_frames(root_or_meta: str | Path | LeRobotMeta, key: str, episodes: list[int] | None = None) -> np.ndarray:
+    """Every frame of a video or image camera for those episodes: uint8 (N, H, W, 3)."""
+    return np.concatenate([f for _, f in iter_frames(root_or_meta, key, episodes)])
+
+
+def _read_columns_of(path: Path, columns: list[str]) -> pa.Table:
+    """Some columns of a parquet file; a missing column is an error naming the file and the column."""
+    if not path.is_file():
+        raise DatasetError(f"missing file {path}")
+    try:
+        names = pq.read_schema(path).names
+    except (pa.ArrowInvalid, OSError) as e:
+        raise DatasetError(f"corrupt parquet file {path}: {e}") from e
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise DatasetError(f"data file {path} lacks column(s) {missing}")
+    return _read_parquet(path, columns=columns)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -830,5 +980,5 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
 
 __all__ = [
     "CODEBASE_VERSION", "DatasetError", "LeRobotMeta", "LeRobotDataset", "LeRobotWriter", "read_columns",
-    "decode_video", "aggregate_stats",
+    "decode_video", "decode_frames", "iter_frames", "camera_files", "camera_name", "aggregate_stats",
 ]

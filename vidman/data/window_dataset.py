@@ -13,17 +13,14 @@ import numpy as np
 import torch
 
 from vidman.config import WindowConfig
-from vidman.data.lerobot import DatasetError, LeRobotMeta, _FrameStore
+from vidman.data.lerobot import LeRobotMeta, _FrameStore
 from vidman.data.windows import window_indices
 
 
 def camera_key(meta: LeRobotMeta, cam: str) -> str:
-    """Feature key of a camera name: "corner" -> "observation.images.corner" (full keys pass through)."""
-    key = cam if cam in meta.features else f"observation.images.{cam}"
-    if key not in meta.features or meta.features[key]["dtype"] not in ("video", "image"):
-        raise DatasetError(f"camera {cam!r} (feature {key!r}) not in dataset {meta.root}; "
-                           f"cameras: {meta.camera_keys}")
-    return key
+    """Feature key of a camera: a full key, or a short name ("corner" -> "observation.images.corner",
+    "image" -> "observation.image"); see ``LeRobotMeta.camera_key``."""
+    return meta.camera_key(cam)
 
 
 class WindowDataset(torch.utils.data.Dataset):

@@ -1,0 +1,111 @@
+"""Datasets vidman did not write: the committed fixtures made by the official lerobot 0.6.1
+(tests/fixtures/make_lerobot_fixtures.py), read through vidman only."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vidman.data.info import dataset_info
+from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_name, decode_frames, iter_frames, read_columns
+
+FIXTURES = Path(__file__).parents[1] / "fixtures" / "lerobot"
+WRIST = FIXTURES / "v30_image_wrist"  # video observation.image + PNG observation.wrist, 48x64, state 8, action 7
+BIMANUAL = FIXTURES / "v30_bimanual_nostate"  # observation.images.{top (32x48 video), left_wrist (32x32 PNG)}, action 14
+
+
+def level(ep: int, i: int, cam: int) -> int:  # as make_lerobot_fixtures.level
+    return (40 + 50 * ep + 7 * i + 30 * cam) % 200 + 20
+
+
+def copy(src: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(src, tmp_path / src.name))
+
+
+def test_fixture_metadata_as_lerobot_wrote_it():
+    m = LeRobotMeta.load(WRIST)
+    assert m.fps == 10 and m.tasks == ["pick the cube", "open the drawer", "push the button"]
+    assert m.camera_keys == ["observation.image", "observation.wrist"] and m.image_size("observation.image") == (48, 64)
+    assert [e["length"] for e in m.episodes] == [14, 11, 12, 9]
+    task = read_columns(m, ["task_index"])["task_index"]  # per-frame task indices, task 0 twice
+    assert task.tolist() == [0] * 14 + [1] * 11 + [0] * 12 + [2] * 9
+    b = LeRobotMeta.load(BIMANUAL)
+    assert "observation.state" not in b.features and b.shape("action") == (14,) and b.fps == 15
+
+
+@pytest.mark.parametrize("root", [WRIST, BIMANUAL])
+def test_video_and_image_cameras_decode_episode_by_episode(root):
+    m = LeRobotMeta.load(root)
+    for cam, key in enumerate(m.camera_keys):
+        seen = []
+        for ep, frames in iter_frames(m, key):
+            h, w = m.image_size(key)
+            assert frames.dtype == np.uint8 and frames.shape == (m.episodes[ep]["length"], h, w, 3)
+            left = frames[:, :, : w // 2].mean((1, 2, 3))
+            right = frames[:, :, w // 2 + 2 :].mean((1, 2, 3))
+            want = np.array([level(ep, i, cam) for i in range(len(frames))])
+            tol = 0 if m.features[key]["dtype"] == "image" else 6  # PNG is lossless, AV1 is not
+            assert np.abs(left - want).max() <= tol + 0.5 and np.abs(right - (255 - want)).max() <= tol + 3
+            seen.append(ep)
+        assert seen == list(range(m.total_episodes))
+        assert len(decode_frames(m, key)) == m.total_frames
+
+
+def test_cameras_by_short_name_or_full_key():
+    m = LeRobotMeta.load(WRIST)
+    assert m.camera_key("image") == m.camera_key("observation.image") == "observation.image"
+    assert m.camera_key("wrist") == "observation.wrist"
+    assert camera_name("observation.images.left_wrist") == "left_wrist" and camera_name("observation.image") == "image"
+    assert LeRobotMeta.load(BIMANUAL).camera_key("top") == "observation.images.top"
+    with pytest.raises(DatasetError, match=r"v30_image_wrist/meta/info\.json: no camera 'top'\. Cameras here: "
+                                           r"image \(observation\.image\), wrist \(observation\.wrist\)"):
+        m.camera_key("top")
+    with pytest.raises(DatasetError, match=r"info\.json: feature 'action' has dtype 'float32'; a camera must be"):
+        m.camera_key("action")
+
+
+def test_dataset_info_lists_what_to_pass():
+    text = dataset_info(BIMANUAL)
+    assert "top              observation.images.top  video 32x48" in text
+    assert "left_wrist       observation.images.left_wrist  image 32x32" in text
+    assert "proprio   none (no observation.state" in text
+
+
+def test_declared_shape_disagreeing_with_the_files_names_file_and_key(tmp_path):
+    root = copy(WRIST, tmp_path)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.wrist"]["shape"] = [64, 48, 3]
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"data/chunk-000/file-000\.parquet: frames of 'observation\.wrist' are "
+                                           r"48x64x3, but .*info\.json declares 64x48x3"):
+        next(iter_frames(root, "wrist"))
+
+
+def _with_info(root: Path, **changes) -> Path:
+    info = json.loads((root / "meta/info.json").read_text())
+    for k, v in changes.items():
+        if k == "video_fps":
+            info["features"]["observation.image"]["info"]["video.fps"] = v
+        else:
+            info[k] = v
+    (root / "meta/info.json").write_text(json.dumps(info))
+    return root
+
+
+@pytest.mark.parametrize("fps", [0, -5, "20", 20.5, True, None, float("nan")])
+def test_fps_is_validated_on_read(tmp_path, fps):
+    """Issue #12 item 8: these were all accepted and reached the policy metadata."""
+    root = _with_info(copy(WRIST, tmp_path), fps=fps)
+    with pytest.raises(DatasetError, match=r"info\.json: fps must be a positive whole number"):
+        LeRobotMeta.load(root)
+
+
+def test_fps_must_agree_with_the_videos(tmp_path):
+    root = _with_info(copy(WRIST, tmp_path), video_fps=30)
+    with pytest.raises(DatasetError, match=r"feature 'observation\.image' has video\.fps 30, the dataset's fps is 10"):
+        LeRobotMeta.load(root)
+    assert LeRobotMeta.load(_with_info(root, video_fps=10, fps=10.0)).fps == 10  # 10.0 is a whole number
