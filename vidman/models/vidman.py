@@ -43,7 +43,7 @@ VARIANTS = ("adapter", "no_adapter", "cotrain")
 @dataclass
 class PolicyConfig:
     world: WorldModelConfig  # the stage-1 model this policy reuses
-    state_dim: int = 4  # proprioception width (Meta-World: hand xyz + gripper)
+    state_dim: int = 4  # proprioception width (Meta-World: hand xyz + gripper); 0 = the data has none
     action_dim: int = 4  # action width (Meta-World: xyz delta + gripper)
     image_size: int = 64  # frames are resized to this before the VAE
     head: ActionHeadConfig | None = None  # diffusion action head; None = defaults sized from the backbone
@@ -97,7 +97,8 @@ class VidManNet(nn.Module):
         c = s.hidden_size
         self.world = VideoWorldModel(cfg.world)
         self.action_queries = nn.Parameter(torch.randn(cfg.world.window.chunk, c) * 0.02)  # Q_action (h, C)
-        self.proprio_embed = nn.Sequential(nn.Linear(cfg.state_dim, c), nn.SiLU(), nn.Linear(c, c))
+        # no proprio token at all when the data has no observation.state (state_dim 0)
+        self.proprio_embed = nn.Sequential(nn.Linear(cfg.state_dim, c), nn.SiLU(), nn.Linear(c, c)) if cfg.state_dim else None
         self.wrist_embed = nn.Conv2d(s.in_channels, c, kernel_size=cfg.wrist_patch, stride=cfg.wrist_patch)
         n_wrist = s.input_size[1] // cfg.wrist_patch * (s.input_size[2] // cfg.wrist_patch)
         self.wrist_pos = nn.Parameter(torch.zeros(max(len(cfg.world.window.wrist_cameras), 1), n_wrist, c))
@@ -124,13 +125,16 @@ class VidManNet(nn.Module):
         return torch.cat([x, cond], dim=1)
 
     def context_tokens(self, batch: dict) -> torch.Tensor:
-        """Extra keys/values for the adapters: proprio token + wrist tokens, (B, 1 + Nw*P, C)."""
-        toks = [self.proprio_embed(batch["state"])[:, None]]  # (B, 1, C)
+        """Extra keys/values for the adapters: proprio token + wrist tokens, (B, 1 + Nw*P, C) ((B, Nw*P, C)
+        without proprioception)."""
+        toks = [self.proprio_embed(batch["state"])[:, None]] if self.proprio_embed is not None else []  # (B, 1, C)
         if "wrist" in batch:
             b, nw = batch["wrist"].shape[:2]
             w = self.wrist_embed(batch["wrist"].flatten(0, 1))  # (B*Nw, C, h', w')
             w = w.flatten(2).transpose(1, 2).unflatten(0, (b, nw)) + self.wrist_pos[:nw]  # (B, Nw, P, C)
             toks.append(w.flatten(1, 2))
+        if not toks:  # neither proprioception nor a wrist camera: no extra context
+            return batch["video"].new_zeros(batch["video"].shape[0], 0, self.action_queries.shape[1])
         return torch.cat(toks, dim=1)
 
     def action_tokens(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -295,9 +299,13 @@ class VidManPolicy:
             hist = [self._latent(history, s, cam) for s in steps]  # m x (C, h, w)
             frames += hist + [torch.zeros_like(hist[0])] * w.future  # future slots: replaced by noise/zeros
         video = torch.stack(frames, dim=1)[None]  # (1, C, T, h, w)
-        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32), device=self.device)[None]
+        if self.cfg.state_dim:
+            state = self.normalizer.normalize("observation.state", torch.as_tensor(
+                np.asarray(obs["state"], dtype=np.float32), device=self.device)[None])  # (1, D)
+        else:  # trained without proprioception: any state sent is ignored
+            state = torch.zeros(1, 0, device=self.device)
         text, mask = self._text(obs["instruction"])
-        batch = {"video": video, "state": self.normalizer.normalize("observation.state", state),
+        batch = {"video": video, "state": state,
                  "text": text[None], "text_mask": mask[None]}
         if w.wrist_cameras:
             batch["wrist"] = torch.stack([self._encode(images[c]) for c in w.wrist_cameras])[None]  # (1, Nw, C, h, w)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vidman.data.lerobot import LeRobotMeta, decode_video
+from vidman.data.lerobot import LeRobotMeta, decode_frames, iter_frames
 from vidman.io import save_json
 from vidman.training.data import WindowSource, encode_datasets, resize_frames
 
@@ -35,16 +35,21 @@ def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64
     from vidman.training.vae import train_vae
 
     meta = LeRobotMeta.load(data)
-    keys = [f"observation.images.{c}" for c in cameras] if cameras else meta.camera_keys
+    keys = [meta.camera_key(c) for c in cameras] if cameras else meta.camera_keys
+    if not keys:
+        raise ValueError(f"{data}: no camera features (video or image) to train a VAE on")
     frames = []
     rng = np.random.default_rng(seed)
     for key in keys:
-        if key not in meta.features:
-            raise KeyError(f"{data}: no camera feature {key!r}; cameras: {meta.camera_keys}")
-        f = decode_video(meta, key)
-        take = np.sort(rng.choice(len(f), size=min(len(f), max_frames // len(keys)), replace=False))
-        x = resize_frames(torch.from_numpy(f[take]), image_size)  # (N, 3, S, S) in [0, 1]
-        frames.append((x.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy())
+        n = meta.total_frames
+        take = np.sort(rng.choice(n, size=min(n, max_frames // len(keys)), replace=False))
+        start = 0
+        for _, f in iter_frames(meta, key):  # one episode at a time; keep only the sampled frames
+            sel = take[(take >= start) & (take < start + len(f))] - start
+            start += len(f)
+            if len(sel):
+                x = resize_frames(torch.from_numpy(f[sel]), image_size)  # (n, 3, S, S) in [0, 1]
+                frames.append((x.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy())
     cfg = VAEConfig(image_size=image_size, latent_channels=latent_channels,
                     **({"block_out_channels": tuple(block_out_channels)} if block_out_channels else {}))
     return train_vae(np.concatenate(frames), cfg, out, steps=steps, batch_size=batch_size, lr=lr, seed=seed, progress=progress)
@@ -105,7 +110,7 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     pred = model.sample(batch["video"], batch["text"], batch["text_mask"], steps=steps, guidance=guidance, generator=gen)
     m, per, cam = w.history, w.num_frames, w.cameras[0]
     meta = LeRobotMeta.load(data)
-    real = torch.from_numpy(decode_video(meta, f"observation.images.{cam}"))
+    real = torch.from_numpy(decode_frames(meta, cam))
     from vidman.data.windows import window_indices
 
     idx, _ = window_indices(cur, encoded.ep_from[cur], encoded.ep_to[cur], offs)  # (B, m+n)

@@ -26,7 +26,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from vidman.config import WindowConfig, from_dict, to_dict
-from vidman.data.lerobot import LeRobotMeta, decode_video
+from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import Normalizer
 from vidman.data.windows import window_indices
 from vidman.models.bc import BC_PRESETS, BCConfig, BCPolicyNet
@@ -64,10 +64,7 @@ def load_frame_data(roots: list[str], cameras: tuple[str, ...], image_size: int,
     for root in roots:
         meta = LeRobotMeta.load(root)
         for c in cameras:
-            key = f"observation.images.{c}"
-            if key not in meta.features:
-                raise KeyError(f"{root}: no camera feature {key!r}; cameras here: {meta.camera_keys}")
-            raw = torch.from_numpy(decode_video(meta, key))  # (N_root, H, W, 3)
+            raw = torch.from_numpy(decode_frames(meta, c))  # (N_root, H, W, 3); full key or short name
             frames[c].append(torch.cat([to_uint8(raw[i : i + chunk], image_size) for i in range(0, len(raw), chunk)]))
     data.latents = {c: torch.cat(v) for c, v in frames.items()}
     for c, x in data.latents.items():

@@ -1,15 +1,18 @@
 """Pre-encoded training data: VAE latents and text embeddings computed once, windows gathered per step.
 
 Training never runs the VAE encoder or the text encoder: every camera frame of a dataset is encoded
-once and cached on disk under ``$VIDMAN_CACHE`` (default ``~/.cache/vidman``), keyed by the dataset's
-identity, the VAE's identity and the camera; the cache holds one latent per frame in the dataset's
-global frame order. A batch is then one vectorised gather (``window_indices``) over in-memory tensors.
+once and cached on disk under ``$VIDMAN_CACHE`` (default ``~/.cache/vidman``), keyed by the content
+identity of the camera's files (``camera_fingerprint``), the VAE's identity and the image size; the
+cache holds one latent per frame in the dataset's global frame order. Cameras are named by full
+feature key or short name (``LeRobotMeta.camera_key``), stored as ``video`` or ``image`` features. A batch is then one vectorised gather (``window_indices``) over in-memory tensors.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +22,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
 from vidman.config import WindowConfig
-from vidman.data.lerobot import LeRobotMeta, decode_video, read_columns
+from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, iter_frames, read_columns
 from vidman.data.normalize import Normalizer
 from vidman.data.windows import episode_bounds, window_indices
 
@@ -28,34 +31,69 @@ def cache_root() -> Path:
     return Path(os.environ.get("VIDMAN_CACHE", Path.home() / ".cache" / "vidman"))
 
 
-def dataset_fingerprint(meta: LeRobotMeta) -> str:
-    """Identity of a finished dataset: its location and its metadata content."""
-    h = hashlib.sha256(str(Path(meta.root).resolve()).encode())
+def file_identity(path: Path, edge: int = 1 << 20) -> str:
+    """Content identity of a file: size, mtime and a hash of its first and last MB (cheap on GB videos)."""
+    try:
+        st = path.stat()
+        with open(path, "rb") as f:
+            h = hashlib.sha256(f.read(edge))
+            if st.st_size > edge:
+                f.seek(max(edge, st.st_size - edge))
+                h.update(f.read(edge))
+    except FileNotFoundError:
+        raise DatasetError(f"missing file {path}") from None
+    return f"{st.st_size}:{st.st_mtime_ns}:{h.hexdigest()[:16]}"
+
+
+def camera_fingerprint(meta: LeRobotMeta, key: str) -> str:
+    """Identity of the frames of one camera: the metadata that places them (info.json, the episodes'
+    index and time spans) and the content identity of every file they are decoded from. A replaced,
+    re-encoded or touched file gives a new key; a missing one is an error naming it."""
+    h = hashlib.sha256(key.encode())
     h.update((Path(meta.root) / "meta" / "info.json").read_bytes())
+    cols = ("length", "dataset_from_index", "dataset_to_index", f"videos/{key}/from_timestamp", f"videos/{key}/to_timestamp")
+    h.update(json.dumps([[ep.get(c) for c in cols] for ep in meta.episodes]).encode())
+    for f in camera_files(meta, key):
+        h.update(f"{f.relative_to(meta.root)}={file_identity(f)}".encode())
     return h.hexdigest()[:16]
 
 
 def resize_frames(frames: torch.Tensor, size: int) -> torch.Tensor:
-    """uint8 (N, H, W, 3) -> float [0, 1] (N, 3, size, size), area-averaged when shrinking."""
+    """uint8 (N, H, W, 3) -> float [0, 1] (N, 3, size, size): the one frame policy of training, evaluation
+    and serving. Non-square frames are resized (stretched) to the square, never cropped or padded: a crop
+    can cut the gripper or the goal out of view, padding spends tokens on black bars, and the VAE and the
+    policy only ever see frames stretched the same way (Octo and OpenVLA resize OXE frames so too).
+    Area-averaged when shrinking both sides, bilinear otherwise."""
     x = frames.permute(0, 3, 1, 2).float() / 255.0
-    if x.shape[-1] != size or x.shape[-2] != size:
-        x = F.interpolate(x, size=(size, size), mode="area" if x.shape[-1] > size else "bilinear")
+    h, w = x.shape[-2:]
+    if h != size or w != size:
+        shrink = x.shape[-1] > size if h == w else (h >= size and w >= size)
+        x = F.interpolate(x, size=(size, size), mode="area" if shrink else "bilinear")
     return x
 
 
 def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, chunk: int = 256) -> torch.Tensor:
-    """Latents (N, C, h, w) of every frame of ``camera``, cached per (dataset, VAE, camera)."""
-    key = f"observation.images.{camera}"
-    if key not in meta.features:
-        raise KeyError(f"{meta.root}: no camera feature {key!r}; cameras here: {meta.camera_keys}")
-    path = cache_root() / "latents" / dataset_fingerprint(meta) / tokenizer.identity / f"{camera}.safetensors"
+    """Latents (N, C, h, w) of every frame of ``camera`` (full key or short name; video or image feature),
+    cached per (frames' content identity, VAE, image size).
+
+    Frames are decoded episode by episode and encoded ``chunk`` at a time in global frame order (the
+    same batches whatever the episode lengths), so memory holds at most one episode and one chunk of frames."""
+    key = meta.camera_key(camera)
+    path = (cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / str(image_size)
+            / "latents.safetensors")
     if path.exists():
         return load_file(path)["latents"]
-    frames = torch.from_numpy(decode_video(meta, key))  # (N, H, W, 3) uint8
-    out = []
+    out, pending, held = [], [], 0
     with torch.inference_mode():
-        for i in range(0, len(frames), chunk):
-            out.append(tokenizer.encode(resize_frames(frames[i : i + chunk], image_size)).float().cpu())
+        for _, frames in iter_frames(meta, key):  # (T, H, W, 3) uint8
+            pending.append(torch.from_numpy(frames))
+            held += len(frames)
+            while held >= chunk:
+                buf = torch.cat(pending)
+                out.append(tokenizer.encode(resize_frames(buf[:chunk], image_size)).float().cpu())
+                pending, held = [buf[chunk:]], held - chunk
+        if held:
+            out.append(tokenizer.encode(resize_frames(torch.cat(pending), image_size)).float().cpu())
     latents = torch.cat(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -69,7 +107,7 @@ class EncodedData:
     """Frames of one or more datasets, concatenated in global order, with everything pre-encoded."""
 
     latents: dict[str, torch.Tensor]  # camera -> (N, C, h, w)
-    state: torch.Tensor | None  # (N, D) raw proprioception, None for video-only data
+    state: torch.Tensor | None  # (N, D) raw proprioception; (N, 0) when the data has none; None for video-only
     action: torch.Tensor | None  # (N, A) raw actions, None for video-only data
     task: torch.Tensor  # (N,) index into ``tasks`` / ``text``
     episode: np.ndarray  # (N,) global episode number (unique across datasets)
@@ -79,30 +117,64 @@ class EncodedData:
     text: torch.Tensor  # (num_tasks, L, D) text-encoder output
     text_mask: torch.Tensor  # (num_tasks, L) bool
     fps: float
+    frame_sizes: dict[str, tuple[int, int]] = dataclasses.field(default_factory=dict)  # camera -> stored (H, W)
 
     def __len__(self) -> int:
         return len(self.task)
+
+    @property
+    def has_state(self) -> bool:
+        """Whether the data carries proprioception (``observation.state``); without it stage 2 runs without proprio."""
+        return self.state is not None and self.state.shape[1] > 0
 
     def frames_of(self, episodes: np.ndarray) -> np.ndarray:
         """Global frame indices belonging to the given global episodes."""
         return np.flatnonzero(np.isin(self.episode, episodes))
 
 
+STATE_KEY, ACTION_KEY = "observation.state", "action"
+
+
+def _vector_key(meta: LeRobotMeta, key: str) -> int:
+    """Width of a 1-D vector feature, or a DatasetError naming the file and the key."""
+    info = meta.root / "meta" / "info.json"
+    if key not in meta.features:
+        raise DatasetError(f"{info}: no feature {key!r}; features: {sorted(meta.features)}")
+    ft = meta.features[key]
+    if ft["dtype"] in ("video", "image", "string") or len(ft["shape"]) != 1:
+        raise DatasetError(f"{info}: {key!r} must be a 1-D numeric vector, got dtype {ft['dtype']!r} shape {ft['shape']}")
+    return int(ft["shape"][0])
+
+
 def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, with_actions: bool = True) -> EncodedData:
-    """Load and pre-encode every frame of ``roots`` for ``cameras`` (video) and the instructions."""
+    """Load and pre-encode every frame of ``roots`` for ``cameras`` (full keys or short names, video or
+    image features) and the instructions. With actions, ``observation.state`` is optional: a run's
+    datasets either all have it (same width) or none does (``EncodedData.has_state`` False).
+
+    All datasets of one run share one fps, since the window's interval ``s`` counts dataset frames."""
     lat: dict[str, list] = {c: [] for c in cameras}
     states, actions, tasks_col, episodes, lengths = [], [], [], [], []
     tasks: list[str] = []
-    fps = None
+    sizes: dict[str, tuple[int, int]] = {}
+    fps, first, dims = None, None, None
     ep_offset = 0
     for root in roots:
         meta = LeRobotMeta.load(root)
-        fps = fps or meta.fps
+        fps, first = fps or meta.fps, first or root
         if meta.fps != fps:
-            raise ValueError(f"{root}: fps {meta.fps} differs from {fps} of the first dataset")
+            raise ValueError(f"{root}: fps {meta.fps} differs from {fps} of {first}; one run trains on one fps, "
+                             f"because the window's interval s counts dataset frames (resample, or train them apart)")
         for c in cameras:
+            sizes.setdefault(c, meta.image_size(meta.camera_key(c)))
             lat[c].append(encode_camera(meta, c, tokenizer, image_size))
-        keys = ["task_index", "episode_index"] + (["observation.state", "action"] if with_actions else [])
+        keys = ["task_index", "episode_index"]
+        if with_actions:
+            d = (_vector_key(meta, STATE_KEY) if STATE_KEY in meta.features else 0, _vector_key(meta, ACTION_KEY))
+            if dims is not None and d != dims:
+                raise ValueError(f"{root}: (state, action) widths {d} differ from {dims} of {first}; one run trains "
+                                 f"one state and action space (state 0 = no observation.state)")
+            dims = d
+            keys += [ACTION_KEY] + ([STATE_KEY] if d[0] else [])
         cols = read_columns(meta, keys)
         for t in meta.tasks:  # one task table across datasets, keyed by instruction text
             if t not in tasks:
@@ -115,8 +187,10 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
         lengths.extend(lens.tolist())
         ep_offset += len(lens)
         if with_actions:
-            states.append(torch.as_tensor(np.asarray(cols["observation.state"]), dtype=torch.float32))
-            actions.append(torch.as_tensor(np.asarray(cols["action"]), dtype=torch.float32))
+            action = torch.as_tensor(np.asarray(cols[ACTION_KEY]), dtype=torch.float32).reshape(len(ep), -1)
+            actions.append(action)
+            states.append(torch.as_tensor(np.asarray(cols[STATE_KEY]), dtype=torch.float32).reshape(len(ep), -1)
+                          if dims[0] else torch.zeros(len(ep), 0))
     _, ep_from, ep_to = episode_bounds(np.asarray(lengths))
     text, mask = text_encoder.encode(tasks)
     return EncodedData(
@@ -131,6 +205,7 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
         text=text.float().cpu(),
         text_mask=mask.cpu(),
         fps=float(fps),
+        frame_sizes=sizes,
     )
 
 
@@ -157,7 +232,9 @@ def split_episodes(data: EncodedData, val_every: int) -> tuple[np.ndarray, np.nd
 def action_stats(data: EncodedData, frames: np.ndarray) -> dict:
     """Normalisation statistics of actions and proprioception over the given frames."""
     out = {}
-    for key, x in (("action", data.action), ("observation.state", data.state)):
+    for key, x in ((ACTION_KEY, data.action), (STATE_KEY, data.state if data.has_state else None)):
+        if x is None:
+            continue
         v = x[torch.as_tensor(frames)].numpy().astype(np.float64)
         out[key] = {"mean": v.mean(0), "std": v.std(0), "min": v.min(0), "max": v.max(0), "count": np.array([len(v)])}
     return out
@@ -198,5 +275,6 @@ class WindowSource:
             aidx, apad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.action_offsets)  # (B, h)
             out["action"] = self.normalizer.normalize("action", d.action[torch.as_tensor(aidx)])  # (B, h, A)
             out["action_is_pad"] = torch.as_tensor(apad)
-            out["state"] = self.normalizer.normalize("observation.state", d.state[torch.as_tensor(cur)])  # (B, D)
+            state = d.state[torch.as_tensor(cur)]  # (B, D); (B, 0) without proprioception
+            out["state"] = self.normalizer.normalize(STATE_KEY, state) if d.has_state else state
         return out

@@ -169,6 +169,13 @@ def load_world_model(run_or_model_dir: str | Path):
 
 # -- stage 2 -------------------------------------------------------------------------------------
 
+def _input_image_size(sizes: dict[str, tuple[int, int]], cameras) -> int | list | dict:
+    """Frame size robots should send (the training data's, resized by ``resize_frames`` like training):
+    an int for square frames, [H, W], or {camera: int | [H, W]} when the cameras differ."""
+    as_size = lambda hw: hw[0] if hw[0] == hw[1] else [hw[0], hw[1]]  # noqa: E731
+    per = {c: as_size(sizes[c]) for c in cameras}
+    return next(iter(per.values())) if len({str(v) for v in per.values()}) == 1 else per
+
 def finetune(data: list[str], out: str, init: str | None = None, vae: str | None = None, preset: str = "tiny",
              steps: int | None = None, batch_size: int | None = None, seed: int = 0,
              window: WindowConfig | None = None, variant: str = "adapter", future_input: str = "noise",
@@ -209,7 +216,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size)
     train_eps, val_eps = split_episodes(encoded, val_every)
     train_frames = encoded.frames_of(train_eps)
-    normalizer = Normalizer(action_stats(encoded, train_frames), NORMALIZATION)
+    modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}
+    normalizer = Normalizer(action_stats(encoded, train_frames), modes)  # no state: actions only
     s = wcfg.stdit
     pcfg = PolicyConfig(
         world=wcfg, state_dim=encoded.state.shape[1], action_dim=encoded.action.shape[1], image_size=image_size,
@@ -233,10 +241,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     text_cache = {t: (encoded.text[i], encoded.text_mask[i]) for i, t in enumerate(encoded.tasks)}
     policy = VidManPolicy(net, tokenizer, normalizer, text_cache, text_cfg, seed=seed)
     policy.fps = encoded.fps
-    from vidman.data.lerobot import LeRobotMeta
-
-    h, w_ = LeRobotMeta.load(data[0]).image_size(f"observation.images.{window.cameras[0]}")
-    policy.input_image_size = h if h == w_ else [h, w_]
+    policy.input_image_size = _input_image_size(encoded.frame_sizes, (*window.cameras, *window.wrist_cameras))
     policy.save_pretrained(out / "model", extra={"val_episodes": val_eps.tolist(), "data": [str(Path(d).resolve()) for d in data]})
     save_json(out / "train_result.json", result)
     return out

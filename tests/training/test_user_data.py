@@ -1,0 +1,138 @@
+"""The training path on datasets vidman did not write (official-lerobot fixtures): cameras of any
+name, video and PNG features, non-square frames, any state/action width, no state, several tasks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vidman.config import WindowConfig
+from vidman.data.lerobot import LeRobotMeta, decode_frames
+from vidman.data.normalize import Normalizer
+from vidman.models.vae import FrameTokenizer, VAEConfig
+from vidman.training.data import WindowSource, action_stats, encode_datasets, resize_frames
+
+FIXTURES = Path(__file__).parents[1] / "fixtures" / "lerobot"
+WRIST = FIXTURES / "v30_image_wrist"
+BIMANUAL = FIXTURES / "v30_bimanual_nostate"
+
+
+class FakeText:
+    def encode(self, texts):
+        g = torch.Generator().manual_seed(len(texts))
+        return torch.randn(len(texts), 1, 8, generator=g), torch.ones(len(texts), 1, dtype=torch.bool)
+
+
+@pytest.fixture(scope="module")
+def tok():
+    torch.manual_seed(0)
+    return FrameTokenizer.from_config(VAEConfig(image_size=16, block_out_channels=(8, 8, 8), norm_num_groups=4))
+
+
+def test_resize_policy_stretches_non_square_frames_keeping_every_pixel_column():
+    frames = torch.zeros(1, 48, 64, 3, dtype=torch.uint8)
+    frames[:, :, :32] = 200  # left half bright
+    x = resize_frames(frames, 16)  # (1, 3, 16, 16)
+    assert x.shape == (1, 3, 16, 16)
+    assert torch.allclose(x[0, :, :, :8], torch.tensor(200 / 255)) and torch.all(x[0, :, :, 8:] == 0)
+
+
+def test_encode_any_camera_names_image_features_and_widths(tok):
+    data = encode_datasets([str(WRIST)], ("image", "observation.wrist"), tok, FakeText(), 16)
+    assert sorted(data.latents) == ["image", "observation.wrist"] and data.latents["image"].shape == (46, 4, 4, 4)
+    assert data.frame_sizes == {"image": (48, 64), "observation.wrist": (48, 64)}
+    assert data.state.shape == (46, 8) and data.action.shape == (46, 7) and data.has_state and data.fps == 10
+    # per-frame task indices survive, with a task repeated across episodes
+    assert data.tasks == ["pick the cube", "open the drawer", "push the button"]
+    assert data.task.tolist() == [0] * 14 + [1] * 11 + [0] * 12 + [2] * 9
+    assert torch.allclose(data.action[14], torch.tensor(10 + 1 + np.arange(7) / 1000, dtype=torch.float32))
+
+
+def test_training_and_serving_encode_a_frame_identically(tok):
+    """One frame policy (``resize_frames``): the latents training caches for a 48x64 frame are the
+    ones the deployed policy computes from the same raw frame."""
+    from vidman.models.vidman import VidManPolicy
+
+    data = encode_datasets([str(WRIST)], ("image",), tok, FakeText(), 16, with_actions=False)
+    raw = decode_frames(LeRobotMeta.load(WRIST), "image")[[0, 20]]
+    pol = VidManPolicy.__new__(VidManPolicy)  # only _encode is exercised
+    pol.tokenizer, pol.device = tok, torch.device("cpu")
+    pol.cfg = type("C", (), {"image_size": 16})()
+    for i, frame in zip((0, 20), raw):
+        assert torch.allclose(pol._encode(frame), data.latents["image"][i], atol=1e-5)
+
+
+def test_dataset_without_state_gives_zero_width_state_and_a_flag(tok):
+    data = encode_datasets([str(BIMANUAL)], ("top",), tok, FakeText(), 16)
+    assert not data.has_state and data.state.shape == (31, 0) and data.action.shape == (31, 14)
+    stats = action_stats(data, np.arange(len(data)))
+    assert sorted(stats) == ["action"]
+    norm = Normalizer(stats, {"action": "min_max"})
+    w = WindowConfig(cameras=("top",), wrist_cameras=("top",), chunk=4)
+    b = WindowSource(data, w, normalizer=norm).batch(np.array([0, 30]))
+    assert b["state"].shape == (2, 0) and b["action"].shape == (2, 4, 14) and b["wrist"].shape == (2, 1, 4, 4, 4)
+
+
+def test_mixed_fps_fails_with_one_line(tok):
+    with pytest.raises(ValueError, match=r"v30_bimanual_nostate: fps 15 differs from 10 of .*v30_image_wrist; one run "
+                                         r"trains on one fps, because the window's interval s counts dataset frames"):
+        encode_datasets([str(WRIST), str(BIMANUAL)], ("image",), tok, FakeText(), 16)
+
+
+def test_state_or_action_widths_that_differ_fail(tok, tmp_path):
+    from tests.data.lerobot_fixtures import write_tiny_dataset  # 4-D state and action, 10 fps
+
+    tiny = write_tiny_dataset(tmp_path / "tiny")
+    with pytest.raises(ValueError, match=r"\(state, action\) widths \(4, 4\) differ from \(8, 7\)"):
+        encode_datasets([str(WRIST), str(tiny)], (), tok, FakeText(), 16)
+
+
+@pytest.fixture(scope="module")
+def vae(tmp_path_factory):
+    from vidman.pipelines.steps import train_vae_on_dataset
+
+    out = tmp_path_factory.mktemp("vae") / "vae"
+    train_vae_on_dataset(str(WRIST), str(out), None, 64, steps=2, batch_size=4, progress=False)  # video + PNG frames
+    return str(out)
+
+
+def test_stage1_and_stage2_on_a_non_square_image_feature_dataset(vae, tmp_path):
+    from vidman.models.vidman import VidManPolicy
+    from vidman.pipelines.steps import eval_offline
+    from vidman.training.stages import finetune, pretrain
+
+    w = WindowConfig(cameras=("image",), interval=2)
+    s1 = pretrain([str(WRIST)], tmp_path / "s1", vae, "tiny", steps=2, batch_size=4, window=w, progress=False)
+    s2 = finetune([str(WRIST)], tmp_path / "s2", init=str(s1), steps=2, batch_size=4, wrist_cameras=("wrist",),
+                  chunk=4, progress=False)
+    pol = VidManPolicy.from_pretrained(s2 / "model")
+    meta = pol.metadata
+    assert meta["image_size"] == [48, 64] and meta["state_dim"] == 8 and meta["action_dim"] == 7 and meta["fps"] == 10
+    assert meta["cameras"] == ["image", "wrist"]
+    rng = np.random.default_rng(0)
+    obs = {"images": {c: rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for c in ("image", "wrist")},
+           "state": np.zeros(8, np.float32), "instruction": "push the button"}
+    assert pol.predict_action_chunk(obs).shape == (4, 7)
+    off = eval_offline(str(s2))
+    assert off["windows"] > 0 and np.isfinite(off["mse"])
+
+
+def test_stage2_without_proprioception(vae, tmp_path):
+    """No observation.state: the policy has no proprio token, needs no state statistic, ignores any state sent."""
+    from vidman.models.vidman import VidManPolicy
+    from vidman.training.stages import finetune
+
+    # BIMANUAL's 32x48 top camera and 32x32 wrist: the VAE is WRIST's (a VAE is not tied to one dataset)
+    s2 = finetune([str(BIMANUAL)], tmp_path / "s2", vae=vae, steps=2, batch_size=4, progress=False, chunk=4,
+                  window=WindowConfig(cameras=("observation.images.top",)), wrist_cameras=("left_wrist",))
+    pol = VidManPolicy.from_pretrained(s2 / "model")
+    assert pol.cfg.state_dim == 0 and pol.net.proprio_embed is None and "observation.state" not in pol.normalizer.modes
+    assert pol.metadata["image_size"] == {"observation.images.top": [32, 48], "left_wrist": 32}
+    obs = {"images": {"observation.images.top": np.zeros((32, 48, 3), np.uint8), "left_wrist": np.zeros((32, 32, 3), np.uint8)},
+           "state": np.zeros(0, np.float32), "instruction": "fold the towel"}
+    assert pol.predict_action_chunk(obs).shape == (4, 14)
+    assert json.loads((s2 / "run.json").read_text())["config"]["policy"]["state_dim"] == 0
