@@ -42,15 +42,17 @@ def _window_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("window (m history, n future frames every s steps, h-step chunk)")
     g.add_argument("--history", type=int, default=None, help="m history frames (default 2)")
     g.add_argument("--future", type=int, default=None, help="n future frames (default 2)")
-    g.add_argument("--interval", type=int, default=None, help="s frame interval (default 3)")
+    g.add_argument("--interval", type=int, default=None, help="s frame interval, in frames of the dataset (default 3)")
     g.add_argument("--chunk", type=int, default=None, help="h action-chunk length (default 10)")
-    g.add_argument("--cameras", type=_csv, default=None, help="video cameras, comma list (default corner)")
+    g.add_argument("--cameras", type=_csv, default=None,
+                   help="cameras the video model sees, comma list of full keys or short names (default corner; "
+                        "`vidman dataset info DATA` lists them)")
 
 
-def _window(a) -> "object | None":
+def _window(a, keys=("history", "future", "interval", "chunk", "cameras")) -> "object | None":
     from vidman.config import WindowConfig
 
-    given = {k: getattr(a, k) for k in ("history", "future", "interval", "chunk", "cameras") if getattr(a, k, None) is not None}
+    given = {k: getattr(a, k) for k in keys if getattr(a, k, None) is not None}
     return WindowConfig(**given) if given else None
 
 
@@ -144,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--future-input", default="noise", choices=["noise", "zeros", "clean"])
     p.add_argument("--freeze-backbone", action="store_true")
     p.add_argument("--gate-init", type=float, default=0.0, help="adapter gate init (0: Flamingo; 6: released code)")
-    p.add_argument("--wrist-cameras", type=_csv, default=None, help="extra stage-2 cameras, e.g. gripperPOV")
+    p.add_argument("--wrist-cameras", type=_csv, default=None, help="extra stage-2 cameras (full keys or short names), e.g. gripperPOV")
     p.add_argument("--head-prediction", default="sample", choices=["sample", "epsilon"])
     _train_args(p)
     _window_args(p)
@@ -236,7 +238,9 @@ def _run(a) -> int:
         from vidman.training.stages import finetune
 
         vae = None if a.init else _default_vae(a)
-        finetune(a.data, a.out, a.init, vae, a.preset, a.steps, a.batch_size, a.seed, _window(a), a.variant,
+        # --chunk travels on its own: `--init RUN --chunk 4` keeps stage 1's m, n, s and cameras
+        finetune(a.data, a.out, a.init, vae, a.preset, a.steps, a.batch_size, a.seed,
+                 _window(a, ("history", "future", "interval", "cameras")), a.variant,
                  a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
                  a.val_every, a.head_prediction, a.ckpt_every)
         print(f"policy: {Path(a.out) / 'model'}")

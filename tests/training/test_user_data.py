@@ -135,4 +135,17 @@ def test_stage2_without_proprioception(vae, tmp_path):
     obs = {"images": {"observation.images.top": np.zeros((32, 48, 3), np.uint8), "left_wrist": np.zeros((32, 32, 3), np.uint8)},
            "state": np.zeros(0, np.float32), "instruction": "fold the towel"}
     assert pol.predict_action_chunk(obs).shape == (4, 14)
+    from vidman.serving.protocol import validate_observation  # the server accepts what the policy describes
+
+    assert validate_observation(obs, pol.metadata)["images"]["observation.images.top"].shape == (32, 48, 3)
     assert json.loads((s2 / "run.json").read_text())["config"]["policy"]["state_dim"] == 0
+
+
+def test_cli_finetune_chunk_alone_keeps_the_stage1_window():
+    """`vidman finetune --init RUN --chunk 4` used to build a default window (corner, s=3) and was refused."""
+    from vidman.cli import _window, build_parser
+
+    a = build_parser().parse_args(["finetune", "--data", "DS", "--out", "o", "--init", "s1", "--chunk", "4"])
+    assert _window(a, ("history", "future", "interval", "cameras")) is None and a.chunk == 4
+    a = build_parser().parse_args(["pretrain", "--data", "DS", "--out", "o", "--cameras", "observation.image,wrist"])
+    assert _window(a).cameras == ("observation.image", "wrist")
