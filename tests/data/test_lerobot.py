@@ -176,8 +176,11 @@ def test_bad_info_json(tiny_dataset: Path, tmp_path: Path):
     with pytest.raises(DatasetError, match=r"corrupt JSON in .*info\.json"):
         LeRobotMeta.load(root)
     info = json.loads((tiny_dataset / "meta/info.json").read_text())
-    (root / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v2.1"}))
-    with pytest.raises(DatasetError, match=r"info\.json.*v3\.0.*'v2\.1'"):
+    (root / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v2.0"}))
+    with pytest.raises(DatasetError, match=r"info\.json.*'v2\.0' is not read here.*'v3\.0' and 'v2\.1'"):
+        LeRobotMeta.load(root)
+    (root / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v2.1"}))  # a v3.0 layout
+    with pytest.raises(DatasetError, match=r"missing file .*meta/tasks\.jsonl"):
         LeRobotMeta.load(root)
     (root / "meta/info.json").unlink()
     with pytest.raises(DatasetError, match=r"missing file .*info\.json"):

@@ -109,3 +109,34 @@ def test_fps_must_agree_with_the_videos(tmp_path):
     with pytest.raises(DatasetError, match=r"feature 'observation\.image' has video\.fps 30, the dataset's fps is 10"):
         LeRobotMeta.load(root)
     assert LeRobotMeta.load(_with_info(root, video_fps=10, fps=10.0)).fps == 10  # 10.0 is a whole number
+
+
+V21 = FIXTURES / "v21_image_wrist"  # v2.1 layout of v30_image_wrist
+V21_CONVERTED = FIXTURES / "v21_image_wrist_converted_v30"  # lerobot's convert_dataset_v21_to_v30 of it
+
+
+def test_v21_reads_as_lerobots_own_conversion_to_v30():
+    import torch
+
+    from vidman.data.lerobot import LeRobotDataset
+
+    a, b = LeRobotMeta.load(V21), LeRobotMeta.load(V21_CONVERTED)
+    assert (a.version, b.version) == ("v2.1", "v3.0") and a.tasks == b.tasks and a.fps == b.fps
+    assert [e["length"] for e in a.episodes] == [e["length"] for e in b.episodes]
+    assert a.data_file(2).name == "episode_000002.parquet" and a.video_file(2, "observation.image").name == "episode_000002.mp4"
+    for key in a.camera_keys:
+        assert np.array_equal(decode_frames(a, key), decode_frames(b, key))
+    keys = ["action", "observation.state", "task_index", "episode_index", "index", "timestamp"]
+    ca, cb = read_columns(a, keys), read_columns(b, keys)
+    assert all(np.array_equal(ca[k], cb[k]) for k in keys)
+    assert np.allclose(a.stats["action"]["mean"], b.stats["action"]["mean"])  # aggregated from episodes_stats.jsonl
+    dt = {"observation.image": [-0.2, 0.0], "action": [0.0, 0.1]}
+    ia, ib = LeRobotDataset(V21, delta_timestamps=dt)[30], LeRobotDataset(V21_CONVERTED, delta_timestamps=dt)[30]
+    assert ia["task"] == ib["task"] and all(torch.equal(ia[k], ib[k]) for k in ("observation.image", "action", "observation.wrist"))
+
+
+def test_other_versions_fail_with_one_line(tmp_path):
+    root = _with_info(copy(WRIST, tmp_path), codebase_version="v2.0")
+    with pytest.raises(DatasetError, match=r"info\.json: codebase_version 'v2\.0' is not read here; vidman reads 'v3\.0' "
+                                           r"and 'v2\.1' \(convert a v2\.0 dataset to v2\.1"):
+        LeRobotMeta.load(root)

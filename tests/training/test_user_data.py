@@ -149,3 +149,10 @@ def test_cli_finetune_chunk_alone_keeps_the_stage1_window():
     assert _window(a, ("history", "future", "interval", "cameras")) is None and a.chunk == 4
     a = build_parser().parse_args(["pretrain", "--data", "DS", "--out", "o", "--cameras", "observation.image,wrist"])
     assert _window(a).cameras == ("observation.image", "wrist")
+
+
+def test_a_v21_dataset_trains_on_the_same_latents_as_its_v30_conversion(tok):
+    a = encode_datasets([str(FIXTURES / "v21_image_wrist")], ("image", "wrist"), tok, FakeText(), 16)
+    b = encode_datasets([str(FIXTURES / "v21_image_wrist_converted_v30")], ("image", "wrist"), tok, FakeText(), 16)
+    assert all(torch.equal(a.latents[c], b.latents[c]) for c in ("image", "wrist"))
+    assert torch.equal(a.action, b.action) and torch.equal(a.state, b.state) and torch.equal(a.task, b.task)

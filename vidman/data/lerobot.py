@@ -1,4 +1,5 @@
 """LeRobot dataset v3.0, read and written with pyarrow + PyAV (the lerobot package is not a dependency).
+v2.1 datasets (one parquet and one mp4 per episode, meta/*.jsonl) are read too, into the same structures.
 
 Layout (lerobot ``datasets/utils.py``)::
 
@@ -43,6 +44,11 @@ EPISODES_DIR = "meta/episodes"
 DEFAULT_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 DEFAULT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 DEFAULT_EPISODES_PATH = EPISODES_DIR + "/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+V21 = "v2.1"  # read too: per-episode parquet and mp4 files, meta/{episodes,tasks,episodes_stats}.jsonl
+V21_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+V21_EPISODES_PATH = "meta/episodes.jsonl"
+V21_TASKS_PATH = "meta/tasks.jsonl"
+V21_EPISODES_STATS_PATH = "meta/episodes_stats.jsonl"
 INCOMPLETE_MARKER = "meta/.incomplete"  # present from the first write until finalize() succeeds
 PROGRESS_PATH = "meta/.progress.json"  # episodes fully staged so far (resume continues after them)
 STAGING_DIR = ".staging"
@@ -154,8 +160,10 @@ class LeRobotMeta:
         if not isinstance(info, dict):
             raise DatasetError(f"{info_path} must hold a JSON object, got {type(info).__name__}")
         version = info.get("codebase_version")
-        if version != CODEBASE_VERSION:
-            raise DatasetError(f"{info_path}: codebase_version must be {CODEBASE_VERSION!r}, got {version!r}")
+        if version not in (CODEBASE_VERSION, V21):
+            raise DatasetError(f"{info_path}: codebase_version {version!r} is not read here; vidman reads "
+                               f"{CODEBASE_VERSION!r} and {V21!r} (convert a v2.0 dataset to v2.1 with "
+                               "lerobot 0.3's convert_dataset_v20_to_v21)")
         for key in ("fps", "features", "data_path"):
             if key not in info:
                 raise DatasetError(f"{info_path} lacks required key {key!r}")
@@ -163,16 +171,20 @@ class LeRobotMeta:
             if "dtype" not in ft or "shape" not in ft:
                 raise DatasetError(f"{info_path}: feature {name!r} lacks 'dtype' or 'shape'")
         _check_fps(info_path, info)
-        tasks = _load_tasks(root / TASKS_PATH)
-        episodes, episode_stats = _load_episodes(root)
+        if version == V21:
+            tasks, episodes, episode_stats = _load_v21(root, info)
+        else:
+            tasks = _load_tasks(root / TASKS_PATH)
+            episodes, episode_stats = _load_episodes(root)
         stats_path = root / STATS_PATH
-        stats = _stats_to_numpy(_read_json(stats_path)) if stats_path.exists() else {}
+        stats = _stats_to_numpy(_read_json(stats_path)) if stats_path.exists() else (
+            aggregate_stats(episode_stats) if episode_stats and all(episode_stats) else {})
         meta = cls(root, info, tasks, episodes, episode_stats, stats)
         meta._validate()
         return meta
 
     def _validate(self) -> None:
-        ep_path = self.root / EPISODES_DIR
+        ep_path = self.root / (EPISODES_DIR if self.version == CODEBASE_VERSION else V21_EPISODES_PATH)
         need = ["episode_index", "length", "dataset_from_index", "dataset_to_index", "data/chunk_index",
                 "data/file_index"]
         need += [f"videos/{k}/{c}" for k in self.video_keys
@@ -221,13 +233,22 @@ class LeRobotMeta:
     def shape(self, key: str) -> tuple[int, ...]:
         return tuple(self.features[key]["shape"])
 
+    @property
+    def version(self) -> str:
+        return self.info["codebase_version"]
+
     def data_file(self, ep: int) -> Path:
         e = self.episodes[ep]
+        if self.version == V21:  # one parquet per episode
+            return self.root / self.info["data_path"].format(episode_chunk=e["data/chunk_index"], episode_index=ep)
         return self.root / self.info["data_path"].format(chunk_index=e["data/chunk_index"],
                                                          file_index=e["data/file_index"])
 
     def video_file(self, ep: int, key: str) -> Path:
         e = self.episodes[ep]
+        if self.version == V21:  # one mp4 per episode and camera
+            return self.root / (self.info.get("video_path") or V21_VIDEO_PATH).format(
+                episode_chunk=e[f"videos/{key}/chunk_index"], video_key=key, episode_index=ep)
         path = self.info.get("video_path") or DEFAULT_VIDEO_PATH
         return self.root / path.format(video_key=key, chunk_index=e[f"videos/{key}/chunk_index"],
                                        file_index=e[f"videos/{key}/file_index"])
@@ -304,6 +325,50 @@ def _load_tasks(path: Path) -> list[str]:
             raise DatasetError(f"{path}: task_index {i} out of range for {len(indices)} tasks")
         tasks[i] = s
     return tasks  # type: ignore[return-value]
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    if not path.is_file():
+        raise DatasetError(f"missing file {path}")
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise DatasetError(f"corrupt JSON on line {n} of {path}: {e}") from e
+    return rows
+
+
+def _load_v21(root: Path, info: dict) -> tuple[list[str], list[dict], list[dict]]:
+    """A v2.1 dataset's meta/*.jsonl as the v3.0 structures: per-episode index ranges (episodes
+    stored in order), per-episode files (chunk = episode // chunks_size), each video spanning its
+    own episode from t = 0."""
+    tasks_path, eps_path = root / V21_TASKS_PATH, root / V21_EPISODES_PATH
+    task_rows = _read_jsonl(tasks_path)
+    tasks: list[str | None] = [None] * len(task_rows)
+    for r in task_rows:
+        if not (isinstance(r.get("task_index"), int) and 0 <= r["task_index"] < len(tasks) and "task" in r):
+            raise DatasetError(f"{tasks_path}: bad row {r} (need task_index 0..{len(tasks) - 1} and task)")
+        tasks[r["task_index"]] = r["task"]
+    rows = sorted(_read_jsonl(eps_path), key=lambda r: r.get("episode_index", -1))
+    chunk_size = int(info.get("chunks_size", DEFAULT_CHUNK_SIZE))
+    videos = [k for k, ft in info["features"].items() if ft["dtype"] == "video"]
+    episodes, start = [], 0
+    for r in rows:
+        if not isinstance(r.get("length"), int) or r["length"] < 1 or "episode_index" not in r:
+            raise DatasetError(f"{eps_path}: bad row {r} (need episode_index and length >= 1)")
+        e = r["episode_index"]
+        ep = {**r, "dataset_from_index": start, "dataset_to_index": start + r["length"],
+              "data/chunk_index": e // chunk_size, "data/file_index": e}
+        for k in videos:
+            ep |= {f"videos/{k}/chunk_index": e // chunk_size, f"videos/{k}/file_index": e,
+                   f"videos/{k}/from_timestamp": 0.0, f"videos/{k}/to_timestamp": r["length"] / float(info["fps"])}
+        episodes.append(ep)
+        start += r["length"]
+    stats_path = root / V21_EPISODES_STATS_PATH
+    by_ep = {r["episode_index"]: _stats_to_numpy(r["stats"]) for r in _read_jsonl(stats_path)} if stats_path.exists() else {}
+    return tasks, episodes, [by_ep.get(ep["episode_index"], {}) for ep in episodes]  # type: ignore[return-value]
 
 
 def _load_episodes(root: Path) -> tuple[list[dict], list[dict]]:
