@@ -68,3 +68,48 @@ def test_a_missing_video_is_an_error_even_when_cached(tmp_path, tok):
     (a / VIDEO).unlink()
     with pytest.raises(DatasetError, match=r"missing file .*observation\.images\.corner/chunk-000/file-000\.mp4"):
         encode_camera(LeRobotMeta.load(a), "corner", tok, 16)
+
+
+def test_an_interrupted_encode_continues_after_its_last_chunk(tmp_path, tok, monkeypatch):
+    a = _write(tmp_path / "a")  # 60 frames: chunks of 16 -> 16, 16, 16, 12
+    meta = LeRobotMeta.load(a)
+    whole = encode_camera(meta, "corner", tok, 16, chunk=16).clone()
+    monkeypatch.setenv("VIDMAN_CACHE", str(tmp_path / "fresh"))
+    orig, calls = tok.encode, []
+
+    def dies_on_third(x, *k, **kw):
+        calls.append(len(x))
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return orig(x, *k, **kw)
+
+    monkeypatch.setattr(tok, "encode", dies_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        encode_camera(meta, "corner", tok, 16, chunk=16)
+    (prog,) = (tmp_path / "fresh").rglob("progress.json")
+    assert '"frames": 32' in prog.read_text()
+    calls.clear()
+    monkeypatch.setattr(tok, "encode", lambda x, *k, **kw: calls.append(len(x)) or orig(x, *k, **kw))
+    resumed = encode_camera(meta, "corner", tok, 16, chunk=16)
+    assert calls == [16, 12] and torch.equal(resumed, whole)  # only the missing chunks, same latents
+    assert not list((tmp_path / "fresh").rglob("progress.json")) and list((tmp_path / "fresh").rglob("latents.npy"))
+
+
+def test_float16_latents_halve_the_cache_and_batches_stay_float32(tmp_path, tok):
+    from vidman.config import WindowConfig
+    from vidman.training.data import WindowSource, encode_datasets
+
+    class Text:
+        def encode(self, texts):
+            return torch.zeros(len(texts), 1, 8), torch.ones(len(texts), 1, dtype=torch.bool)
+
+    a, b = _write(tmp_path / "a"), _write(tmp_path / "b", invert=True)
+    d32 = encode_datasets([str(a), str(b)], ("corner",), tok, Text(), 16, with_actions=False)
+    d16 = encode_datasets([str(a), str(b)], ("corner",), tok, Text(), 16, with_actions=False, latent_dtype="float16")
+    assert len(d16.latents["corner"]) == 120 and d16.latents["corner"].parts[0].dtype == torch.float16
+    w = WindowConfig(cameras=("corner",))
+    idx = np.array([0, 59, 60, 119])  # both datasets, episode edges
+    v32, v16 = (WindowSource(d, w, with_actions=False).batch(idx)["video"] for d in (d32, d16))
+    assert v16.dtype == torch.float32 and torch.allclose(v16, v32, atol=2e-3 * v32.abs().max())
+    lat = d32.latents["corner"]  # ConcatLatents: global frame 61 is frame 1 of the second dataset
+    assert torch.equal(lat[torch.tensor([[0, 61]])], torch.stack([lat.parts[0][0], lat.parts[1][1]])[None])

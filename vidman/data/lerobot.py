@@ -415,12 +415,8 @@ def read_columns(root_or_meta: str | Path | LeRobotMeta, keys: list[str],
     files = sorted({meta.data_file(e) for e in eps})
     cols = sorted(set(keys) | {"index"})
     tables = []
-    for f in files:
-        t = _read_parquet(f)
-        missing = [c for c in cols if c not in t.column_names]
-        if missing:
-            raise DatasetError(f"data file {f} lacks column(s) {missing}")
-        tables.append(t.select(cols))
+    for f in files:  # only these columns: an image feature's bytes never load here
+        tables.append(_read_columns_of(f, cols).select(cols))
     table = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
     index = _column_to_numpy(table.column("index"), (1,)).astype(np.int64)
     order = np.argsort(index, kind="stable")

@@ -4,7 +4,10 @@ Training never runs the VAE encoder or the text encoder: every camera frame of a
 once and cached on disk under ``$VIDMAN_CACHE`` (default ``~/.cache/vidman``), keyed by the content
 identity of the camera's files (``camera_fingerprint``), the VAE's identity and the image size; the
 cache holds one latent per frame in the dataset's global frame order. Cameras are named by full
-feature key or short name (``LeRobotMeta.camera_key``), stored as ``video`` or ``image`` features. A batch is then one vectorised gather (``window_indices``) over in-memory tensors.
+feature key or short name (``LeRobotMeta.camera_key``), stored as ``video`` or ``image`` features.
+Encoding goes episode by episode into an on-disk ``.npy`` and resumes after an interruption; a batch
+is one vectorised gather (``window_indices``) over the memory-mapped latents, so neither encoding nor
+training holds a dataset's latents or frames in memory.
 """
 
 from __future__ import annotations
@@ -72,41 +75,102 @@ def resize_frames(frames: torch.Tensor, size: int) -> torch.Tensor:
     return x
 
 
-def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, chunk: int = 256) -> torch.Tensor:
+LATENT_DTYPES = {"float32": torch.float32, "float16": torch.float16}
+
+
+def _open_latents(path: Path) -> torch.Tensor:
+    """A latent file memory-mapped, not read: pages load when a batch touches them (copy-on-write, never written)."""
+    return torch.from_numpy(np.load(path, mmap_mode="c"))
+
+
+def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, chunk: int = 256,
+                  dtype: str = "float32") -> torch.Tensor:
     """Latents (N, C, h, w) of every frame of ``camera`` (full key or short name; video or image feature),
-    cached per (frames' content identity, VAE, image size).
+    cached per (frames' content identity, VAE, image size, dtype) and returned memory-mapped.
 
     Frames are decoded episode by episode and encoded ``chunk`` at a time in global frame order (the
-    same batches whatever the episode lengths), so memory holds at most one episode and one chunk of frames."""
+    same batches whatever the episode lengths), so memory holds at most one episode and one chunk of
+    frames. Each chunk is written straight into an on-disk ``.npy`` and its count recorded; an
+    interrupted encode continues after the last recorded chunk. ``dtype`` "float16" halves the cache;
+    the default float32 keeps the latents the recorded results were trained on."""
     key = meta.camera_key(camera)
-    path = (cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / str(image_size)
-            / "latents.safetensors")
-    if path.exists():
-        return load_file(path)["latents"]
-    out, pending, held = [], [], 0
+    if dtype not in LATENT_DTYPES:
+        raise ValueError(f"latent dtype must be one of {sorted(LATENT_DTYPES)}, got {dtype!r}")
+    root = cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / f"{image_size}-{dtype}"
+    final, partial, progress = root / "latents.npy", root / "latents.partial.npy", root / "progress.json"
+    if final.exists():
+        return _open_latents(final)
+    root.mkdir(parents=True, exist_ok=True)
+    lengths = np.array([ep["length"] for ep in meta.episodes])
+    starts, total = np.r_[0, np.cumsum(lengths)[:-1]], int(lengths.sum())
+    done, out = 0, None
+    if partial.exists() and progress.exists():
+        saved = json.loads(progress.read_text())
+        if saved.get("chunk") == chunk:
+            done, out = int(saved["frames"]), np.lib.format.open_memmap(partial, mode="r+")
+    first = int(np.searchsorted(starts, done, side="right") - 1)  # episode holding frame `done`
+    skip = done - int(starts[first])  # its frames already encoded
+
+    def write(z: torch.Tensor) -> None:
+        nonlocal out, done
+        z = z.to(LATENT_DTYPES[dtype]).numpy()
+        if out is None:
+            out = np.lib.format.open_memmap(partial, mode="w+", dtype=z.dtype, shape=(total, *z.shape[1:]))
+        out[done : done + len(z)] = z
+        out.flush()
+        done += len(z)
+        tmp = progress.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"frames": done, "chunk": chunk}))
+        os.replace(tmp, progress)  # recorded only once its latents are on disk
+
+    pending, held = [], 0
     with torch.inference_mode():
-        for _, frames in iter_frames(meta, key):  # (T, H, W, 3) uint8
-            pending.append(torch.from_numpy(frames))
-            held += len(frames)
+        for ep, frames in iter_frames(meta, key, list(range(first, len(lengths))) if done < total else []):
+            pending.append(torch.from_numpy(frames[skip:] if ep == first else frames))  # (T, H, W, 3) uint8
+            held += len(pending[-1])
             while held >= chunk:
                 buf = torch.cat(pending)
-                out.append(tokenizer.encode(resize_frames(buf[:chunk], image_size)).float().cpu())
+                write(tokenizer.encode(resize_frames(buf[:chunk], image_size)).float().cpu())
                 pending, held = [buf[chunk:]], held - chunk
         if held:
-            out.append(tokenizer.encode(resize_frames(torch.cat(pending), image_size)).float().cpu())
-    latents = torch.cat(out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    save_file({"latents": latents.contiguous()}, tmp)
-    os.replace(tmp, path)
-    return latents
+            write(tokenizer.encode(resize_frames(torch.cat(pending), image_size)).float().cpu())
+    del out
+    os.replace(partial, final)
+    progress.unlink()
+    return _open_latents(final)
+
+
+class ConcatLatents:
+    """Several datasets' memory-mapped latents as one (N, C, h, w) sequence, indexed without copying
+    them all into memory (``torch.cat`` would)."""
+
+    def __init__(self, parts: list[torch.Tensor]):
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self), *self.parts[0].shape[1:])
+
+    def __getitem__(self, idx) -> torch.Tensor:
+        idx = torch.as_tensor(idx)
+        flat = idx.reshape(-1)
+        part = np.searchsorted(self.offsets, flat.numpy(), side="right") - 1
+        out = torch.empty((len(flat), *self.shape[1:]), dtype=self.parts[0].dtype)
+        for k in np.unique(part):
+            m = torch.from_numpy(part == k)
+            out[m] = self.parts[k][flat[m] - int(self.offsets[k])]
+        return out.reshape(*idx.shape, *self.shape[1:])
 
 
 @dataclass
 class EncodedData:
     """Frames of one or more datasets, concatenated in global order, with everything pre-encoded."""
 
-    latents: dict[str, torch.Tensor]  # camera -> (N, C, h, w)
+    latents: dict[str, torch.Tensor | ConcatLatents]  # camera -> (N, C, h, w), memory-mapped
     state: torch.Tensor | None  # (N, D) raw proprioception; (N, 0) when the data has none; None for video-only
     action: torch.Tensor | None  # (N, A) raw actions, None for video-only data
     task: torch.Tensor  # (N,) index into ``tasks`` / ``text``
@@ -146,7 +210,8 @@ def _vector_key(meta: LeRobotMeta, key: str) -> int:
     return int(ft["shape"][0])
 
 
-def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, with_actions: bool = True) -> EncodedData:
+def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, with_actions: bool = True,
+                    latent_dtype: str = "float32") -> EncodedData:
     """Load and pre-encode every frame of ``roots`` for ``cameras`` (full keys or short names, video or
     image features) and the instructions. With actions, ``observation.state`` is optional: a run's
     datasets either all have it (same width) or none does (``EncodedData.has_state`` False).
@@ -166,7 +231,7 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
                              f"because the window's interval s counts dataset frames (resample, or train them apart)")
         for c in cameras:
             sizes.setdefault(c, meta.image_size(meta.camera_key(c)))
-            lat[c].append(encode_camera(meta, c, tokenizer, image_size))
+            lat[c].append(encode_camera(meta, c, tokenizer, image_size, dtype=latent_dtype))
         keys = ["task_index", "episode_index"]
         if with_actions:
             d = (_vector_key(meta, STATE_KEY) if STATE_KEY in meta.features else 0, _vector_key(meta, ACTION_KEY))
@@ -194,7 +259,7 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
     _, ep_from, ep_to = episode_bounds(np.asarray(lengths))
     text, mask = text_encoder.encode(tasks)
     return EncodedData(
-        latents={c: torch.cat(v) for c, v in lat.items()},
+        latents={c: v[0] if len(v) == 1 else ConcatLatents(v) for c, v in lat.items()},
         state=torch.cat(states) if with_actions else None,
         action=torch.cat(actions) if with_actions else None,
         task=torch.as_tensor(np.concatenate(tasks_col), dtype=torch.long),
@@ -261,7 +326,7 @@ class WindowSource:
         cur = self.frames[np.asarray(idx)]
         fidx, fpad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.frame_offsets)  # (B, m+n)
         fidx_t = torch.as_tensor(fidx)
-        video = torch.cat([d.latents[c][fidx_t] for c in w.cameras], dim=1)  # (B, cams*(m+n), C, h, w)
+        video = torch.cat([d.latents[c][fidx_t].float() for c in w.cameras], dim=1)  # (B, cams*(m+n), C, h, w)
         task = d.task[torch.as_tensor(cur)]
         out = {
             "video": video.permute(0, 2, 1, 3, 4).contiguous(),  # (B, C, T, h, w)
@@ -270,7 +335,7 @@ class WindowSource:
             "text_mask": d.text_mask[task],  # (B, L)
         }
         if w.wrist_cameras:
-            out["wrist"] = torch.stack([d.latents[c][torch.as_tensor(cur)] for c in w.wrist_cameras], 1)  # (B, Nw, C, h, w)
+            out["wrist"] = torch.stack([d.latents[c][torch.as_tensor(cur)].float() for c in w.wrist_cameras], 1)  # (B, Nw, C, h, w)
         if self.with_actions:
             aidx, apad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.action_offsets)  # (B, h)
             out["action"] = self.normalizer.normalize("action", d.action[torch.as_tensor(aidx)])  # (B, h, A)
