@@ -125,8 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "8,16,32 gives 4x, 16x16 latents at 64 px, and stage 1 then uses patch 4 to keep the "
                         "preset's token grid")
 
+    data_help = ("datasets: local dirs or hub ids (org/name[@revision]), each optionally :WEIGHT, e.g. "
+                 "A:0.6 B:0.4 (the probability of drawing each dataset; default: frames uniformly)")
     p = sub.add_parser("pretrain", help="stage 1: video diffusion pretraining")
-    p.add_argument("--data", nargs="+", required=True)
+    p.add_argument("--data", nargs="+", required=True, help=data_help)
     p.add_argument("--out", required=True)
     p.add_argument("--vae", default=None, help="VAE dir (default DATA/vae from `vidman train-vae`)")
     p.add_argument("--loss-frames", default="future", choices=["future", "all"])
@@ -138,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     _window_args(p)
 
     p = sub.add_parser("finetune", help="stage 2: action fine-tuning (from --init, or from scratch)")
-    p.add_argument("--data", nargs="+", required=True)
+    p.add_argument("--data", nargs="+", required=True, help=data_help)
     p.add_argument("--out", required=True)
     p.add_argument("--init", default=None, help="stage-1 RUN_DIR (omit for 'no video pretraining')")
     p.add_argument("--vae", default=None, help="VAE dir when training from scratch (default DATA/vae)")
@@ -209,11 +211,40 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _data_specs(specs: list[str]) -> tuple[list[str], list[float] | None]:
+    """``--data`` entries as local paths plus optional weights: ``DIR``, ``org/name[@rev]`` (a hub
+    dataset, resolved through the hub cache), each optionally ``:WEIGHT``. Weights go all or none."""
+    from vidman.data.hub import resolve_dataset
+
+    roots, weights = [], []
+    for spec in specs:
+        head, sep, tail = spec.rpartition(":")
+        try:
+            w = float(tail) if sep and head else None
+        except ValueError:
+            w = None
+        roots.append(str(resolve_dataset(head if w is not None else spec)))
+        weights.append(w)
+    if all(w is None for w in weights):
+        return roots, None
+    if any(w is None for w in weights):
+        raise ValueError(f"--data: give a weight to every dataset or to none (DIR:0.6 DIR2:0.4), got {specs}")
+    return roots, weights
+
+
 def _run(a) -> int:
+    weights = None
+    if getattr(a, "data", None) is not None:
+        roots, weights = _data_specs(a.data if isinstance(a.data, list) else [a.data])
+        if weights is not None and a.cmd not in ("pretrain", "finetune"):
+            raise ValueError(f"--data weights are for pretrain and finetune; {a.cmd} takes plain datasets")
+        a.data = roots if isinstance(a.data, list) else roots[0]
     if a.cmd == "dataset":
         from vidman.data.info import dataset_info
 
-        print(dataset_info(a.root))
+        from vidman.data.hub import resolve_dataset
+
+        print(dataset_info(resolve_dataset(a.root)))
     elif a.cmd == "collect":
         from vidman.sim.collect import collect_metaworld
         from vidman.sim.metaworld import resolve_tasks
@@ -232,7 +263,7 @@ def _run(a) -> int:
 
         pretrain(a.data, a.out, _default_vae(a), a.preset, a.steps, a.batch_size, a.seed, _window(a), a.loss_frames,
                  a.text_encoder_path, a.val_every, a.ckpt_every, prediction_type=a.prediction_type,
-                 residual=a.residual)
+                 residual=a.residual, weights=weights)
         print(f"stage-1 model: {Path(a.out) / 'model'}")
     elif a.cmd == "finetune":
         from vidman.training.stages import finetune
@@ -242,7 +273,7 @@ def _run(a) -> int:
         finetune(a.data, a.out, a.init, vae, a.preset, a.steps, a.batch_size, a.seed,
                  _window(a, ("history", "future", "interval", "cameras")), a.variant,
                  a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
-                 a.val_every, a.head_prediction, a.ckpt_every)
+                 a.val_every, a.head_prediction, a.ckpt_every, weights=weights)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.pipelines.steps import predict_video

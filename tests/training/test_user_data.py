@@ -156,3 +156,38 @@ def test_a_v21_dataset_trains_on_the_same_latents_as_its_v30_conversion(tok):
     b = encode_datasets([str(FIXTURES / "v21_image_wrist_converted_v30")], ("image", "wrist"), tok, FakeText(), 16)
     assert all(torch.equal(a.latents[c], b.latents[c]) for c in ("image", "wrist"))
     assert torch.equal(a.action, b.action) and torch.equal(a.state, b.state) and torch.equal(a.task, b.task)
+
+
+def test_weighted_mixture_draws_datasets_by_weight_deterministically(tok, tmp_path):
+    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from vidman.training.trainer import step_indices
+
+    big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43))  # 120 frames
+    small = write_tiny_dataset(tmp_path / "small", lengths=(6, 5))  # 11 frames
+    data = encode_datasets([str(big), str(small)], ("corner",), tok, FakeText(), 16, with_actions=False)
+    w = WindowConfig(cameras=("corner",))
+
+    def drawn(src, steps=200):
+        pos = np.concatenate([src.frames[src.positions(step_indices(len(src), 32, 0, s))] for s in range(steps)])
+        return data.dataset[pos], pos
+
+    uniform, _ = drawn(WindowSource(data, w, with_actions=False))
+    assert abs((uniform == 1).mean() - 11 / 131) < 0.02  # without weights: in proportion to size
+    src = WindowSource(data, w, with_actions=False, weights=[0.4, 0.6])
+    owner, pos = drawn(src)
+    assert abs((owner == 1).mean() - 0.6) < 0.02 and set(pos[owner == 1]) == set(range(120, 131))  # every frame
+    again, _ = drawn(WindowSource(data, w, with_actions=False, weights=[0.4, 0.6]), steps=3)
+    assert np.array_equal(again, owner[: len(again)])  # a pure function of (seed, step): resumable
+    b = src.batch(step_indices(len(src), 4, 0, 0))
+    assert b["video"].shape == (4, 4, 4, 4, 4)
+    with pytest.raises(ValueError, match="must be 2 non-negative numbers, one per dataset"):
+        WindowSource(data, w, with_actions=False, weights=[1.0])
+
+
+def test_pretrain_with_weights_records_them(vae, tmp_path):
+    from vidman.training.stages import pretrain
+
+    data = [str(WRIST), str(FIXTURES / "v21_image_wrist")]  # one v3.0 and one v2.1 dataset, both 10 fps
+    s1 = pretrain(data, tmp_path / "s1", vae, "tiny", steps=1, batch_size=4, progress=False,
+                  window=WindowConfig(cameras=("image",), interval=2), weights=[0.25, 0.75])
+    assert json.loads((s1 / "run.json").read_text())["weights"] == [0.25, 0.75]

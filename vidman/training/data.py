@@ -182,6 +182,8 @@ class EncodedData:
     text_mask: torch.Tensor  # (num_tasks, L) bool
     fps: float
     frame_sizes: dict[str, tuple[int, int]] = dataclasses.field(default_factory=dict)  # camera -> stored (H, W)
+    dataset: np.ndarray | None = None  # (N,) index into ``roots`` of each frame's dataset
+    roots: list[str] = dataclasses.field(default_factory=list)  # the datasets, in order
 
     def __len__(self) -> int:
         return len(self.task)
@@ -218,7 +220,7 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
 
     All datasets of one run share one fps, since the window's interval ``s`` counts dataset frames."""
     lat: dict[str, list] = {c: [] for c in cameras}
-    states, actions, tasks_col, episodes, lengths = [], [], [], [], []
+    states, actions, tasks_col, episodes, lengths, owners = [], [], [], [], [], []
     tasks: list[str] = []
     sizes: dict[str, tuple[int, int]] = {}
     fps, first, dims = None, None, None
@@ -249,6 +251,7 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
         starts = np.r_[0, np.flatnonzero(np.diff(ep)) + 1]
         lens = np.diff(np.r_[starts, len(ep)])
         episodes.append(np.repeat(np.arange(len(lens)) + ep_offset, lens))
+        owners.append(np.full(len(ep), len(owners)))
         lengths.extend(lens.tolist())
         ep_offset += len(lens)
         if with_actions:
@@ -271,6 +274,8 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
         text_mask=mask.cpu(),
         fps=float(fps),
         frame_sizes=sizes,
+        dataset=np.concatenate(owners),
+        roots=[str(r) for r in roots],
     )
 
 
@@ -305,11 +310,22 @@ def action_stats(data: EncodedData, frames: np.ndarray) -> dict:
     return out
 
 
+MIX_SPAN = 1 << 40  # positions of a weighted source: the trainer draws uniformly in [0, MIX_SPAN)
+
+
 class WindowSource:
-    """Training windows over pre-encoded data: ``batch(idx)`` is one gather (see trainer.BatchSource)."""
+    """Training windows over pre-encoded data: ``batch(idx)`` is one gather (see trainer.BatchSource).
+
+    ``weights`` (one per dataset of ``data``): each sample comes from dataset k with probability
+    ``weights[k] / sum(weights)``, whatever the datasets' sizes, and from a uniform frame within it.
+    The source then has ``MIX_SPAN`` positions, split among the datasets in proportion to their
+    weights and each spread evenly over that dataset's frames, so the trainer's uniform, seeded
+    positions (a pure function of seed and step) give the weighted draw deterministically and
+    resumably. Without weights every frame is equally likely (the datasets' sizes weigh them)."""
 
     def __init__(self, data: EncodedData, window: WindowConfig, frames: np.ndarray | None = None,
-                 normalizer: Normalizer | None = None, with_actions: bool = True):
+                 normalizer: Normalizer | None = None, with_actions: bool = True,
+                 weights: list[float] | None = None):
         self.data, self.window, self.normalizer, self.with_actions = data, window, normalizer, with_actions
         self.frames = np.arange(len(data)) if frames is None else np.asarray(frames)
         if with_actions and (data.action is None or normalizer is None):
@@ -317,13 +333,38 @@ class WindowSource:
         missing = [c for c in (*window.cameras, *window.wrist_cameras) if c not in data.latents]
         if missing:
             raise KeyError(f"cameras {missing} were not encoded; encoded: {sorted(data.latents)}")
+        self.groups = self.bounds = None
+        if weights is not None:
+            w = np.asarray(weights, dtype=np.float64)
+            if len(w) != len(data.roots) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+                raise ValueError(f"weights {list(weights)} must be {len(data.roots)} non-negative numbers, one per "
+                                 f"dataset ({data.roots}), not all zero")
+            owner = data.dataset[self.frames]
+            self.groups = [np.flatnonzero(owner == k) for k in range(len(w))]  # positions in self.frames
+            empty = [data.roots[k] for k in range(len(w)) if w[k] > 0 and not len(self.groups[k])]
+            if empty:
+                raise ValueError(f"datasets {empty} have weight but no training frames")
+            self.bounds = np.round(np.r_[0, np.cumsum(w / w.sum())] * MIX_SPAN).astype(np.int64)
 
     def __len__(self) -> int:
-        return len(self.frames)
+        return MIX_SPAN if self.groups is not None else len(self.frames)
+
+    def positions(self, idx: np.ndarray) -> np.ndarray:
+        """Source positions -> indices into ``frames`` (the identity without weights)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if self.groups is None:
+            return idx
+        k = np.searchsorted(self.bounds, idx, side="right") - 1  # dataset of each position
+        out = np.empty_like(idx)
+        for j in np.unique(k):
+            m = k == j
+            span = self.bounds[j + 1] - self.bounds[j]
+            out[m] = self.groups[j][(idx[m] - self.bounds[j]) * len(self.groups[j]) // span]
+        return out
 
     def batch(self, idx: np.ndarray) -> dict:
         d, w = self.data, self.window
-        cur = self.frames[np.asarray(idx)]
+        cur = self.frames[self.positions(idx)]
         fidx, fpad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.frame_offsets)  # (B, m+n)
         fidx_t = torch.as_tensor(fidx)
         video = torch.cat([d.latents[c][fidx_t].float() for c in w.cameras], dim=1)  # (B, cams*(m+n), C, h, w)

@@ -95,12 +95,13 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
              batch_size: int | None = None, seed: int = 0, window: WindowConfig | None = None,
              loss_frames: str = "future", text_path: str | None = None, val_every: int = 5,
              ckpt_every: int = 500, progress: bool = True, prediction_type: str | None = None,
-             residual: bool | None = None) -> Path:
+             residual: bool | None = None, weights: list[float] | None = None) -> Path:
     """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
 
     ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
     change from the last history frame, scaled to unit variance over the training windows
-    (``WorldModelConfig``); None takes the preset's."""
+    (``WorldModelConfig``); None takes the preset's. ``weights``: per-dataset sampling weights
+    (``WindowSource``); None samples frames uniformly across the datasets."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
@@ -113,7 +114,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     prediction_type = p.prediction_type if prediction_type is None else prediction_type
     residual = p.residual if residual is None else residual
     wcfg = _world_config(window, p, tokenizer, text, loss_frames, prediction_type)
-    source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False)
+    source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False, weights=weights)
     if residual:
         wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, seed))
     tcfg = TrainConfig(steps=steps or p.stage1_steps, batch_size=batch_size or p.batch_size, lr=p.stage1_lr,
@@ -121,7 +122,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
                        progress=progress)
     write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg), "image_size": p.image_size}, data,
-                   vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist())
+                   vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(), **({"weights": weights} if weights else {}))
     torch.manual_seed(seed)
     model = VideoWorldModel(wcfg)
     result = train(model, source, tcfg, out, desc="stage 1: video pretraining")
@@ -181,8 +182,10 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
              window: WindowConfig | None = None, variant: str = "adapter", future_input: str = "noise",
              freeze_backbone: bool = False, gate_init: float = 0.0, chunk: int | None = None,
              wrist_cameras: tuple[str, ...] | None = None, text_path: str | None = None, val_every: int = 5,
-             head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True) -> Path:
-    """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given)."""
+             head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True,
+             weights: list[float] | None = None) -> Path:
+    """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
+    ``weights``: per-dataset sampling weights (``WindowSource``); None samples frames uniformly."""
     from vidman.models.action_head import ActionHeadConfig
     from vidman.models.adapter import AdapterConfig
     from vidman.models.vae import FrameTokenizer
@@ -230,12 +233,13 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
                        seed=seed, ckpt_every=ckpt_every, grad_accum=p.grad_accum, ema_decay=p.ema_decay,
                        progress=progress)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
-                                   "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist())
+                                   "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist(),
+                   **({"weights": weights} if weights else {}))
     torch.manual_seed(seed)
     net = VidManNet(pcfg)
     if world is not None:
         net.world.load_state_dict(world.state_dict())
-    source = WindowSource(encoded, window, frames=train_frames, normalizer=normalizer)
+    source = WindowSource(encoded, window, frames=train_frames, normalizer=normalizer, weights=weights)
     result = train(net, source, tcfg, out, params=net.trainable_parameters(), desc="stage 2: action fine-tuning")
     _ema_into(net, out)
     text_cache = {t: (encoded.text[i], encoded.text_mask[i]) for i, t in enumerate(encoded.tasks)}

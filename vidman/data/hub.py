@@ -1,0 +1,49 @@
+"""Datasets named by a Hugging Face hub id (``org/name`` or ``org/name@revision``), resolved to a local
+snapshot through ``huggingface_hub`` and its standard cache (``HF_HUB_CACHE``, default ``~/.cache/huggingface/hub``).
+
+A local directory always wins over a hub id of the same spelling. The snapshot directory holds its
+commit hash (``.../snapshots/<sha>``), so a run that records its resolved data path records the
+revision it trained on; ``@revision`` pins one (a tag, branch or commit).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+(@[\w./-]+)?$")
+
+
+def hub_cache() -> Path:
+    """Where huggingface_hub keeps snapshots (read at call time, so tests can point it elsewhere)."""
+    if os.environ.get("HF_HUB_CACHE"):
+        return Path(os.environ["HF_HUB_CACHE"])
+    return Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface")) / "hub"
+
+
+def resolve_dataset(spec: str) -> Path:
+    """A local dataset directory for ``spec``: the path itself, or the hub snapshot of a dataset id."""
+    path = Path(spec)
+    if path.exists() or not HUB_ID.match(spec):
+        if not path.exists():
+            raise FileNotFoundError(f"{spec}: no such dataset directory (nor a hub id such as lerobot/pusht[@rev])")
+        return path
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import LocalEntryNotFoundError
+
+    repo, _, revision = spec.partition("@")
+    offline = os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes", "on")
+    cache = hub_cache()
+    try:
+        return Path(snapshot_download(repo, repo_type="dataset", revision=revision or None, cache_dir=cache,
+                                      local_files_only=offline))
+    except LocalEntryNotFoundError:
+        how = "HF_HUB_OFFLINE is set" if offline else "the hub is unreachable"
+        raise FileNotFoundError(
+            f"{spec}: not in the local hub cache {cache} and {how}; on a machine with network run "
+            f"`huggingface-cli download --repo-type dataset {repo}{' --revision ' + revision if revision else ''}` "
+            f"with HF_HUB_CACHE={cache} (or copy the dataset directory here and pass its path)") from None
+
+
+__all__ = ["resolve_dataset", "hub_cache"]
