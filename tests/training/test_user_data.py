@@ -191,3 +191,14 @@ def test_pretrain_with_weights_records_them(vae, tmp_path):
     s1 = pretrain(data, tmp_path / "s1", vae, "tiny", steps=1, batch_size=4, progress=False,
                   window=WindowConfig(cameras=("image",), interval=2), weights=[0.25, 0.75])
     assert json.loads((s1 / "run.json").read_text())["weights"] == [0.25, 0.75]
+
+
+def test_an_action_of_unsupported_dtype_names_the_file_and_the_key(tok, tmp_path):
+    import shutil
+
+    root = Path(shutil.copytree(WRIST, tmp_path / "ds"))
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["action"]["dtype"] = "string"
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match=r"ds/meta/info\.json: 'action' must be a 1-D numeric vector, got dtype 'string'"):
+        encode_datasets([str(root)], ("image",), tok, FakeText(), 16)
