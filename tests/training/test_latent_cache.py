@@ -113,3 +113,30 @@ def test_float16_latents_halve_the_cache_and_batches_stay_float32(tmp_path, tok)
     assert v16.dtype == torch.float32 and torch.allclose(v16, v32, atol=2e-3 * v32.abs().max())
     lat = d32.latents["corner"]  # ConcatLatents: global frame 61 is frame 1 of the second dataset
     assert torch.equal(lat[torch.tensor([[0, 61]])], torch.stack([lat.parts[0][0], lat.parts[1][1]])[None])
+
+
+def test_concurrent_encodes_of_one_camera_write_it_once(tmp_path, tok, monkeypatch):
+    """Two runs (or ranks) sharing a cache: one encodes, the other waits for its file."""
+    import threading
+    import time
+
+    a = _write(tmp_path / "a")
+    orig, calls = tok.encode, []
+
+    def slow(x, *k, **kw):
+        calls.append(len(x))
+        time.sleep(0.05)
+        return orig(x, *k, **kw)
+
+    monkeypatch.setattr(tok, "encode", slow)
+    out = [None, None]
+
+    def run(i):
+        out[i] = encode_camera(LeRobotMeta.load(a), "corner", tok, 16, chunk=16)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert calls == [16, 16, 16, 12] and torch.equal(out[0], out[1])

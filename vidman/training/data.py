@@ -12,10 +12,11 @@ training holds a dataset's latents or frames in memory.
 
 from __future__ import annotations
 
+import dataclasses
+import fcntl
 import hashlib
 import json
 import os
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,10 +98,19 @@ def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, ch
     if dtype not in LATENT_DTYPES:
         raise ValueError(f"latent dtype must be one of {sorted(LATENT_DTYPES)}, got {dtype!r}")
     root = cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / f"{image_size}-{dtype}"
-    final, partial, progress = root / "latents.npy", root / "latents.partial.npy", root / "progress.json"
+    final = root / "latents.npy"
     if final.exists():
         return _open_latents(final)
     root.mkdir(parents=True, exist_ok=True)
+    with open(root / "lock", "w") as lock:  # one writer: concurrent runs (or ranks) wait, then read its file
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not final.exists():
+            _encode_into(meta, key, tokenizer, image_size, chunk, dtype, root)
+    return _open_latents(final)
+
+
+def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk: int, dtype: str, root: Path) -> None:
+    final, partial, progress = root / "latents.npy", root / "latents.partial.npy", root / "progress.json"
     lengths = np.array([ep["length"] for ep in meta.episodes])
     starts, total = np.r_[0, np.cumsum(lengths)[:-1]], int(lengths.sum())
     done, out = 0, None
@@ -137,7 +147,6 @@ def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, ch
     del out
     os.replace(partial, final)
     progress.unlink()
-    return _open_latents(final)
 
 
 class ConcatLatents:
