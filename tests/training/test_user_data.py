@@ -202,3 +202,41 @@ def test_an_action_of_unsupported_dtype_names_the_file_and_the_key(tok, tmp_path
     (root / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match=r"ds/meta/info\.json: 'action' must be a 1-D numeric vector, got dtype 'string'"):
         encode_datasets([str(root)], ("image",), tok, FakeText(), 16)
+
+
+def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_path):
+    """finetune with weights: dataset k's actions use its own min/max (saved as action@k beside the first
+    dataset's plain "action", the space a deployed policy acts in); offline eval unnormalises the same way."""
+    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from vidman.models.vidman import VidManPolicy
+    from vidman.pipelines.steps import eval_offline, train_vae_on_dataset
+    from vidman.training.data import norm_key
+    from vidman.training.stages import finetune
+
+    big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43, 30, 35))  # action[1] = frame index: 0..42
+    small = write_tiny_dataset(tmp_path / "small", lengths=(6, 5, 7))  # 0..6
+    vae = tmp_path / "vae"
+    train_vae_on_dataset(str(big), str(vae), None, 64, steps=1, batch_size=4, progress=False)
+    run = finetune([str(big), str(small)], tmp_path / "s2", vae=str(vae), steps=1, batch_size=4, chunk=4,
+                   progress=False, weights=[0.5, 0.5], window=WindowConfig(cameras=("corner",)), val_every=2)
+    norm = VidManPolicy.from_pretrained(run / "model").normalizer
+    assert sorted(norm.modes) == ["action", "action@1", "observation.state", "observation.state@1"]
+    assert norm.stats["action"]["max"][1] > 30 and norm.stats[norm_key("action", 1)]["max"][1] <= 6
+    off = eval_offline(str(run))
+    assert off["windows"] > 0 and np.isfinite(off["mse"])
+
+
+def test_per_dataset_statistics_map_each_dataset_onto_the_full_range(tok, tmp_path):
+    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from vidman.training.data import per_dataset_stats
+
+    big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43))
+    small = write_tiny_dataset(tmp_path / "small", lengths=(6, 5))
+    data = encode_datasets([str(big), str(small)], ("corner",), tok, FakeText(), 16)
+    stats = per_dataset_stats(data, np.arange(len(data)))
+    norm = Normalizer(stats, {k: "min_max" for k in stats})
+    src = WindowSource(data, WindowConfig(cameras=("corner",), chunk=1), normalizer=norm)
+    a = src.batch(np.arange(120, 131))["action"][:, 0, 1]  # the small dataset's frame index, 0..5
+    assert a.min() == pytest.approx(-1, abs=1e-5) and a.max() == pytest.approx(1, abs=1e-5)
+    a = src.batch(np.arange(0, 120))["action"][:, 0, 1]  # the big one's, 0..42
+    assert a.min() == pytest.approx(-1, abs=1e-5) and a.max() == pytest.approx(1, abs=1e-5)

@@ -12,7 +12,7 @@ import torch
 
 from vidman.data.lerobot import LeRobotMeta, decode_frames, iter_frames
 from vidman.io import save_json
-from vidman.training.data import WindowSource, encode_datasets, resize_frames
+from vidman.training.data import WindowSource, encode_datasets, normalize_by_dataset, resize_frames
 
 
 def _run_json(run_dir: str | Path) -> dict:
@@ -217,10 +217,12 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
         for i in range(0, len(frames), batch_size):
             b = source.batch(np.arange(i, min(i + batch_size, len(frames))))
             act = policy.net.sample_actions(b, generator=gen)
-            preds.append(policy.normalizer.unnormalize("action", act)[:, 0].numpy())
+            owner = encoded.dataset[frames[i : i + batch_size]]  # a mixture's own per-dataset statistics
+            preds.append(normalize_by_dataset(policy.normalizer, "action", act, owner, inverse=True)[:, 0].numpy())
             gts.append(encoded.action[torch.as_tensor(frames[i : i + batch_size])].numpy())
     gt, pred = np.concatenate(gts), np.concatenate(preds)
-    norm = lambda x: policy.normalizer.normalize("action", torch.as_tensor(np.array(x))).numpy()  # noqa: E731
+    norm = lambda x: normalize_by_dataset(policy.normalizer, "action", torch.as_tensor(np.array(x)),  # noqa: E731
+                                          encoded.dataset[frames]).numpy()
     kw = dict(rotation_dims=None if gt.shape[1] < 6 else (3, 4, 5), gripper_index=-1,
               gripper_threshold=GRIPPER_THRESHOLD_METAWORLD if gt.shape[1] == 4 else 0.5)
     metrics = offline_metrics(gt, pred, norm(gt), norm(pred), **kw)

@@ -319,6 +319,37 @@ def action_stats(data: EncodedData, frames: np.ndarray) -> dict:
     return out
 
 
+def norm_key(key: str, dataset: int) -> str:
+    """Normalizer key of one dataset's statistics in a per-dataset mixture: dataset 0 (the first
+    ``--data``, whose action space a deployed policy acts in) keeps the plain key, others ``key@k``."""
+    return key if dataset == 0 else f"{key}@{dataset}"
+
+
+def per_dataset_stats(data: EncodedData, frames: np.ndarray) -> dict:
+    """``action_stats`` of each dataset's own training frames, under ``norm_key`` names."""
+    owner = data.dataset[frames]
+    if not (owner == 0).any():
+        raise ValueError(f"the first dataset ({data.roots[0]}) has no training frames; it sets the deployed action space")
+    out = {}
+    for k in np.unique(owner):
+        out |= {norm_key(key, int(k)): st for key, st in action_stats(data, frames[owner == k]).items()}
+    return out
+
+
+def normalize_by_dataset(normalizer: Normalizer, key: str, x: torch.Tensor, owner: np.ndarray,
+                         inverse: bool = False) -> torch.Tensor:
+    """(Un)normalise each row of ``x`` with its dataset's statistics when the Normalizer holds
+    per-dataset ones (``key@k``), else with the shared ``key``."""
+    fn = normalizer.unnormalize if inverse else normalizer.normalize
+    if not any(k.startswith(key + "@") for k in normalizer.modes):
+        return fn(key, x)
+    out = torch.empty_like(x)
+    for k in np.unique(owner):
+        m = torch.from_numpy(np.asarray(owner) == k)
+        out[m] = fn(norm_key(key, int(k)), x[m])
+    return out
+
+
 MIX_SPAN = 1 << 40  # positions of a weighted source: the trainer draws uniformly in [0, MIX_SPAN)
 
 
@@ -388,8 +419,9 @@ class WindowSource:
             out["wrist"] = torch.stack([d.latents[c][torch.as_tensor(cur)].float() for c in w.wrist_cameras], 1)  # (B, Nw, C, h, w)
         if self.with_actions:
             aidx, apad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.action_offsets)  # (B, h)
-            out["action"] = self.normalizer.normalize("action", d.action[torch.as_tensor(aidx)])  # (B, h, A)
+            owner = d.dataset[cur]  # each sample's dataset: a mixture may normalise each with its own stats
+            out["action"] = normalize_by_dataset(self.normalizer, ACTION_KEY, d.action[torch.as_tensor(aidx)], owner)  # (B, h, A)
             out["action_is_pad"] = torch.as_tensor(apad)
             state = d.state[torch.as_tensor(cur)]  # (B, D); (B, 0) without proprioception
-            out["state"] = self.normalizer.normalize(STATE_KEY, state) if d.has_state else state
+            out["state"] = normalize_by_dataset(self.normalizer, STATE_KEY, state, owner) if d.has_state else state
         return out

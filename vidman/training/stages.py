@@ -21,7 +21,7 @@ from vidman.io import atomic_dir, read_model_config, save_json
 from vidman.data.normalize import Normalizer
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
-from vidman.training.data import WindowSource, action_stats, encode_datasets, split_episodes
+from vidman.training.data import WindowSource, action_stats, encode_datasets, per_dataset_stats, split_episodes
 from vidman.training.presets import run_preset
 from vidman.training.trainer import TrainConfig, latest_checkpoint, train
 
@@ -219,8 +219,13 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size)
     train_eps, val_eps = split_episodes(encoded, val_every)
     train_frames = encoded.frames_of(train_eps)
-    modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}
-    normalizer = Normalizer(action_stats(encoded, train_frames), modes)  # no state: actions only
+    modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}  # no state: actions only
+    if weights and len(data) > 1:  # a weighted mixture: each dataset normalised with its own statistics
+        stats = per_dataset_stats(encoded, train_frames)
+        modes = {k: modes[k.split("@")[0]] for k in stats}
+    else:
+        stats = action_stats(encoded, train_frames)
+    normalizer = Normalizer(stats, modes)
     s = wcfg.stdit
     pcfg = PolicyConfig(
         world=wcfg, state_dim=encoded.state.shape[1], action_dim=encoded.action.shape[1], image_size=image_size,
