@@ -66,10 +66,21 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-every", type=int, default=5, help="hold out every k-th episode per task (0: none)")
 
 
+def _vae_home(spec: str, root: str) -> Path:
+    """Where train-vae puts a dataset's VAE by default: DATA/vae, or for a hub id (whose snapshot
+    huggingface_hub owns) $VIDMAN_CACHE/vae/<org>--<name>."""
+    if Path(spec).exists():
+        return Path(root) / "vae"
+    from vidman.training.data import cache_root
+
+    return cache_root() / "vae" / spec.split("@")[0].replace("/", "--")
+
+
 def _default_vae(a) -> str:
     if a.vae:
         return a.vae
-    guess = Path(a.data[0]) / "vae"
+    spec = a.data_specs[0] if getattr(a, "data_specs", None) else a.data[0]
+    guess = _vae_home(spec.rpartition(":")[0] if a.data_weights else spec, a.data[0])
     if not (guess / "vidman_vae.json").exists() and not (guess / "config.json").exists():
         sys.exit(f"error: no VAE at {guess}. Run `vidman train-vae --data {a.data[0]}` first, or pass --vae DIR "
                  "(a vidman VAE dir or a diffusers AutoencoderKL dir such as sd-vae-ft-ema).")
@@ -235,10 +246,12 @@ def _data_specs(specs: list[str]) -> tuple[list[str], list[float] | None]:
 def _run(a) -> int:
     weights = None
     if getattr(a, "data", None) is not None:
-        roots, weights = _data_specs(a.data if isinstance(a.data, list) else [a.data])
+        a.data_specs = a.data if isinstance(a.data, list) else [a.data]
+        roots, weights = _data_specs(a.data_specs)
         if weights is not None and a.cmd not in ("pretrain", "finetune"):
             raise ValueError(f"--data weights are for pretrain and finetune; {a.cmd} takes plain datasets")
         a.data = roots if isinstance(a.data, list) else roots[0]
+        a.data_weights = weights
     if a.cmd == "dataset":
         from vidman.data.info import dataset_info
 
@@ -255,7 +268,7 @@ def _run(a) -> int:
     elif a.cmd == "train-vae":
         from vidman.pipelines.steps import train_vae_on_dataset
 
-        print(json.dumps(train_vae_on_dataset(a.data, a.out or str(Path(a.data) / "vae"), a.cameras, a.image_size,
+        print(json.dumps(train_vae_on_dataset(a.data, a.out or str(_vae_home(a.data_specs[0], a.data)), a.cameras, a.image_size,
                                               a.steps, a.batch_size, a.seed, lr=a.lr, latent_channels=a.latent_channels,
                                               block_out_channels=a.block_out), indent=2))
     elif a.cmd == "pretrain":

@@ -56,3 +56,13 @@ def test_cli_takes_hub_ids_and_weights(hub, tmp_path, capsys):
     assert _data_specs([str(other)]) == ([str(other)], None)
     with pytest.raises(ValueError, match="give a weight to every dataset or to none"):
         _data_specs(["vidman/v30_image_wrist:0.7", str(other)])
+
+
+def test_train_vae_keeps_a_hub_datasets_vae_out_of_the_hub_cache(hub, tmp_path, monkeypatch):
+    from vidman.cli import _vae_home
+
+    monkeypatch.setenv("VIDMAN_CACHE", str(tmp_path / "vc"))
+    root = str(resolve_dataset("vidman/v30_image_wrist"))
+    assert _vae_home("vidman/v30_image_wrist@main", root) == tmp_path / "vc" / "vae" / "vidman--v30_image_wrist"
+    local = shutil.copytree(FIXTURE, tmp_path / "local")
+    assert _vae_home(str(local), str(local)) == local / "vae"
