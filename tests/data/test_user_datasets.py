@@ -16,6 +16,7 @@ from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_name, decode_f
 FIXTURES = Path(__file__).parents[1] / "fixtures" / "lerobot"
 WRIST = FIXTURES / "v30_image_wrist"  # video observation.image + PNG observation.wrist, 48x64, state 8, action 7
 BIMANUAL = FIXTURES / "v30_bimanual_nostate"  # observation.images.{top (32x48 video), left_wrist (32x32 PNG)}, action 14
+MULTIFILE = FIXTURES / "v30_multifile"  # one data file and one mp4 per episode, 2 files per chunk directory
 
 
 def level(ep: int, i: int, cam: int) -> int:  # as make_lerobot_fixtures.level
@@ -37,7 +38,7 @@ def test_fixture_metadata_as_lerobot_wrote_it():
     assert "observation.state" not in b.features and b.shape("action") == (14,) and b.fps == 15
 
 
-@pytest.mark.parametrize("root", [WRIST, BIMANUAL])
+@pytest.mark.parametrize("root", [WRIST, BIMANUAL, MULTIFILE])
 def test_video_and_image_cameras_decode_episode_by_episode(root):
     m = LeRobotMeta.load(root)
     for cam, key in enumerate(m.camera_keys):
@@ -140,3 +141,19 @@ def test_other_versions_fail_with_one_line(tmp_path):
     with pytest.raises(DatasetError, match=r"info\.json: codebase_version 'v2\.0' is not read here; vidman reads 'v3\.0' "
                                            r"and 'v2\.1' \(convert a v2\.0 dataset to v2\.1"):
         LeRobotMeta.load(root)
+
+
+def test_a_dataset_spread_over_chunks_and_files():
+    from vidman.data.lerobot import LeRobotDataset
+
+    m = LeRobotMeta.load(MULTIFILE)
+    assert [str(m.data_file(e).relative_to(MULTIFILE)) for e in range(4)] == [
+        "data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet",
+        "data/chunk-001/file-000.parquet", "data/chunk-001/file-001.parquet"]
+    assert len({m.video_file(e, "observation.images.front") for e in range(4)}) == 4
+    cols = read_columns(m, ["action", "episode_index", "index"])
+    assert cols["index"].tolist() == list(range(30)) and cols["episode_index"].tolist() == [0] * 7 + [1] * 9 + [2] * 6 + [3] * 8
+    assert np.allclose(cols["action"][7], 10 + 1 + np.arange(7) / 1000)  # episode 1, frame 0
+    item = LeRobotDataset(MULTIFILE, delta_timestamps={"observation.images.front": [-0.1, 0.0]})[17]  # episode 2, frame 1
+    left = item["observation.images.front"][:, :, :, :16].mean((1, 2, 3)) * 255
+    assert np.allclose(left.numpy(), [level(2, 0, 0), level(2, 1, 0)], atol=6)

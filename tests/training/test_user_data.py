@@ -240,3 +240,9 @@ def test_per_dataset_statistics_map_each_dataset_onto_the_full_range(tok, tmp_pa
     assert a.min() == pytest.approx(-1, abs=1e-5) and a.max() == pytest.approx(1, abs=1e-5)
     a = src.batch(np.arange(0, 120))["action"][:, 0, 1]  # the big one's, 0..42
     assert a.min() == pytest.approx(-1, abs=1e-5) and a.max() == pytest.approx(1, abs=1e-5)
+
+
+def test_encode_a_dataset_spread_over_chunks_and_files(tok):
+    data = encode_datasets([str(FIXTURES / "v30_multifile")], ("front", "side"), tok, FakeText(), 16)
+    assert data.latents["front"].shape == (30, 4, 4, 4) and data.latents["side"].shape == (30, 4, 4, 4)
+    assert data.ep_from.tolist()[:8] == [0] * 7 + [7] and data.task.tolist()[:17] == [0] * 7 + [1] * 9 + [0]
