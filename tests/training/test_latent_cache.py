@@ -140,3 +140,19 @@ def test_concurrent_encodes_of_one_camera_write_it_once(tmp_path, tok, monkeypat
     for t in threads:
         t.join()
     assert calls == [16, 16, 16, 12] and torch.equal(out[0], out[1])
+
+
+def test_unchanged_files_are_not_read_again_to_key_the_cache(tmp_path, tok, monkeypatch):
+    import vidman.training.data as data_mod
+
+    a = _write(tmp_path / "a")
+    encode_camera(LeRobotMeta.load(a), "corner", tok, 16)
+    reads = []
+    orig = data_mod.file_identity
+    monkeypatch.setattr(data_mod, "file_identity", lambda p, *k: reads.append(p) or orig(p, *k))
+    encode_camera(LeRobotMeta.load(a), "corner", tok, 16)
+    assert reads == []  # stat only
+    shutil.copyfile(a / VIDEO, tmp_path / "copy.mp4")
+    os.replace(tmp_path / "copy.mp4", a / VIDEO)  # same bytes, but a new file (inode, mtime): read again
+    encode_camera(LeRobotMeta.load(a), "corner", tok, 16)
+    assert reads == [a / VIDEO]

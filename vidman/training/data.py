@@ -49,6 +49,33 @@ def file_identity(path: Path, edge: int = 1 << 20) -> str:
     return f"{st.st_size}:{st.st_mtime_ns}:{h.hexdigest()[:16]}"
 
 
+def file_identities(paths: list[Path], memo_path: Path) -> list[str]:
+    """``file_identity`` of each file, re-read only when its (size, mtime, ctime, inode) changed since
+    the last call: writing to or replacing a file changes them (ctime cannot be set back), so a start
+    over a dataset of 60k per-episode videos stats them instead of reading 2 MB of each."""
+    try:
+        memo = json.loads(memo_path.read_text()) if memo_path.exists() else {}
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        memo = {}
+    out, changed = [], False
+    for p in paths:
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            raise DatasetError(f"missing file {p}") from None
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+        rec = memo.get(str(p))
+        if rec is None or rec[0] != stamp:
+            memo[str(p)], changed = (rec := [stamp, file_identity(p)]), True
+        out.append(rec[1])
+    if changed:
+        memo_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = memo_path.with_name(f"{memo_path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(memo))
+        os.replace(tmp, memo_path)
+    return out
+
+
 def camera_fingerprint(meta: LeRobotMeta, key: str) -> str:
     """Identity of the frames of one camera: the metadata that places them (info.json, the episodes'
     index and time spans) and the content identity of every file they are decoded from. A replaced,
@@ -57,8 +84,10 @@ def camera_fingerprint(meta: LeRobotMeta, key: str) -> str:
     h.update((Path(meta.root) / "meta" / "info.json").read_bytes())
     cols = ("length", "dataset_from_index", "dataset_to_index", f"videos/{key}/from_timestamp", f"videos/{key}/to_timestamp")
     h.update(json.dumps([[ep.get(c) for c in cols] for ep in meta.episodes]).encode())
-    for f in camera_files(meta, key):
-        h.update(f"{f.relative_to(meta.root)}={file_identity(f)}".encode())
+    files = camera_files(meta, key)
+    memo = cache_root() / "file_ids" / (hashlib.sha256(str(Path(meta.root).resolve()).encode()).hexdigest()[:16] + ".json")
+    for f, ident in zip(files, file_identities(files, memo)):
+        h.update(f"{f.relative_to(meta.root)}={ident}".encode())
     return h.hexdigest()[:16]
 
 
