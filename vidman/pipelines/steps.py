@@ -110,11 +110,14 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     pred = model.sample(batch["video"], batch["text"], batch["text_mask"], steps=steps, guidance=guidance, generator=gen)
     m, per, cam = w.history, w.num_frames, w.cameras[0]
     meta = LeRobotMeta.load(data)
-    real = torch.from_numpy(decode_frames(meta, cam))
     from vidman.data.windows import window_indices
 
     idx, _ = window_indices(cur, encoded.ep_from[cur], encoded.ep_to[cur], offs)  # (B, m+n)
-    truth = resize_frames(real[torch.as_tensor(idx.reshape(-1))], image_size).unflatten(0, idx.shape)  # (B, T, 3, S, S)
+    used = np.unique(encoded.episode[idx.reshape(-1)])  # decode only these episodes, not the dataset
+    real = torch.from_numpy(decode_frames(meta, cam, episodes=used.tolist()))
+    starts = np.cumsum(np.r_[0, [meta.episodes[e]["length"] for e in used]])[:-1]  # where each begins in `real`
+    at = starts[np.searchsorted(used, encoded.episode[idx])] + idx - encoded.ep_from[idx]  # (B, m+n) rows of `real`
+    truth = resize_frames(real[torch.as_tensor(at.reshape(-1))], image_size).unflatten(0, idx.shape)  # (B, T, 3, S, S)
     with torch.inference_mode():
         lat = pred[:, :, :per].permute(0, 2, 1, 3, 4).flatten(0, 1)  # first camera's frames (B*T, C, h, w)
         decoded = tokenizer.decode(lat).clamp(0, 1).unflatten(0, (len(cur), per))  # (B, T, 3, S, S)
