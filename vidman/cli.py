@@ -253,9 +253,8 @@ def _run(a) -> int:
         a.data = roots if isinstance(a.data, list) else roots[0]
         a.data_weights = weights
     if a.cmd == "dataset":
-        from vidman.data.info import dataset_info
-
         from vidman.data.hub import resolve_dataset
+        from vidman.data.info import dataset_info
 
         print(dataset_info(resolve_dataset(a.root)))
     elif a.cmd == "collect":

@@ -177,6 +177,7 @@ def _input_image_size(sizes: dict[str, tuple[int, int]], cameras) -> int | list 
     per = {c: as_size(sizes[c]) for c in cameras}
     return next(iter(per.values())) if len({str(v) for v in per.values()}) == 1 else per
 
+
 def finetune(data: list[str], out: str, init: str | None = None, vae: str | None = None, preset: str = "tiny",
              steps: int | None = None, batch_size: int | None = None, seed: int = 0,
              window: WindowConfig | None = None, variant: str = "adapter", future_input: str = "noise",
