@@ -79,8 +79,7 @@ def _vae_home(spec: str, root: str) -> Path:
 def _default_vae(a) -> str:
     if a.vae:
         return a.vae
-    spec = a.data_specs[0] if getattr(a, "data_specs", None) else a.data[0]
-    guess = _vae_home(spec.rpartition(":")[0] if a.data_weights else spec, a.data[0])
+    guess = _vae_home(a.data_specs[0], a.data[0])
     if not (guess / "vidman_vae.json").exists() and not (guess / "config.json").exists():
         sys.exit(f"error: no VAE at {guess}. Run `vidman train-vae --data {a.data[0]}` first, or pass --vae DIR "
                  "(a vidman VAE dir or a diffusers AutoencoderKL dir such as sd-vae-ft-ema).")
@@ -137,7 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "preset's token grid")
 
     data_help = ("datasets: local dirs or hub ids (org/name[@revision]), each optionally :WEIGHT, e.g. "
-                 "A:0.6 B:0.4 (the probability of drawing each dataset; default: frames uniformly)")
+                 "A:0.6 B:0.4 (the probability of drawing each dataset; default: frames uniformly); or one "
+                 'mixture file MIX.json: {"datasets": [{"data": A, "weight": 0.6, "cameras": {"primary": KEY}}]}')
     p = sub.add_parser("pretrain", help="stage 1: video diffusion pretraining")
     p.add_argument("--data", nargs="+", required=True, help=data_help)
     p.add_argument("--out", required=True)
@@ -243,15 +243,38 @@ def _data_specs(specs: list[str]) -> tuple[list[str], list[float] | None]:
     return roots, weights
 
 
+def _mixture_file(path: str) -> tuple[list[str], list[str], list[float] | None, list[dict]]:
+    """A mixture file: {"datasets": [{"data": DIR or org/name, "weight": 0.6, "cameras": {ROLE: KEY}}]}.
+    Returns (specs, roots, weights, camera maps)."""
+    try:
+        entries = json.loads(Path(path).read_text())["datasets"]
+        specs = [str(e["data"]) for e in entries]
+        weights = [e.get("weight") for e in entries]
+        maps = [dict(e.get("cameras") or {}) for e in entries]
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: a mixture file is {{\"datasets\": [{{\"data\": DIR, \"weight\": W, \"cameras\": "
+                         f"{{ROLE: KEY}}}}, ...]}} ({type(e).__name__}: {e})") from None
+    if any(w is None for w in weights) and not all(w is None for w in weights):
+        raise ValueError(f"{path}: give a weight to every dataset or to none")
+    roots, _ = _data_specs(specs)
+    return specs, roots, (None if weights[0] is None else [float(w) for w in weights]), maps
+
+
 def _run(a) -> int:
-    weights = None
+    weights, maps = None, None
     if getattr(a, "data", None) is not None:
         a.data_specs = a.data if isinstance(a.data, list) else [a.data]
-        roots, weights = _data_specs(a.data_specs)
+        if len(a.data_specs) == 1 and a.data_specs[0].endswith(".json") and Path(a.data_specs[0]).is_file():
+            if a.cmd not in ("pretrain", "finetune"):
+                raise ValueError(f"a mixture file is for pretrain and finetune; {a.cmd} takes a dataset")
+            a.data_specs, roots, weights, maps = _mixture_file(a.data_specs[0])
+        else:
+            roots, weights = _data_specs(a.data_specs)
+            if weights is not None:  # the specs as given, without their weights
+                a.data_specs = [x.rpartition(":")[0] for x in a.data_specs]
         if weights is not None and a.cmd not in ("pretrain", "finetune"):
             raise ValueError(f"--data weights are for pretrain and finetune; {a.cmd} takes plain datasets")
         a.data = roots if isinstance(a.data, list) else roots[0]
-        a.data_weights = weights
     if a.cmd == "dataset":
         from vidman.data.hub import resolve_dataset
         from vidman.data.info import dataset_info
@@ -275,7 +298,7 @@ def _run(a) -> int:
 
         pretrain(a.data, a.out, _default_vae(a), a.preset, a.steps, a.batch_size, a.seed, _window(a), a.loss_frames,
                  a.text_encoder_path, a.val_every, a.ckpt_every, prediction_type=a.prediction_type,
-                 residual=a.residual, weights=weights)
+                 residual=a.residual, weights=weights, camera_maps=maps)
         print(f"stage-1 model: {Path(a.out) / 'model'}")
     elif a.cmd == "finetune":
         from vidman.training.stages import finetune
@@ -285,7 +308,7 @@ def _run(a) -> int:
         finetune(a.data, a.out, a.init, vae, a.preset, a.steps, a.batch_size, a.seed,
                  _window(a, ("history", "future", "interval", "cameras")), a.variant,
                  a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
-                 a.val_every, a.head_prediction, a.ckpt_every, weights=weights)
+                 a.val_every, a.head_prediction, a.ckpt_every, weights=weights, camera_maps=maps)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.pipelines.steps import predict_video

@@ -246,3 +246,25 @@ def test_encode_a_dataset_spread_over_chunks_and_files(tok):
     data = encode_datasets([str(FIXTURES / "v30_multifile")], ("front", "side"), tok, FakeText(), 16)
     assert data.latents["front"].shape == (30, 4, 4, 4) and data.latents["side"].shape == (30, 4, 4, 4)
     assert data.ep_from.tolist()[:8] == [0] * 7 + [7] and data.task.tolist()[:17] == [0] * 7 + [1] * 9 + [0]
+
+
+def test_a_mixture_file_maps_each_datasets_cameras_to_roles(vae, tmp_path):
+    """Two datasets whose main cameras have different names ("image", "front") train as role "primary"."""
+    from vidman.cli import main
+    from vidman.pipelines.steps import predict_video
+
+    mix = tmp_path / "mix.json"
+    mix.write_text(json.dumps({"datasets": [
+        {"data": str(WRIST), "weight": 0.7, "cameras": {"primary": "observation.image"}},
+        {"data": str(FIXTURES / "v30_multifile"), "weight": 0.3, "cameras": {"primary": "front"}}]}))
+    s1 = tmp_path / "s1"
+    assert main(["pretrain", "--data", str(mix), "--out", str(s1), "--vae", vae, "--cameras", "primary",
+                 "--interval", "2", "--steps", "1", "--batch-size", "4"]) == 0
+    run = json.loads((s1 / "run.json").read_text())
+    assert run["weights"] == [0.7, 0.3] and run["camera_maps"][1] == {"primary": "front"}
+    assert run["config"]["world"]["window"]["cameras"] == ["primary"]
+    pred = predict_video(str(s1), str(FIXTURES / "v30_multifile"), samples=1, steps=1)  # re-reads the map
+    assert pred["psnr"] is not None
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"datasets": [{"weight": 1}]}))
+    assert main(["pretrain", "--data", str(bad), "--out", str(tmp_path / "x"), "--vae", vae]) == 2

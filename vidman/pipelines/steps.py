@@ -66,6 +66,15 @@ class _CachedText:
         return torch.stack([e for e, _ in embs]).cpu(), torch.stack([m for _, m in embs]).cpu()
 
 
+def _camera_maps(run: dict, roots: list[str]) -> list[dict] | None:
+    """A mixture run's camera roles for these datasets (each its own map, if it was one of the run's)."""
+    maps = run.get("camera_maps")
+    if not maps:
+        return None
+    known = {str(Path(d).resolve()): m for d, m in zip(run["data"], maps)}
+    return [known.get(str(Path(r).resolve()), {}) for r in roots]
+
+
 def _window_starts(data, episodes: np.ndarray, count: int, span: int) -> np.ndarray:
     """Up to ``count`` current frames spread over ``episodes`` whose whole window is inside the episode."""
     cand = []
@@ -93,8 +102,10 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     out.mkdir(parents=True, exist_ok=True)
     model, tokenizer, text_cfg, image_size = load_world_model(run_dir)
     w = model.cfg.window
-    encoded = encode_datasets([data], w.cameras, tokenizer, TextEncoder(text_cfg), image_size, with_actions=False)
     run = _run_json(run_dir)
+    cams = _camera_maps(run, [data])
+    encoded = encode_datasets([data], w.cameras, tokenizer, TextEncoder(text_cfg), image_size, with_actions=False,
+                              camera_maps=cams)
     present = np.unique(encoded.episode)
     if episodes is None:  # the run's held-out episodes that belong to this dataset, else its last two
         episodes = [e for e in run.get("val_episodes") or [] if e in present] or present[-2:]
@@ -114,7 +125,7 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
 
     idx, _ = window_indices(cur, encoded.ep_from[cur], encoded.ep_to[cur], offs)  # (B, m+n)
     used = np.unique(encoded.episode[idx.reshape(-1)])  # decode only these episodes, not the dataset
-    real = torch.from_numpy(decode_frames(meta, cam, episodes=used.tolist()))
+    real = torch.from_numpy(decode_frames(meta, (cams[0] if cams else {}).get(cam, cam), episodes=used.tolist()))
     starts = np.cumsum(np.r_[0, [meta.episodes[e]["length"] for e in used]])[:-1]  # where each begins in `real`
     at = starts[np.searchsorted(used, encoded.episode[idx])] + idx - encoded.ep_from[idx]  # (B, m+n) rows of `real`
     truth = resize_frames(real[torch.as_tensor(at.reshape(-1))], image_size).unflatten(0, idx.shape)  # (B, T, 3, S, S)
@@ -207,7 +218,8 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
     policy = VidManPolicy.from_pretrained(Path(run_dir) / "model", seed=seed)
     w = policy.cfg.world.window
     roots = data or run["data"]
-    encoded = encode_datasets(roots, (*w.cameras, *w.wrist_cameras), policy.tokenizer, _CachedText(policy), policy.cfg.image_size)
+    encoded = encode_datasets(roots, (*w.cameras, *w.wrist_cameras), policy.tokenizer, _CachedText(policy), policy.cfg.image_size,
+                              camera_maps=_camera_maps(run, roots))
     eps = np.asarray(episodes if episodes is not None else run.get("val_episodes") or [])
     if len(eps) == 0:
         raise ValueError(f"{run_dir}: no held-out episodes recorded; pass --episodes")

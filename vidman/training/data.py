@@ -251,27 +251,33 @@ def _vector_key(meta: LeRobotMeta, key: str) -> int:
 
 
 def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, with_actions: bool = True,
-                    latent_dtype: str = "float32") -> EncodedData:
+                    latent_dtype: str = "float32", camera_maps: list[dict[str, str]] | None = None) -> EncodedData:
     """Load and pre-encode every frame of ``roots`` for ``cameras`` (full keys or short names, video or
     image features) and the instructions. With actions, ``observation.state`` is optional: a run's
     datasets either all have it (same width) or none does (``EncodedData.has_state`` False).
 
-    All datasets of one run share one fps, since the window's interval ``s`` counts dataset frames."""
+    All datasets of one run share one fps, since the window's interval ``s`` counts dataset frames.
+    ``camera_maps`` (one per dataset, from a mixture file) name each dataset's camera for a camera
+    role of ``cameras`` ({"primary": "observation.images.top"}); a role a map leaves out is looked up
+    by its own name."""
+    if camera_maps is not None and len(camera_maps) != len(roots):
+        raise ValueError(f"{len(camera_maps)} camera maps for {len(roots)} datasets")
     lat: dict[str, list] = {c: [] for c in cameras}
     states, actions, tasks_col, episodes, lengths, owners = [], [], [], [], [], []
     tasks: list[str] = []
     sizes: dict[str, tuple[int, int]] = {}
     fps, first, dims = None, None, None
     ep_offset = 0
-    for root in roots:
+    for i, root in enumerate(roots):
         meta = LeRobotMeta.load(root)
         fps, first = fps or meta.fps, first or root
         if meta.fps != fps:
             raise ValueError(f"{root}: fps {meta.fps} differs from {fps} of {first}; one run trains on one fps, "
                              f"because the window's interval s counts dataset frames (resample, or train them apart)")
+        names = camera_maps[i] if camera_maps else {}
         for c in cameras:
-            sizes.setdefault(c, meta.image_size(meta.camera_key(c)))
-            lat[c].append(encode_camera(meta, c, tokenizer, image_size, dtype=latent_dtype))
+            sizes.setdefault(c, meta.image_size(meta.camera_key(names.get(c, c))))
+            lat[c].append(encode_camera(meta, names.get(c, c), tokenizer, image_size, dtype=latent_dtype))
         keys = ["task_index", "episode_index"]
         if with_actions:
             d = (_vector_key(meta, STATE_KEY) if STATE_KEY in meta.features else 0, _vector_key(meta, ACTION_KEY))
@@ -289,7 +295,7 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
         starts = np.r_[0, np.flatnonzero(np.diff(ep)) + 1]
         lens = np.diff(np.r_[starts, len(ep)])
         episodes.append(np.repeat(np.arange(len(lens)) + ep_offset, lens))
-        owners.append(np.full(len(ep), len(owners)))
+        owners.append(np.full(len(ep), i))
         lengths.extend(lens.tolist())
         ep_offset += len(lens)
         if with_actions:

@@ -67,6 +67,11 @@ def _patch_for(preset, h: int, w: int) -> tuple[int, int, int]:
     return (1, h // g, w // g)
 
 
+def _mixture_fields(weights, camera_maps) -> dict:
+    """run.json fields of a mixture (evaluation re-reads the camera maps), absent for plain runs."""
+    return {**({"weights": weights} if weights else {}), **({"camera_maps": camera_maps} if camera_maps else {})}
+
+
 def _world_config(window: WindowConfig, preset, tokenizer, text, loss_frames: str,
                   prediction_type: str = "epsilon") -> WorldModelConfig:
     with torch.inference_mode():
@@ -95,13 +100,15 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
              batch_size: int | None = None, seed: int = 0, window: WindowConfig | None = None,
              loss_frames: str = "future", text_path: str | None = None, val_every: int = 5,
              ckpt_every: int = 500, progress: bool = True, prediction_type: str | None = None,
-             residual: bool | None = None, weights: list[float] | None = None) -> Path:
+             residual: bool | None = None, weights: list[float] | None = None,
+             camera_maps: list[dict[str, str]] | None = None) -> Path:
     """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
 
     ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
     change from the last history frame, scaled to unit variance over the training windows
     (``WorldModelConfig``); None takes the preset's. ``weights``: per-dataset sampling weights
-    (``WindowSource``); None samples frames uniformly across the datasets."""
+    (``WindowSource``); None samples frames uniformly across the datasets. ``camera_maps``: each
+    dataset's camera for each camera role (``encode_datasets``), from a mixture file."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
@@ -109,7 +116,8 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     window = window or WindowConfig()
     tokenizer = FrameTokenizer.from_pretrained(vae)
     text, text_cfg = _text_encoder(p.text_encoder, text_path)
-    encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False)
+    encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False,
+                              camera_maps=camera_maps)
     train_eps, val_eps = split_episodes(encoded, val_every)
     prediction_type = p.prediction_type if prediction_type is None else prediction_type
     residual = p.residual if residual is None else residual
@@ -122,7 +130,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
                        progress=progress)
     write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg), "image_size": p.image_size}, data,
-                   vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(), **({"weights": weights} if weights else {}))
+                   vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(), **_mixture_fields(weights, camera_maps))
     torch.manual_seed(seed)
     model = VideoWorldModel(wcfg)
     result = train(model, source, tcfg, out, desc="stage 1: video pretraining")
@@ -184,9 +192,10 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
              freeze_backbone: bool = False, gate_init: float = 0.0, chunk: int | None = None,
              wrist_cameras: tuple[str, ...] | None = None, text_path: str | None = None, val_every: int = 5,
              head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True,
-             weights: list[float] | None = None) -> Path:
+             weights: list[float] | None = None, camera_maps: list[dict[str, str]] | None = None) -> Path:
     """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
-    ``weights``: per-dataset sampling weights (``WindowSource``); None samples frames uniformly."""
+    ``weights``: per-dataset sampling weights (``WindowSource``); None samples frames uniformly.
+    ``camera_maps``: each dataset's camera for each camera role, from a mixture file."""
     from vidman.models.action_head import ActionHeadConfig
     from vidman.models.adapter import AdapterConfig
     from vidman.models.vae import FrameTokenizer
@@ -217,7 +226,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
         image_size = p.image_size
         wcfg = _world_config(window, p, tokenizer, text, "future")
         world = None
-    encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size)
+    encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
+                              camera_maps=camera_maps)
     train_eps, val_eps = split_episodes(encoded, val_every)
     train_frames = encoded.frames_of(train_eps)
     modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}  # no state: actions only
@@ -240,7 +250,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
                        progress=progress)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist(),
-                   **({"weights": weights} if weights else {}))
+                   **_mixture_fields(weights, camera_maps))
     torch.manual_seed(seed)
     net = VidManNet(pcfg)
     if world is not None:
