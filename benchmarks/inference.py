@@ -53,8 +53,7 @@ def explicit_video_then_action(policy: VidManPolicy, obs: dict, history, video_s
         world = policy.net.world
         batch["video"] = world.sample(batch["video"], batch["text"], batch["text_mask"], steps=video_steps,
                                       generator=history.generator)
-        tokens = policy.net.action_tokens(batch, history.generator)
-        return policy.net.head.sample(tokens, generator=history.generator).cpu().numpy()
+        return policy.net.sample_actions(batch, generator=history.generator).cpu().numpy()
 
 
 def time_calls(fn, calls: int, device: str) -> tuple[float, float]:

@@ -143,7 +143,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", default="adapter", choices=["adapter", "no_adapter", "cotrain"])
     p.add_argument("--future-input", default="noise", choices=["noise", "zeros", "clean"])
     p.add_argument("--freeze-backbone", action="store_true")
-    p.add_argument("--gate-init", type=float, default=0.0, help="adapter gate init (0: Flamingo; 6: released code)")
+    p.add_argument("--gate-init", type=float, default=None,
+                   help="adapter gate init (default: the preset's, 6 = open as the released code; 0 = Flamingo's closed gate)")
+    p.add_argument("--schedule", default=None, choices=["constant", "inverse_sqrt", "cosine"],
+                   help="stage-2 LR after warm-up (default: the preset's; tiny/small constant, paper inverse_sqrt)")
+    p.add_argument("--head-state", action=argparse.BooleanOptionalAction, default=True,
+                   help="feed proprioception to the action head as a token, besides the adapters (released code)")
+    p.add_argument("--keep-checkpoints", type=int, default=2,
+                   help="checkpoints to keep (more for learning curves: `vidman eval ... --checkpoint STEP`)")
     p.add_argument("--wrist-cameras", type=_csv, default=None, help="extra stage-2 cameras, e.g. gripperPOV")
     p.add_argument("--head-prediction", default="sample", choices=["sample", "epsilon"])
     _train_args(p)
@@ -238,7 +245,8 @@ def _run(a) -> int:
         vae = None if a.init else _default_vae(a)
         finetune(a.data, a.out, a.init, vae, a.preset, a.steps, a.batch_size, a.seed, _window(a), a.variant,
                  a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
-                 a.val_every, a.head_prediction, a.ckpt_every)
+                 a.val_every, a.head_prediction, a.ckpt_every, schedule=a.schedule, head_state=a.head_state,
+                 keep_checkpoints=a.keep_checkpoints)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.pipelines.steps import predict_video

@@ -117,3 +117,85 @@ def test_bad_config_values_raise():
         policy_cfg(variant="lora")
     with pytest.raises(ValueError, match="future_input"):
         policy_cfg(future_input="ones")
+
+
+def _preset_net(gate_init=None, variant="adapter"):
+    """The tiny preset's stage-2 network exactly as ``finetune`` builds it (64 px, 8x8x4 latents, MiniLM)."""
+    from vidman.config import WindowConfig
+    from vidman.training.presets import run_preset
+    from vidman.training.stages import stage2_policy_config, world_config_for
+
+    p = run_preset("tiny")
+    wcfg = world_config_for(WindowConfig(cameras=("corner",), wrist_cameras=("gripperPOV",)), p, (4, 8, 8), (1, 384))
+    torch.manual_seed(0)
+    return VidManNet(stage2_policy_config(p, wcfg, state_dim=4, action_dim=4, image_size=64, gate_init=gate_init,
+                                          variant=variant))
+
+
+def _preset_batch(net, b=6):
+    g = torch.Generator().manual_seed(1)
+    s, w = net.cfg.world.stdit, net.cfg.world.window
+    c, (t, h, wd) = s.in_channels, s.input_size
+    return {"video": torch.randn(b, c, t, h, wd, generator=g), "video_is_pad": torch.zeros(b, t, dtype=torch.bool),
+            "text": torch.randn(b, 1, 384, generator=g), "text_mask": torch.ones(b, 1, dtype=torch.bool),
+            "wrist": torch.randn(b, 1, c, h, wd, generator=g), "state": torch.randn(b, 4, generator=g),
+            "action": torch.rand(b, w.chunk, 4, generator=g) * 2 - 1,
+            "action_is_pad": torch.zeros(b, w.chunk, dtype=torch.bool)}
+
+
+def _as_if_pretrained(net):
+    """Give the backbone's zero-initialised projections (Open-Sora's cross_attn.proj, attn_temp.proj)
+    the non-zero weights a stage-1 run leaves them with: stage 2 starts from a trained backbone."""
+    g = torch.Generator().manual_seed(2)
+    with torch.no_grad():
+        for blk in net.world.net.blocks:
+            for lin in (blk.cross_attn.proj, blk.attn_temp.proj):
+                lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) * 0.02)
+    return net
+
+
+def _zero_grad_observation_params(net) -> list[str]:
+    batch = _preset_batch(net)
+    net.train()
+    torch.manual_seed(0)
+    loss, _ = net(batch)
+    loss.backward()
+    # the observation side: everything that only matters through what the policy sees
+    obs = [(n, p) for n, p in net.named_parameters()
+           if n.startswith(("world.net.x_embedder", "world.net.blocks", "proprio_embed", "wrist_embed", "wrist_pos",
+                            "adapters")) and p.requires_grad]
+    assert len(obs) > 50
+    # with one pooled caption token the cross-attention's queries are never used (softmax over one key)
+    obs = [(n, p) for n, p in obs if "cross_attn.q_linear" not in n]
+    return [n for n, p in obs if p.grad is None or not bool(p.grad.abs().sum() > 0)]
+
+
+def test_preset_stage2_learns_from_observations_at_step_0():
+    """The tiny preset's defaults (open adapter gates, proprio token in the head) give every
+    observation-side parameter a gradient on the first step: the policy is not blind at init."""
+    net = _as_if_pretrained(_preset_net())
+    assert net.cfg.adapter.gate_init == 6.0 and net.cfg.head.state_dim == 4 and net.cfg.adapter.dropout == 0.0
+    dead = _zero_grad_observation_params(net)
+    assert dead == [], f"observation-side parameters with zero gradient at step 0: {dead[:10]}"
+
+
+def test_closed_gates_starve_the_observation_path():
+    """The Flamingo ablation (--gate-init 0): the action tokens are the same for every sample, so the
+    backbone, wrist embedder and adapters' attention get exactly zero gradient at step 0 (issue #15)."""
+    dead = _zero_grad_observation_params(_as_if_pretrained(_preset_net(gate_init=0.0)))
+    assert any(n.startswith("world.net.blocks") for n in dead)
+    assert any(n.startswith("wrist_embed") for n in dead)
+
+
+def test_head_reads_proprioception_directly():
+    net = _preset_net().eval()
+    batch = _preset_batch(net)
+    cond = torch.zeros(6, net.cfg.world.window.chunk, net.cfg.world.stdit.hidden_size)
+    k = torch.full((6,), 50)
+    x = torch.zeros(6, net.cfg.world.window.chunk, 4)
+    with torch.no_grad():
+        a = net.head.denoiser(x, k, cond, state=batch["state"])
+        b = net.head.denoiser(x, k, cond, state=batch["state"] + 1.0)
+    assert not torch.allclose(a, b)  # same action tokens, other proprio: other prediction
+    with pytest.raises(ValueError, match="proprioception"):
+        net.head.denoiser(x, k, cond)

@@ -126,6 +126,18 @@ def rotating_mask(a: np.ndarray, dims: Sequence[int] | None = (3, 4, 5), eps: fl
     return np.linalg.norm(a[:, list(dims)], axis=-1) > eps
 
 
+MSE_NORMALIZATION = "min-max to [-1, 1] over the training episodes' actions"  # one unit for every policy's MSE
+
+
+def minmax_normalizer(train_actions: np.ndarray):
+    """The offline tables' action normalisation, the same for every policy whatever it trained with
+    (VidMan's head diffuses min-max actions, BC regresses mean/std ones): x -> [-1, 1] per dim over
+    the training episodes' range; a constant dim maps to 0."""
+    lo, hi = np.min(train_actions, axis=0), np.max(train_actions, axis=0)
+    span = np.where(hi - lo > 1e-8, hi - lo, 1.0)
+    return lambda x: (2.0 * (np.asarray(x, dtype=np.float64) - lo) / span - 1.0)
+
+
 def action_mse(a_norm: np.ndarray, p_norm: np.ndarray) -> float:
     """Sum over dims of the squared error of normalised actions, mean over steps (no mask)."""
     a, p = _as_2d(a_norm, "a_norm"), _as_2d(p_norm, "p_norm")

@@ -299,7 +299,7 @@ def _videos(eval_dir: Path, ev: dict, out_dir: Path, max_videos: int, max_video_
 OFFLINE_ROWS = [  # (key, label, is a fraction)
     ("xyz_angle_avg", "avg of xyz and angle accuracy", True), ("xyz_accuracy", "xyz accuracy", True),
     ("angle_accuracy", "angle (direction) accuracy", True), ("rotation_accuracy", "rotation (Euler) angle accuracy", True),
-    ("gripper_accuracy", "gripper accuracy", True), ("mse", "MSE (normalised, summed over dims)", False),
+    ("gripper_accuracy", "gripper accuracy", True), ("mse", "MSE (actions min-max normalised to [-1, 1] over the training episodes, summed over dims)", False),
     ("num_steps", "steps", False), ("num_moving", "moving steps", False),
 ]
 

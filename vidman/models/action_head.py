@@ -50,11 +50,14 @@ class ActionHeadConfig:
     clip_sample: bool = True  # actions are normalised to ~[-1, 1], so clipping x0 there is safe
     timestep_spacing: str = "trailing"  # DDIM starts at k = L-1, where the input really is pure noise
     dropout: float = 0.1  # paper stage-2 dropout
+    state_dim: int = 0  # proprioception width fed to the head as one extra token (released code); 0 = none
 
     def __post_init__(self) -> None:
         for name in ("action_dim", "chunk", "cond_dim", "hidden", "depth", "heads", "train_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ActionHeadConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.state_dim < 0:
+            raise ValueError(f"ActionHeadConfig.state_dim must be >= 0, got {self.state_dim}")
         if self.hidden % self.heads:
             raise ValueError(f"ActionHeadConfig.hidden={self.hidden} is not divisible by heads={self.heads}")
         if not 1 <= self.inference_steps <= self.train_steps:
@@ -89,6 +92,9 @@ class ActionDenoiser(nn.Module):
     """Pure denoiser ``(noisy_actions, k, cond) -> prediction``: a tiny pre-norm transformer over h steps.
 
     Each of the h tokens is ``zero_linear(x_k[i]) + proj(cond[i]) + pos[i] + mlp(sinusoid(k))``.
+    With ``state_dim > 0`` one more token, ``linear(state) + mlp(sinusoid(k))``, goes first: the
+    proprioception reaches the head directly, as in the released code, instead of only as one key
+    among ~90 in each adapter. Its output is dropped.
     """
 
     def __init__(self, cfg: ActionHeadConfig) -> None:
@@ -98,6 +104,7 @@ class ActionDenoiser(nn.Module):
         self.cond_embed = nn.Linear(cfg.cond_dim, cfg.hidden)
         self.pos_embed = nn.Parameter(torch.zeros(1, cfg.chunk, cfg.hidden))
         self.step_embed = nn.Sequential(nn.Linear(cfg.hidden, cfg.hidden), nn.SiLU(), nn.Linear(cfg.hidden, cfg.hidden))
+        self.state_embed = nn.Linear(cfg.state_dim, cfg.hidden) if cfg.state_dim else None
         layer = nn.TransformerEncoderLayer(
             cfg.hidden, cfg.heads, dim_feedforward=4 * cfg.hidden, dropout=cfg.dropout,
             activation="gelu", batch_first=True, norm_first=True,
@@ -126,6 +133,7 @@ class ActionDenoiser(nn.Module):
         k: torch.Tensor,  # (B,) integer diffusion steps in [0, L)
         cond: torch.Tensor,  # (B, h, C_tok) V_action
         mask: torch.Tensor | None = None,  # (B, h) bool, True = valid step; padded steps are not attended to
+        state: torch.Tensor | None = None,  # (B, state_dim) normalised proprioception, when cfg.state_dim > 0
     ) -> torch.Tensor:
         cfg = self.cfg
         B, h, A = noisy_actions.shape
@@ -141,7 +149,14 @@ class ActionDenoiser(nn.Module):
         if mask is not None:
             # A row with no valid step would attend to nothing (NaN); its outputs are unused, so let it see all.
             pad = ~mask & mask.any(dim=1, keepdim=True)  # (B, h) True = ignore as key
-        x = self.blocks(x, src_key_padding_mask=pad)  # (B, h, D)
+        if self.state_embed is not None:
+            if state is None or state.shape != (B, cfg.state_dim):
+                got = None if state is None else tuple(state.shape)
+                raise ValueError(f"the action head takes proprioception of shape ({B}, {cfg.state_dim}), got {got}")
+            x = torch.cat([(self.state_embed(state.to(x.dtype)) + t)[:, None], x], dim=1)  # (B, 1+h, D)
+            if pad is not None:
+                pad = F.pad(pad, (1, 0), value=False)  # the state token is always attended to
+        x = self.blocks(x, src_key_padding_mask=pad)[:, -h:]  # (B, h, D)
         return self.out(self.norm_out(x))  # (B, h, A)
 
 
@@ -165,6 +180,7 @@ class DiffusionActionHead(nn.Module):
         cond: torch.Tensor,  # (B, h, C_tok)
         mask: torch.Tensor | None = None,  # (B, h) bool, True = valid step (not episode padding)
         generator: torch.Generator | None = None,  # fixes k and noise, for tests
+        state: torch.Tensor | None = None,  # (B, state_dim) proprioception, when cfg.state_dim > 0
     ) -> tuple[torch.Tensor, dict[str, float]]:
         B, h, A = actions.shape
         if mask is not None and mask.shape != (B, h):
@@ -173,7 +189,7 @@ class DiffusionActionHead(nn.Module):
         k = torch.randint(0, self.cfg.train_steps, (B,), generator=generator, device=generator.device if generator else None)
         k = k.to(actions.device)
         noisy = self.noise_scheduler.add_noise(actions, noise, k)  # (B, h, A)
-        pred = self.denoiser(noisy, k, cond, mask)  # (B, h, A)
+        pred = self.denoiser(noisy, k, cond, mask, state)  # (B, h, A)
         target = noise if self.cfg.prediction_type == "epsilon" else actions
         err = (pred - target).pow(2)  # (B, h, A)
         if mask is None:
@@ -191,6 +207,7 @@ class DiffusionActionHead(nn.Module):
         generator: torch.Generator | None = None,
         steps: int | None = None,  # default: cfg.inference_steps for DDIM, cfg.train_steps for DDPM
         scheduler: str = "ddim",  # "ddim" (deterministic, few steps) or "ddpm" (ancestral, L steps)
+        state: torch.Tensor | None = None,  # (B, state_dim) proprioception, when cfg.state_dim > 0
     ) -> torch.Tensor:
         """Denoise a chunk from pure noise. Run under the caller's no_grad / inference_mode."""
         if scheduler not in SAMPLERS:
@@ -207,6 +224,6 @@ class DiffusionActionHead(nn.Module):
         for t in sched.timesteps.tolist():
             # 3. predict (x0 or eps) at step t, 4. step to the previous noise level
             k = torch.full((B,), t, device=cond.device, dtype=torch.long)
-            out = self.denoiser(x, k, cond)  # (B, h, A)
+            out = self.denoiser(x, k, cond, state=state)  # (B, h, A)
             x = sched.step(out, t, x, generator=generator).prev_sample  # (B, h, A)
         return x  # (B, h, A) normalised actions

@@ -272,10 +272,17 @@ class MultiHeadCrossAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        p = self.attn_drop if self.training else 0.0
+        if cond.shape[1] == 1 and p == 0.0:
+            # One caption token (pooled MiniLM / CLIP): the softmax over a single key is 1 for every
+            # query (STDiT.prepare guarantees it is not masked), so the output is proj(v) for all
+            # tokens. Exact, and it skips q_linear and the attention on every token (~10% of a step).
+            c = x.shape[-1]
+            v = F.linear(cond, self.kv_linear.weight[c:], self.kv_linear.bias[c:])  # (B, 1, C)
+            return self.proj(v).expand(-1, x.shape[1], -1)  # (B, N, C)
         q = _heads(self.q_linear(x), self.num_heads)  # (B, h, N, d)
         k, v = (_heads(z, self.num_heads) for z in self.kv_linear(cond).chunk(2, dim=-1))  # (B, h, L, d)
         attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, L), True = attend
-        p = self.attn_drop if self.training else 0.0
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=p)
         return self.proj(rearrange(out, "b h n d -> b n (h d)"))  # (B, N, C)
 

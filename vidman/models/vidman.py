@@ -33,6 +33,7 @@ from vidman.io import atomic_dir, read_model_config
 from vidman.data.normalize import Normalizer
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
+from vidman.models.stdit import spatial_pos_embed
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_condition
 
 FORMAT = "vidman-policy/1"
@@ -67,9 +68,13 @@ class PolicyConfig:
         if self.wrist_patch == 0:
             self.wrist_patch = s.patch_size[1]
         if self.head is None:
-            self.head = ActionHeadConfig(action_dim=self.action_dim, chunk=w.chunk, cond_dim=s.hidden_size)
+            self.head = ActionHeadConfig(action_dim=self.action_dim, chunk=w.chunk, cond_dim=s.hidden_size,
+                                         state_dim=self.state_dim)
         if self.adapter is None:
             self.adapter = AdapterConfig(hidden_size=s.hidden_size, num_heads=s.num_heads)
+        if self.head.state_dim not in (0, self.state_dim):
+            raise ValueError(f"ActionHeadConfig.state_dim={self.head.state_dim} must be 0 (no proprio in the head) "
+                             f"or the policy's state_dim={self.state_dim}")
         if (self.head.action_dim, self.head.chunk, self.head.cond_dim) != (self.action_dim, w.chunk, s.hidden_size):
             raise ValueError(
                 f"ActionHeadConfig (action_dim, chunk, cond_dim)={(self.head.action_dim, self.head.chunk, self.head.cond_dim)} "
@@ -99,8 +104,11 @@ class VidManNet(nn.Module):
         self.action_queries = nn.Parameter(torch.randn(cfg.world.window.chunk, c) * 0.02)  # Q_action (h, C)
         self.proprio_embed = nn.Sequential(nn.Linear(cfg.state_dim, c), nn.SiLU(), nn.Linear(c, c))
         self.wrist_embed = nn.Conv2d(s.in_channels, c, kernel_size=cfg.wrist_patch, stride=cfg.wrist_patch)
-        n_wrist = s.input_size[1] // cfg.wrist_patch * (s.input_size[2] // cfg.wrist_patch)
-        self.wrist_pos = nn.Parameter(torch.zeros(max(len(cfg.world.window.wrist_cameras), 1), n_wrist, c))
+        gh, gw = s.input_size[1] // cfg.wrist_patch, s.input_size[2] // cfg.wrist_patch
+        # wrist tokens start with the backbone's 2D sin-cos positions (a zero table told the adapters
+        # nothing about where in the wrist image a token came from); learned from there
+        pos = spatial_pos_embed(c, gh, gw).float()  # (gh*gw, C)
+        self.wrist_pos = nn.Parameter(pos[None].repeat(max(len(cfg.world.window.wrist_cameras), 1), 1, 1))
         self.adapters = nn.ModuleList([GatedSelfAttentionAdapter(cfg.adapter) for _ in range(s.depth)])
         self.head = DiffusionActionHead(cfg.head)
         if cfg.freeze_backbone:
@@ -156,7 +164,7 @@ class VidManNet(nn.Module):
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         cond = self.action_tokens(batch)
-        loss, metrics = self.head.loss(batch["action"], cond, ~batch["action_is_pad"])
+        loss, metrics = self.head.loss(batch["action"], cond, ~batch["action_is_pad"], state=self._head_state(batch))
         if self.cfg.variant == "cotrain":
             video_loss, _ = self.world(batch)
             metrics["video_loss"] = float(video_loss.detach())
@@ -165,7 +173,11 @@ class VidManNet(nn.Module):
 
     def sample_actions(self, batch: dict, generator=None, steps=None, scheduler="ddim") -> torch.Tensor:
         """Normalised action chunk (B, h, A) for a batch of pre-encoded observations."""
-        return self.head.sample(self.action_tokens(batch, generator), generator=generator, steps=steps, scheduler=scheduler)
+        return self.head.sample(self.action_tokens(batch, generator), generator=generator, steps=steps, scheduler=scheduler,
+                                state=self._head_state(batch))
+
+    def _head_state(self, batch: dict) -> torch.Tensor | None:
+        return batch["state"] if self.cfg.head.state_dim else None
 
     def trainable_parameters(self) -> list[tuple[str, nn.Parameter]]:
         return [(n, p) for n, p in self.named_parameters() if p.requires_grad]

@@ -138,6 +138,10 @@ AXES: list[tuple[str, str, list[tuple[str, str, str]]]] = [
 NEEDS_FUTURE = "n/a (needs future frames)"
 
 
+CKPT_EVERY = 250  # stage-2 and BC checkpoints: the points of the learning curves (``vidman curves``)
+KEEP_CHECKPOINTS = 1000  # keep them all
+
+
 def resolve_variants(names: list[str] | str | None) -> list[str]:
     """Variant names in table order (aliases resolved, duplicates dropped); ``bc`` pulls in ``vidman``."""
     if names is None:
@@ -189,7 +193,7 @@ def finetune_kwargs(v: Variant, prof: Profile, seed: int, stage1: Path | None, v
     if v.kind == "bc":
         return None
     kw = dict(preset=prof.preset, batch_size=prof.batch_size, seed=seed, wrist_cameras=prof.wrist_cameras,
-              ckpt_every=250, **v.finetune)
+              ckpt_every=CKPT_EVERY, keep_checkpoints=KEEP_CHECKPOINTS, **v.finetune)
     if v.kind == "stage2_only":
         return {**kw, "vae": str(vae), "window": window_of(v, prof), "steps": prof.stage1_steps + prof.stage2_steps}
     return {**kw, "init": str(stage1), "steps": prof.stage2_steps}
@@ -208,7 +212,8 @@ def eval_offline_bc(run: str, seed: int = 0, batch_size: int = 256) -> dict:
     """Octo's offline metrics of a BC run on its held-out episodes (RUN_DIR/offline.json), as ``eval_offline``."""
     import torch
 
-    from vidman.evaluation.offline import GRIPPER_THRESHOLD_METAWORLD, offline_metrics, save_offline
+    from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
+                                           offline_metrics, save_offline)
     from vidman.training.bc import BCPolicy, BCSource, load_frame_data
 
     run = Path(run)
@@ -231,13 +236,13 @@ def eval_offline_bc(run: str, seed: int = 0, batch_size: int = 256) -> dict:
         b = source.batch(np.arange(i, min(i + batch_size, len(frames))))
         preds.append(policy.normalizer.unnormalize("action", policy.net.predict(b))[:, 0].numpy())
     gt, pred = data.action[torch.as_tensor(frames)].numpy(), np.concatenate(preds)
-    norm = lambda x: policy.normalizer.normalize("action", torch.as_tensor(x)).numpy()  # noqa: E731
     kw = dict(rotation_dims=None, gripper_index=-1, gripper_threshold=GRIPPER_THRESHOLD_METAWORLD)
     train_frames = np.setdiff1d(np.arange(len(data)), frames)
+    norm = minmax_normalizer(data.action[torch.as_tensor(train_frames)].numpy())  # the units of VidMan's rows
     mean_action = np.broadcast_to(data.action[torch.as_tensor(train_frames)].numpy().mean(0), gt.shape)
     result = {**offline_metrics(gt, pred, norm(gt), norm(pred), **kw),
               "baseline_mean_action": offline_metrics(gt, mean_action, norm(gt), norm(mean_action), **kw),
-              "episodes": eps.tolist(), "windows": int(len(frames))}
+              "episodes": eps.tolist(), "windows": int(len(frames)), "mse_normalization": MSE_NORMALIZATION}
     save_offline(run / "offline.json", result)
     return result
 
@@ -270,7 +275,7 @@ def _train_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phas
         m, n, s = v.window
         window = WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras, wrist_cameras=prof.wrist_cameras)
         train_bc([target], run, window=window, image_size=prof.size, seconds=ref["seconds"], batch_size=prof.batch_size,
-                 seed=seed, ckpt_every=250)
+                 seed=seed, ckpt_every=CKPT_EVERY, keep_checkpoints=KEEP_CHECKPOINTS)
         return {"run": str(run), "seconds": _train_seconds(run)}
     seconds = 0.0
     s1 = None
@@ -385,7 +390,7 @@ def fmt(stat: tuple[float, float, int] | None, digits: int = 2, scale: float = 1
 def table_rows(results: dict) -> list[dict]:
     """Header + one dict per table row (group headers have "group"); shared by markdown and HTML."""
     summary, tasks = results["variants"], results["tasks"]
-    header = ["variant", *[t.removesuffix("-v3") for t in tasks], "mean success", "offline MSE", "xyz acc %",
+    header = ["variant", *[t.removesuffix("-v3") for t in tasks], "mean success", "offline MSE (min-max actions)", "xyz acc %",
               "angle acc %", "train min", "paper"]
     rows: list[dict] = [{"header": header}]
     for axis, metric, entries in AXES:

@@ -192,7 +192,8 @@ def _write_grid(history: torch.Tensor, future: torch.Tensor, *preds: torch.Tenso
 
 def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_size: int = 64) -> dict:
     """Octo's offline metrics of a stage-2 run on held-out episodes, beside the dataset-mean baseline."""
-    from vidman.evaluation.offline import GRIPPER_THRESHOLD_METAWORLD, offline_metrics, save_offline
+    from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
+                                           offline_metrics, save_offline)
     from vidman.models.vidman import VidManPolicy
 
     run = _run_json(run_dir)
@@ -215,13 +216,14 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
             preds.append(policy.normalizer.unnormalize("action", act)[:, 0].numpy())
             gts.append(encoded.action[torch.as_tensor(frames[i : i + batch_size])].numpy())
     gt, pred = np.concatenate(gts), np.concatenate(preds)
-    norm = lambda x: policy.normalizer.normalize("action", torch.as_tensor(np.array(x))).numpy()  # noqa: E731
+    norm = minmax_normalizer(encoded.action[torch.as_tensor(train_frames)].numpy())
     kw = dict(rotation_dims=None if gt.shape[1] < 6 else (3, 4, 5), gripper_index=-1,
               gripper_threshold=GRIPPER_THRESHOLD_METAWORLD if gt.shape[1] == 4 else 0.5)
     metrics = offline_metrics(gt, pred, norm(gt), norm(pred), **kw)
     mean_action = np.broadcast_to(encoded.action[torch.as_tensor(train_frames)].numpy().mean(0), gt.shape)
     baseline = offline_metrics(gt, mean_action, norm(gt), norm(mean_action), **kw)
-    result = {**metrics, "baseline_mean_action": baseline, "episodes": eps.tolist(), "windows": int(len(frames))}
+    result = {**metrics, "baseline_mean_action": baseline, "episodes": eps.tolist(), "windows": int(len(frames)),
+              "mse_normalization": MSE_NORMALIZATION}
     first = frames[encoded.episode[frames] == eps[0]]
     n = len(first)
     save_offline(Path(run_dir) / "offline.json", _jsonable(result), gt[:n], pred[:n],

@@ -135,7 +135,7 @@ def budget_steps(step_seconds: float, seconds: float, minimum: int = PROBE_STEPS
 def train_bc(data: list[str], out: str | Path, window: WindowConfig | None = None, preset: str = "small",
              image_size: int = 64, steps: int | None = None, seconds: float | None = None, batch_size: int = 32,
              lr: float = 3e-4, seed: int = 0, text_encoder: str = "minilm", text_path: str | None = None,
-             val_every: int = 5, ckpt_every: int = 500, progress: bool = True) -> Path:
+             val_every: int = 5, ckpt_every: int = 500, progress: bool = True, keep_checkpoints: int = 2) -> Path:
     """Train the image BC baseline for ``steps`` steps or a wall-clock budget of ``seconds``.
 
     window: VidMan's window (m, s, chunk, cameras + wrist cameras); BC sees the m history frames of
@@ -159,7 +159,7 @@ def train_bc(data: list[str], out: str | Path, window: WindowConfig | None = Non
                               history=window.history, state_dim=encoded.state.shape[1], text_dim=source.text.shape[1],
                               action_dim=encoded.action.shape[1], chunk=window.chunk)
     tcfg = TrainConfig(steps=steps or PROBE_STEPS, batch_size=batch_size, lr=lr, warmup_steps=PROBE_STEPS, seed=seed,
-                       ckpt_every=ckpt_every, progress=progress)
+                       ckpt_every=ckpt_every, progress=progress, keep_checkpoints=keep_checkpoints)
     torch.manual_seed(seed)
     objective = BCObjective(BCPolicyNet(cfg))
     probe_seconds = 0.0

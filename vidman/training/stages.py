@@ -72,10 +72,16 @@ def _world_config(window: WindowConfig, preset, tokenizer, text, loss_frames: st
     with torch.inference_mode():
         lat = tokenizer.encode(torch.zeros(1, 3, preset.image_size, preset.image_size))  # (1, C, h, w)
     emb, _ = text.encode(["probe"])
-    overrides = {"patch_size": _patch_for(preset, lat.shape[2], lat.shape[3]), **preset.stdit_overrides}
-    stdit = stdit_config(preset.stdit, in_channels=lat.shape[1],
-                         input_size=(len(window.cameras) * window.num_frames, lat.shape[2], lat.shape[3]),
-                         caption_channels=emb.shape[2], model_max_length=emb.shape[1], **overrides)
+    return world_config_for(window, preset, tuple(lat.shape[1:]), tuple(emb.shape[1:]), loss_frames, prediction_type)
+
+
+def world_config_for(window: WindowConfig, preset, latent: tuple[int, int, int], text: tuple[int, int],
+                     loss_frames: str = "future", prediction_type: str = "epsilon") -> WorldModelConfig:
+    """The world model a preset (RunPreset) builds over (C, h, w) latents and (L, D) caption embeddings."""
+    c, h, w = latent
+    overrides = {"patch_size": _patch_for(preset, h, w), "dropout": preset.dropout, **preset.stdit_overrides}
+    stdit = stdit_config(preset.stdit, in_channels=c, input_size=(len(window.cameras) * window.num_frames, h, w),
+                         caption_channels=text[1], model_max_length=text[0], **overrides)
     return WorldModelConfig(stdit=stdit, window=window, loss_frames=loss_frames, prediction_type=prediction_type)
 
 
@@ -169,17 +175,40 @@ def load_world_model(run_or_model_dir: str | Path):
 
 # -- stage 2 -------------------------------------------------------------------------------------
 
+def stage2_policy_config(p, wcfg: WorldModelConfig, state_dim: int, action_dim: int, image_size: int,
+                         head_prediction: str = "sample", gate_init: float | None = None, head_state: bool = True,
+                         **policy_kw):
+    """The stage-2 PolicyConfig a preset ``p`` (RunPreset) gives on a world model: head width, dropout,
+    gate init; ``policy_kw`` sets PolicyConfig's switches (variant, future_input, freeze_backbone)."""
+    from vidman.models.action_head import ActionHeadConfig
+    from vidman.models.adapter import AdapterConfig
+    from vidman.models.vidman import PolicyConfig
+
+    s = wcfg.stdit
+    return PolicyConfig(
+        world=wcfg, state_dim=state_dim, action_dim=action_dim, image_size=image_size,
+        head=ActionHeadConfig(action_dim=action_dim, chunk=wcfg.window.chunk, cond_dim=s.hidden_size,
+                              hidden=p.head_hidden, prediction_type=head_prediction, dropout=p.dropout,
+                              state_dim=state_dim if head_state else 0),
+        adapter=AdapterConfig(hidden_size=s.hidden_size, num_heads=s.num_heads, dropout=p.dropout,
+                              gate_init=p.gate_init if gate_init is None else gate_init),
+        **policy_kw)
+
+
 def finetune(data: list[str], out: str, init: str | None = None, vae: str | None = None, preset: str = "tiny",
              steps: int | None = None, batch_size: int | None = None, seed: int = 0,
              window: WindowConfig | None = None, variant: str = "adapter", future_input: str = "noise",
-             freeze_backbone: bool = False, gate_init: float = 0.0, chunk: int | None = None,
+             freeze_backbone: bool = False, gate_init: float | None = None, chunk: int | None = None,
              wrist_cameras: tuple[str, ...] | None = None, text_path: str | None = None, val_every: int = 5,
-             head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True) -> Path:
-    """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given)."""
-    from vidman.models.action_head import ActionHeadConfig
-    from vidman.models.adapter import AdapterConfig
+             head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True,
+             schedule: str | None = None, head_state: bool = True, keep_checkpoints: int = 2) -> Path:
+    """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
+
+    ``gate_init`` and ``schedule`` (the LR after warm-up) default to the preset's; ``head_state``
+    also feeds the proprioception to the action head as a token (the released code's design);
+    ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves."""
     from vidman.models.vae import FrameTokenizer
-    from vidman.models.vidman import PolicyConfig, VidManNet, VidManPolicy
+    from vidman.models.vidman import VidManNet, VidManPolicy
 
     out = Path(out)
     p = run_preset(preset)
@@ -194,7 +223,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
             raise ValueError(f"stage-2 window {window} must keep stage 1's m, n, s and cameras ({base})")
         window = dataclasses.replace(window or base, wrist_cameras=tuple(wrist_cameras if wrist_cameras is not None else (window or base).wrist_cameras),
                                      chunk=chunk or (window or base).chunk)
-        wcfg = dataclasses.replace(world.cfg, window=window)
+        # stage 2 trains with the preset's dropout, whatever stage 1 used
+        wcfg = dataclasses.replace(world.cfg, window=window, stdit=dataclasses.replace(world.cfg.stdit, dropout=p.dropout))
     else:
         if not vae:
             raise ValueError("finetune without --init (no video pretraining) needs --vae")
@@ -210,17 +240,14 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     train_eps, val_eps = split_episodes(encoded, val_every)
     train_frames = encoded.frames_of(train_eps)
     normalizer = Normalizer(action_stats(encoded, train_frames), NORMALIZATION)
-    s = wcfg.stdit
-    pcfg = PolicyConfig(
-        world=wcfg, state_dim=encoded.state.shape[1], action_dim=encoded.action.shape[1], image_size=image_size,
-        head=ActionHeadConfig(action_dim=encoded.action.shape[1], chunk=window.chunk, cond_dim=s.hidden_size,
-                              hidden=p.head_hidden, prediction_type=head_prediction),
-        adapter=AdapterConfig(hidden_size=s.hidden_size, num_heads=s.num_heads, gate_init=gate_init),
-        variant=variant, future_input=future_input, freeze_backbone=freeze_backbone)
+    pcfg = stage2_policy_config(p, wcfg, encoded.state.shape[1], encoded.action.shape[1], image_size,
+                                head_prediction=head_prediction, gate_init=gate_init, head_state=head_state,
+                                variant=variant, future_input=future_input, freeze_backbone=freeze_backbone)
     tcfg = TrainConfig(steps=steps or p.stage2_steps, batch_size=batch_size or p.batch_size, lr=p.stage2_lr,
-                       schedule="inverse_sqrt", warmup_steps=min(p.warmup_steps, max((steps or p.stage2_steps) // 10, 1)),
+                       schedule=schedule or p.stage2_schedule,
+                       warmup_steps=min(p.warmup_steps, max((steps or p.stage2_steps) // 10, 1)),
                        seed=seed, ckpt_every=ckpt_every, grad_accum=p.grad_accum, ema_decay=p.ema_decay,
-                       progress=progress)
+                       progress=progress, keep_checkpoints=keep_checkpoints)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist())
     torch.manual_seed(seed)

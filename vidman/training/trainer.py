@@ -47,7 +47,7 @@ class TrainConfig:
     log_every: int = 10  # steps between metrics.jsonl / TensorBoard rows
     ckpt_every: int = 500  # steps between checkpoints (a final one is always written)
     keep_checkpoints: int = 2  # older checkpoints are deleted
-    mixed_precision: str = "auto"  # "auto" (bf16 on CUDA, fp32 on CPU), "no", "bf16"
+    mixed_precision: str = "auto"  # "auto" (bf16 on CUDA and on CPUs with AMX, else fp32), "no", "bf16"
     wandb: bool = False  # also log to Weights & Biases when installed
     progress: bool = True  # show a progress bar with loss and ETA
 
@@ -102,14 +102,30 @@ class EMA:
     @torch.no_grad()
     def update(self, named_params: dict[str, torch.Tensor], step: int) -> None:
         d = min(self.decay, (1 + step) / (10 + step))  # warm-up of the decay, as in DiT/Open-Sora
-        for k, p in named_params.items():
-            self.shadow[k].lerp_(p.detach().float(), 1 - d)
+        keys = list(named_params)
+        # one fused call instead of one lerp per tensor (the per-tensor loop was ~2% of a tiny step)
+        torch._foreach_lerp_([self.shadow[k] for k in keys], [named_params[k].detach().float() for k in keys], 1 - d)
 
     def copy_to(self, model: nn.Module) -> None:
         own = dict(model.named_parameters())
         with torch.no_grad():
             for k, v in self.shadow.items():
                 own[k].copy_(v.to(own[k].dtype))
+
+
+def resolve_mixed_precision(mode: str) -> str:
+    """"auto": bf16 autocast on CUDA, and on CPUs whose AMX tiles run bf16 matmuls (~3.5x an fp32
+    matmul of a tiny-preset layer on one core: benchmarks/stage2_step.py); fp32 elsewhere, where
+    bf16 would be emulated. Master weights, gradients, optimizer state and EMA stay fp32 either way."""
+    if mode != "auto":
+        return mode
+    if torch.cuda.is_available():
+        return "bf16"
+    try:
+        amx = bool(torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # a torch without the probe
+        amx = False
+    return "bf16" if amx else "no"
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
@@ -159,9 +175,7 @@ def train(
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    mp = cfg.mixed_precision
-    if mp == "auto":
-        mp = "bf16" if torch.cuda.is_available() else "no"
+    mp = resolve_mixed_precision(cfg.mixed_precision)
     acc = Accelerator(cpu=not torch.cuda.is_available(), mixed_precision=mp)
     named = params if params is not None else [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
@@ -170,7 +184,7 @@ def train(
     no_decay = [p for n, p in named if not (p.ndim >= 2 and "embedding" not in n and "gate" not in n)]
     optimizer = torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr, betas=cfg.betas,
+        lr=cfg.lr, betas=cfg.betas, foreach=True,  # fused per-group updates (on CPU the default is a Python loop per tensor)
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(s, cfg) / cfg.lr)
     start = 0
