@@ -180,15 +180,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--server", default=None, help="ws://host:port: evaluate the policy behind a vidman/openpi server")
     p.add_argument("--api-key", default=None)
     p.add_argument("--out", default=None, help="default RUN_DIR/eval")
+    p.add_argument("--checkpoint", type=int, default=None,
+                   help="evaluate the kept checkpoint of this step (its EMA weights) instead of the final model; "
+                        "results go to RUN_DIR/curve/step-XXXXXXX")
     p = ev.add_parser("offline", help="Octo's offline action metrics on held-out episodes")
     p.add_argument("run_dir")
     p.add_argument("--data", nargs="+", default=None, help="default: the run's data")
     p.add_argument("--episodes", type=_ints, default=None, help="default: the run's held-out episodes")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint", type=int, default=None, help="as for `eval metaworld`")
+
+    p = sub.add_parser("curves", help="learning curves from kept checkpoints: success and offline xyz accuracy "
+                                      "against steps and wall-clock")
+    p.add_argument("runs", nargs="+", help="LABEL=RUN_DIR (stage-2 or BC runs); runs sharing a label are averaged")
+    p.add_argument("--out", required=True, help="directory for curves.json and curves.png")
+    p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=True,
+                   help="also score closed-loop success at each checkpoint (the expensive part)")
+    p.add_argument("--episodes-per-task", type=int, default=10)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--max-steps", type=int, default=300)
+    p.add_argument("--every", type=int, default=1, help="score every N-th kept checkpoint (the last always)")
 
     p = sub.add_parser("report", help="one self-contained HTML page for a run")
     p.add_argument("run_dir")
     p.add_argument("--compare", nargs="*", default=(), help="LABEL=RUN_DIR runs to show beside it")
+    p.add_argument("--curves", default=None, help="a `vidman curves --out` directory to show as learning curves")
 
     p = sub.add_parser("serve", help="openpi-compatible websocket policy server")
     p.add_argument("run_dir")
@@ -254,20 +270,35 @@ def _run(a) -> int:
         print(json.dumps(predict_video(a.run_dir, a.data, a.episodes, a.samples, a.steps, a.guidance, a.seed, a.out,
                                        a.fid_weights, a.fvd_weights), indent=2))
     elif a.cmd == "eval" and a.ecmd == "metaworld":
-        from vidman.pipelines.steps import eval_metaworld
+        from vidman.pipelines.steps import checkpoint_run, eval_metaworld
 
+        if a.checkpoint is not None:
+            a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
         res = eval_metaworld(a.run_dir, a.tasks, a.episodes_per_task, a.seed, a.workers, a.max_steps,
                              a.videos_per_task, a.server, a.api_key, a.out)
         print(json.dumps({"tasks": res["tasks"], "mean_success": res["mean_success"], **({"groups": res["groups"]} if "groups" in res else {})}, indent=2))
     elif a.cmd == "eval" and a.ecmd == "offline":
-        from vidman.pipelines.steps import eval_offline
+        from vidman.pipelines.steps import checkpoint_run, eval_offline
 
+        if a.checkpoint is not None:
+            a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
         print(json.dumps(eval_offline(a.run_dir, a.data, a.episodes, a.seed), indent=2))
+    elif a.cmd == "curves":
+        from vidman.pipelines.curves import learning_curves
+
+        runs = []
+        for r in a.runs:
+            if "=" not in r:
+                raise ValueError(f"curves: {r!r} is not LABEL=RUN_DIR")
+            runs.append(tuple(r.split("=", 1)))
+        res = learning_curves(runs, a.out, a.closed_loop, a.episodes_per_task, a.workers, a.max_steps, a.every)
+        print(json.dumps(res["curves"], indent=2))
+        print(f"figure: {Path(a.out) / 'curves.png'}")
     elif a.cmd == "report":
         from vidman.evaluation.report import build_report
 
         compare = dict(c.split("=", 1) for c in a.compare) if a.compare else None
-        print(build_report(a.run_dir, compare=compare))
+        print(build_report(a.run_dir, compare=compare, curves=a.curves))
     elif a.cmd == "serve":
         from vidman.serving.server import serve
 

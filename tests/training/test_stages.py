@@ -110,3 +110,47 @@ def test_a_latent_grid_the_token_grid_does_not_divide_is_refused():
     assert _patch_for(run_preset("tiny"), 8, 8) == (1, 2, 2) and _patch_for(run_preset("paper"), 32, 32) == (1, 2, 2)
     with pytest.raises(ValueError, match="6x6 latents do not divide into the preset's 4x4 token grid"):
         _patch_for(run_preset("tiny"), 6, 6)
+
+
+def test_a_kept_checkpoint_evaluates_as_a_run(data, tmp_path):
+    """Learning curves: `--checkpoint STEP` gives a run directory whose policy has that step's EMA weights."""
+    from vidman.pipelines.steps import checkpoint_run
+
+    root, vae = data
+    s2 = finetune([str(root)], tmp_path / "s2", vae=str(vae), steps=4, batch_size=4, ckpt_every=2, keep_checkpoints=10,
+                  progress=False)
+    run2 = checkpoint_run(s2, 2)
+    ema2 = load_file(s2 / "checkpoints" / "step-0000002" / "ema.safetensors")
+    got = load_file(run2 / "model" / "model.safetensors")
+    assert got.keys() == load_file(s2 / "model" / "model.safetensors").keys()
+    assert all((got[k] == v).all() for k, v in ema2.items())
+    final = load_file(s2 / "model" / "model.safetensors")
+    assert any(not (got[k] == final[k]).all() for k in ema2)  # step 2 is not the final (step 4) model
+    assert json.loads((run2 / "run.json").read_text())["checkpoint"] == 2
+    off = eval_offline(str(run2))
+    assert (run2 / "offline.json").exists() and off["mse_normalization"].startswith("min-max")
+    with pytest.raises(FileNotFoundError, match=r"kept steps: \[2, 4\]"):
+        checkpoint_run(s2, 3)
+
+
+def test_learning_curves_from_kept_checkpoints(data, tmp_path):
+    from vidman.evaluation.report import build_report
+    from vidman.pipelines.curves import learning_curves, wallclock
+
+    root, vae = data
+    runs = [("scratch", finetune([str(root)], tmp_path / f"s{seed}", vae=str(vae), steps=4, batch_size=4, seed=seed,
+                                 ckpt_every=2, keep_checkpoints=10, progress=False)) for seed in (0, 1)]
+    res = learning_curves(runs, tmp_path / "curves", closed_loop=False)
+    pts = res["curves"]["scratch"]
+    assert [p["step"] for p in pts] == [2, 4] and all(p["seeds"] == 2 for p in pts)
+    assert pts[0]["seconds"] < pts[1]["seconds"] and pts[0]["success"] is None
+    assert all(0 <= p["xyz_accuracy"] <= 1 and p["xyz_accuracy_std"] is not None for p in pts)
+    assert (tmp_path / "curves" / "curves.png").stat().st_size > 10_000
+    html = build_report(runs[0][1], curves=tmp_path / "curves").read_text()
+    assert "Learning curves" in html and "data:image/png;base64" in html
+    # a resumed run's clock restarts; its segments are chained
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "run.json").write_text(json.dumps({"init": None}))
+    (tmp_path / "r" / "metrics.jsonl").write_text("".join(json.dumps({"step": s, "time": t}) + "\n"
+                                                          for s, t in ((10, 5.0), (20, 10.0), (30, 4.0))))
+    assert wallclock(tmp_path / "r") == {0: 0.0, 10: 5.0, 20: 10.0, 30: 14.0}

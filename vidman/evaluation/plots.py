@@ -154,3 +154,35 @@ def filmstrip(frames: np.ndarray, out_png: str | Path, every: int = 1, max_frame
 
 
 __all__ = ["read_metrics_jsonl", "smooth", "plot_loss_curves", "plot_action_dims", "plot_success_bars", "filmstrip"]
+
+
+def plot_learning_curves(curves: Mapping[str, Sequence[Mapping]], out_png: str | Path) -> Path:
+    """Success and offline xyz accuracy against optimizer steps and against training wall-clock.
+
+    ``curves``: label -> points ``{"step", "seconds", "success" (mean, or None), "success_std",
+    "xyz_accuracy", "xyz_accuracy_std", "seeds"}``, as ``vidman.pipelines.curves`` writes them."""
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharey="row")
+    for label, pts in curves.items():
+        pts = sorted(pts, key=lambda p: p["seconds"])
+        for row, key in enumerate(("success", "xyz_accuracy")):
+            have = [p for p in pts if p.get(key) is not None]
+            if not have:
+                continue
+            y = np.array([p[key] for p in have], dtype=float)
+            err = np.array([p.get(f"{key}_std") or 0.0 for p in have], dtype=float)
+            for col, xkey in enumerate(("step", "seconds")):
+                x = np.array([p[xkey] for p in have], dtype=float) / (60.0 if xkey == "seconds" else 1.0)
+                ax = axes[row, col]
+                line, = ax.plot(x, y, marker="o", label=label)
+                if err.any():
+                    ax.fill_between(x, y - err, y + err, color=line.get_color(), alpha=0.15)
+    for col, xl in enumerate(("optimizer steps (two-stage: stage 2 only)", "training wall-clock, min (two-stage: stage 1 + stage 2)")):
+        axes[1, col].set_xlabel(xl)
+    axes[0, 0].set_ylabel("closed-loop success (held-out configs)")
+    axes[1, 0].set_ylabel("offline xyz accuracy (held-out demos)")
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+        ax.set_ylim(-0.02, 1.02)
+    axes[0, 0].legend(fontsize=8, loc="lower right")
+    fig.suptitle("Learning curves (mean over seeds; band = std)")
+    return _finish(fig, out_png)

@@ -176,6 +176,24 @@ def _section(anchor: str, title: str, body: str) -> str:
     return f'<section id="{anchor}"><h2>{_e(title)}</h2>{body}</section>'
 
 
+def _learning_curves_section(curves_dir: Path) -> str:
+    data = _load_json(curves_dir / "curves.json")
+    if data is None or not (curves_dir / "curves.png").is_file():
+        return f'<section id="learning"><h2>Learning curves</h2>{_na(f"curves in {curves_dir}", "curves.json")}</section>'
+    rows = []
+    for label, pts in data["curves"].items():
+        for p in pts:
+            sd = lambda k: "" if p.get(f"{k}_std") is None else f" ± {p[f'{k}_std']:.2f}"  # noqa: E731
+            rows.append([label, str(p["step"]), f"{p['seconds'] / 60:.1f}",
+                         "n/a" if p["success"] is None else f"{p['success']:.2f}{sd('success')}",
+                         "n/a" if p["xyz_accuracy"] is None else f"{p['xyz_accuracy']:.2f}{sd('xyz_accuracy')}",
+                         str(p["seeds"])])
+    return ('<section id="learning"><h2>Learning curves</h2>'
+            + _img(curves_dir / "curves.png", "success and offline xyz accuracy at each kept checkpoint, "
+                   "against steps and training wall-clock")
+            + _table(["run", "step", "wall-clock (min)", "success", "xyz accuracy", "seeds"], rows) + "</section>")
+
+
 def _curves_section(runs: dict[str, Path], run_json: dict | None, out_dir: Path) -> str:
     sources: dict[str, Path] = {}
     notes = []
@@ -411,11 +429,13 @@ def build_report(
     compare: Mapping[str, str | Path] | None = None,
     max_videos: int = 4,
     max_video_bytes: int = 8_000_000,
+    curves: str | Path | None = None,
 ) -> Path:
     """Write the run's report (default ``run_dir/report/index.html``) and return the HTML path.
 
     compare: {label: run_dir} of other runs whose success, offline metrics and loss curves are
     shown beside this run's. max_videos / max_video_bytes bound the embedded rollout videos.
+    curves: a ``vidman curves`` output directory (curves.json + curves.png) to show as learning curves.
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -434,6 +454,7 @@ def build_report(
     code = (run_json or {}).get("code_version", "unknown")
     sections = [
         _curves_section(runs, run_json, out),
+        *([_learning_curves_section(Path(curves))] if curves else []),
         _eval_section(runs, out, max_videos, max_video_bytes),
         _offline_section(runs, out),
         _video_pred_section(_video_pred_run(run_dir, run_json)),

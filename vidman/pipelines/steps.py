@@ -22,6 +22,48 @@ def _run_json(run_dir: str | Path) -> dict:
     return json.loads(path.read_text())
 
 
+def checkpoint_run(run_dir: str | Path, step: int) -> Path:
+    """A run directory whose policy is the run's checkpoint at ``step`` (its EMA weights, as the final
+    export uses): RUN/curve/step-XXXXXXX with run.json and model/ (the final export's VAE,
+    normaliser and text cache, the checkpoint's weights). Every evaluation of a run then works on it
+    unchanged; learning curves evaluate one per kept checkpoint."""
+    from safetensors.torch import load_file, save_file
+
+    from vidman.io import atomic_dir
+
+    run_dir = Path(run_dir)
+    ckpt = run_dir / "checkpoints" / f"step-{int(step):07d}"
+    if not (ckpt / "state.json").exists():
+        kept = sorted(int(c.name.split("-")[1]) for c in (run_dir / "checkpoints").glob("step-[0-9]*")
+                      if (c / "state.json").exists())
+        raise FileNotFoundError(f"{ckpt}: no such checkpoint; kept steps: {kept or 'none'} "
+                                "(train with --keep-checkpoints N to keep more)")
+    out = run_dir / "curve" / ckpt.name
+    if (out / "model" / "model.safetensors").exists():
+        return out
+    export = load_file(run_dir / "model" / "model.safetensors")
+    weights = load_file(ckpt / "model.safetensors")
+    if (ckpt / "ema.safetensors").exists():
+        weights.update(load_file(ckpt / "ema.safetensors"))
+    # the trainer saw the network itself (VidMan) or a wrapper around it (BC's objective: "net." keys)
+    prefix = next((p for p in ("", "net.") if all(p + k in weights for k in export)), None)
+    if prefix is None:
+        missing = sorted(k for k in export if k not in weights and "net." + k not in weights)[:5]
+        raise ValueError(f"{ckpt}: its weights do not match the export in {run_dir / 'model'} (missing {missing})")
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_dir(out / "model") as tmp:
+        for f in (run_dir / "model").iterdir():
+            if f.name != "model.safetensors":
+                (tmp / f.name).symlink_to(f.resolve())
+        save_file({k: weights[prefix + k].contiguous() for k in export}, tmp / "model.safetensors")
+    info = _run_json(run_dir)
+    save_json(out / "run.json", {**info, "checkpoint": int(step), "of_run": str(run_dir.resolve())})
+    for f in ("train_result.json", "metrics.jsonl"):
+        if (run_dir / f).exists() and not (out / f).exists():
+            (out / f).symlink_to((run_dir / f).resolve())
+    return out
+
+
 def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64, steps: int = 1500,
                          batch_size: int = 32, seed: int = 0, max_frames: int = 20000, progress: bool = True,
                          lr: float = 1e-3, latent_channels: int = 4,

@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# The stage-2 study of docs/results/stage2.md (issue #15), on a 2-core CPU: two processes of one
+# torch thread each, resumable (re-run the same command after an interrupt).
+#   A: VidMan (two-stage) and image BC at VidMan's wall-clock, 3 seeds      (vidman ablate)
+#   B: stage 2 from scratch and no_adapter, seed 0; then the mechanism runs (gates closed, no proprio
+#      token in the head, the paper's inverse-sqrt LR) from A's seed-0 stage 1, each 1200 steps
+# Both reuse one quickstart data directory (demos, pretraining videos, VAE): Q=a `vidman quickstart`
+# output, or the data phases of one.
+#   bash scripts/stage2_study.sh Q OUT
+set -euo pipefail
+Q=$(realpath "$1"); OUT=$(realpath -m "$2")
+V=$(cd "$(dirname "$0")/.." && pwd)/.venv/bin
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
+for d in A B; do
+  mkdir -p "$OUT/$d/data"
+  ln -sfn "$Q/data/target" "$OUT/$d/data/target"; ln -sfn "$Q/data/pretrain" "$OUT/$d/data/pretrain"; ln -sfn "$Q/vae" "$OUT/$d/vae"
+  [ -f "$OUT/$d/phases.json" ] || "$V/python" - "$Q/phases.json" "$OUT/$d/phases.json" <<'PY'
+import json, sys
+done = json.load(open(sys.argv[1]))
+json.dump({k: v for k, v in done.items() if k in ("collect target demos", "collect pretraining videos", "train VAE")},
+          open(sys.argv[2], "w"), indent=2)
+PY
+done
+ln -sfn "$OUT/A/stage1" "$OUT/B/stage1"
+
+"$V/vidman" ablate --out "$OUT/A" --budget quick --variants vidman,bc --seeds 3 --workers 1 > "$OUT/A.log" 2>&1 &
+(
+  "$V/vidman" ablate --out "$OUT/B" --budget quick --variants stage2_only --seeds 1 --workers 1
+  S1="$OUT/A/stage1/m2n2s3/seed0"
+  while [ ! -f "$S1/model/config.json" ]; do sleep 30; done
+  "$V/python" - "$OUT/A/phases.json" "$OUT/B/phases.json" <<'PY'
+import json, sys
+a, b = (json.load(open(p)) for p in sys.argv[1:])
+b.update({k: v for k, v in a.items() if k.startswith("stage 1 ")})  # A's stage 1, shared through the symlink
+json.dump(b, open(sys.argv[2], "w"), indent=2)
+PY
+  "$V/vidman" ablate --out "$OUT/B" --budget quick --variants no_adapter --seeds 1 --workers 1
+  for m in "gates_closed --gate-init 0" "no_head_state --no-head-state" "inverse_sqrt --schedule inverse_sqrt"; do
+    set -- $m; name=$1; shift
+    R="$OUT/B/mechanism/$name"
+    [ -f "$R/eval/eval.json" ] && continue
+    "$V/vidman" finetune --init "$S1" --data "$Q/data/target" --out "$R" --steps 1200 --seed 0 --batch-size 32 \
+      --wrist-cameras gripperPOV --ckpt-every 250 --keep-checkpoints 1000 "$@"
+    "$V/vidman" eval offline "$R" --seed 0
+    "$V/vidman" eval metaworld "$R" --episodes-per-task 10 --seed 0 --workers 1 --max-steps 300
+  done
+) > "$OUT/B.log" 2>&1 &
+wait

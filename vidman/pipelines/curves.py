@@ -1,0 +1,106 @@
+"""``vidman curves``: learning curves of trained runs, from their kept checkpoints.
+
+Each run's checkpoints (``--keep-checkpoints``) are turned into runs of their own
+(``steps.checkpoint_run``) and scored like a final model: Octo's offline metrics on the held-out
+demos and, optionally, closed-loop success on held-out configurations. Runs that share a label
+(``VidMan=A/seed0 VidMan=A/seed1``) are averaged per step. The x axes are optimizer steps and
+training wall-clock; a two-stage run's clock starts with its stage-1 training time, and BC's
+includes its timing probe. Results are cached in each checkpoint's run, so a re-run resumes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from vidman.io import save_json
+from vidman.pipelines.steps import checkpoint_run, eval_metaworld, eval_offline
+
+
+def kept_steps(run_dir: str | Path) -> list[int]:
+    ckpts = Path(run_dir) / "checkpoints"
+    return sorted(int(c.name.split("-")[1]) for c in ckpts.glob("step-[0-9]*") if (c / "state.json").exists())
+
+
+def wallclock(run_dir: str | Path) -> dict[int, float]:
+    """Training seconds at each logged step of a run (a resumed run's clock restarts: its segments are
+    chained), plus the stage-1 run's training seconds for a two-stage run."""
+    run_dir = Path(run_dir)
+    info = json.loads((run_dir / "run.json").read_text())
+    offset = 0.0
+    if info.get("init"):
+        offset = float(json.loads((Path(info["init"]) / "train_result.json").read_text())["seconds"])
+    out, prev = {0: offset}, 0.0  # step 0: the clock's start
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        if row["time"] < prev:  # a new training process (resume, or BC's probe then the budgeted run)
+            offset += prev
+        prev = row["time"]
+        out[int(row["step"])] = offset + row["time"]
+    return out
+
+
+def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: int, seed: int, max_steps: int) -> dict:
+    from vidman.pipelines.ablate import eval_closed_loop_bc, eval_offline_bc
+
+    bc = json.loads((run_dir / "run.json").read_text())["stage"] == "bc"
+    run = checkpoint_run(run_dir, step)
+    off_file = run / "offline.json"
+    off = json.loads(off_file.read_text()) if off_file.exists() else (eval_offline_bc if bc else eval_offline)(str(run), seed=seed)
+    success = None
+    if closed_loop:
+        ev_file = run / "eval" / "eval.json"
+        if ev_file.exists():
+            ev = json.loads(ev_file.read_text())
+        else:
+            collection = json.loads((Path(json.loads((run / "run.json").read_text())["data"][0]) / "meta" /
+                                     "vidman_collection.json").read_text())
+            tasks = collection["tasks"]
+            ev = (eval_closed_loop_bc(str(run), tasks, episodes, seed, workers, max_steps) if bc else
+                  eval_metaworld(str(run), ",".join(tasks), episodes, seed, workers, max_steps))
+        success = float(ev["mean_success"])
+    return {"xyz_accuracy": off.get("xyz_accuracy"), "mse": off.get("mse"), "success": success}
+
+
+def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: bool = True, episodes: int = 10,
+                    workers: int = 2, max_steps: int = 300, every: int = 1) -> dict:
+    """Score every ``every``-th kept checkpoint (and the last) of each (label, run_dir); write
+    OUT/curves.{json,png}. The evaluation seed is each run's training seed."""
+    from vidman.evaluation.plots import plot_learning_curves
+
+    out = Path(out)
+    per_label: dict[str, dict[int, list[dict]]] = {}
+    for label, run_dir in runs:
+        run_dir = Path(run_dir)
+        steps = kept_steps(run_dir)
+        if not steps:
+            raise FileNotFoundError(f"{run_dir}: no kept checkpoints to draw a curve from")
+        steps = sorted(set(steps[every - 1 :: every]) | {steps[-1]})
+        seed = int(json.loads((run_dir / "run.json").read_text())["config"]["train"]["seed"])
+        clock = wallclock(run_dir)
+        logged = np.array(sorted(clock))
+        for step in steps:
+            # checkpoints of the CLI's runs fall on logged steps; others are interpolated between them
+            seconds = clock.get(step, float(np.interp(step, logged, [clock[s] for s in logged])))
+            rec = {"run": str(run_dir), "step": step, "seconds": seconds,
+                   **_score(run_dir, step, closed_loop, episodes, workers, seed, max_steps)}
+            per_label.setdefault(label, {}).setdefault(step, []).append(rec)
+    curves = {}
+    for label, by_step in per_label.items():
+        pts = []
+        for step, recs in sorted(by_step.items()):
+            pt = {"step": step, "seeds": len(recs), "seconds": float(np.mean([r["seconds"] for r in recs]))}
+            for key in ("success", "xyz_accuracy", "mse"):
+                vals = [r[key] for r in recs if r[key] is not None]
+                pt[key] = float(np.mean(vals)) if vals else None
+                pt[f"{key}_std"] = float(np.std(vals)) if len(vals) > 1 else None
+            pts.append(pt)
+        curves[label] = pts
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"curves": curves, "runs": [[label, str(r)] for label, r in runs], "episodes_per_task": episodes,
+              "closed_loop": closed_loop, "records": per_label}
+    save_json(out / "curves.json", result)
+    plot_learning_curves(curves, out / "curves.png")
+    return result
