@@ -3,7 +3,7 @@
 # torch thread each, resumable (re-run the same command after an interrupt).
 #   A: VidMan (two-stage) and image BC at VidMan's wall-clock, 3 seeds      (vidman ablate)
 #   B: stage 2 from scratch and no_adapter, seed 0; then the mechanism runs (gates closed, no proprio
-#      token in the head, the paper's inverse-sqrt LR) from A's seed-0 stage 1, each 1200 steps
+#      token in the head, the paper's inverse-sqrt LR, wrist history frames) from A's seed-0 stage 1, 1200 steps each
 # Both reuse one quickstart data directory (demos, pretraining videos, VAE): Q=a `vidman quickstart`
 # output, or the data phases of one.
 #   bash scripts/stage2_study.sh Q OUT
@@ -35,7 +35,7 @@ b.update({k: v for k, v in a.items() if k.startswith("stage 1 ")})  # A's stage 
 json.dump(b, open(sys.argv[2], "w"), indent=2)
 PY
   "$V/vidman" ablate --out "$OUT/B" --budget quick --variants no_adapter --seeds 1 --workers 1
-  for m in "gates_closed --gate-init 0" "no_head_state --no-head-state" "inverse_sqrt --schedule inverse_sqrt"; do
+  for m in "gates_closed --gate-init 0" "no_head_state --no-head-state" "inverse_sqrt --schedule inverse_sqrt" "wrist_history --wrist-history"; do
     set -- $m; name=$1; shift
     R="$OUT/B/mechanism/$name"
     [ -f "$R/eval/eval.json" ] && continue

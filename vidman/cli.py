@@ -149,6 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage-2 LR after warm-up (default: the preset's; tiny/small constant, paper inverse_sqrt)")
     p.add_argument("--head-state", action=argparse.BooleanOptionalAction, default=True,
                    help="feed proprioception to the action head as a token, besides the adapters (released code)")
+    p.add_argument("--wrist-history", action="store_true",
+                   help="wrist-camera tokens of the m history frames too, not only of the current frame")
     p.add_argument("--keep-checkpoints", type=int, default=2,
                    help="checkpoints to keep (more for learning curves: `vidman eval ... --checkpoint STEP`)")
     p.add_argument("--wrist-cameras", type=_csv, default=None, help="extra stage-2 cameras, e.g. gripperPOV")
@@ -262,7 +264,7 @@ def _run(a) -> int:
         finetune(a.data, a.out, a.init, vae, a.preset, a.steps, a.batch_size, a.seed, _window(a), a.variant,
                  a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
                  a.val_every, a.head_prediction, a.ckpt_every, schedule=a.schedule, head_state=a.head_state,
-                 keep_checkpoints=a.keep_checkpoints)
+                 keep_checkpoints=a.keep_checkpoints, wrist_history=a.wrist_history)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.pipelines.steps import predict_video

@@ -1,4 +1,5 @@
 import numpy as np
+import torch
 import pytest
 
 from vidman.models.vidman import VidManPolicy
@@ -52,3 +53,17 @@ def test_temporal_ensemble_runs():
     pol.reset()
     out = [pol.select_action(random_obs(seed=t)) for t in range(5)]
     assert all(np.isfinite(a).all() and a.shape == (4,) for a in out)
+
+
+def test_wrist_history_reads_the_history_frames_of_the_wrist_camera_once():
+    pol = tiny_policy(wrist_history=True)
+    assert pol.net.wrist_pos.shape[0] == 2  # one camera x m = 2 history frames
+    obs = [random_obs(seed=t) for t in range(7)]
+    hist = pol.new_history()
+    batches = [pol.observation_batch(obs[t], hist) for t in (0, 3, 6)]  # queries every s = 3 steps
+    assert batches[-1]["wrist"].shape[:2] == (1, 2)
+    # the older wrist frame of the query at t = 6 is the current wrist frame of the query at t = 3
+    assert torch.equal(batches[-1]["wrist"][0, 0], batches[-2]["wrist"][0, 1])
+    assert hist.encoded == 6  # corner + wrist, once per queried frame: nothing is re-encoded
+    a = pol.predict_action_chunk(obs[0])
+    assert np.isfinite(a).all()

@@ -57,6 +57,7 @@ class PolicyConfig:
     n_action_steps: int = 0  # actions executed per chunk in closed loop; 0 = the frame interval s
     temporal_ensemble: float = 0.0  # >0: ACT-style exponential temporal ensembling with this coefficient
     wrist_patch: int = 0  # patch size of the wrist-camera latent tokenizer; 0 = the STDiT's spatial patch
+    wrist_history: bool = False  # wrist tokens of the m history frames too (as image BC sees), not only the current one
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -108,7 +109,8 @@ class VidManNet(nn.Module):
         # wrist tokens start with the backbone's 2D sin-cos positions (a zero table told the adapters
         # nothing about where in the wrist image a token came from); learned from there
         pos = spatial_pos_embed(c, gh, gw).float()  # (gh*gw, C)
-        self.wrist_pos = nn.Parameter(pos[None].repeat(max(len(cfg.world.window.wrist_cameras), 1), 1, 1))
+        rows = max(len(cfg.world.window.wrist_cameras), 1) * (cfg.world.window.history if cfg.wrist_history else 1)
+        self.wrist_pos = nn.Parameter(pos[None].repeat(rows, 1, 1))  # (cameras [x history frames], P, C)
         self.adapters = nn.ModuleList([GatedSelfAttentionAdapter(cfg.adapter) for _ in range(s.depth)])
         self.head = DiffusionActionHead(cfg.head)
         if cfg.freeze_backbone:
@@ -300,7 +302,8 @@ class VidManPolicy:
         for cam in (*w.cameras, *w.wrist_cameras):
             if cam not in images:
                 raise KeyError(f"observation lacks camera {cam!r}; it has {sorted(images)}")
-        history.observe({c: images[c] for c in w.cameras}, obs.get("step"))
+        kept = (*w.cameras, *w.wrist_cameras) if self.cfg.wrist_history else w.cameras
+        history.observe({c: images[c] for c in kept}, obs.get("step"))
         steps = history.steps()
         frames = []
         for cam in w.cameras:
@@ -311,7 +314,9 @@ class VidManPolicy:
         text, mask = self._text(obs["instruction"])
         batch = {"video": video, "state": self.normalizer.normalize("observation.state", state),
                  "text": text[None], "text_mask": mask[None]}
-        if w.wrist_cameras:
+        if w.wrist_cameras and self.cfg.wrist_history:
+            batch["wrist"] = torch.stack([self._latent(history, s, c) for c in w.wrist_cameras for s in steps])[None]  # (1, Nw*m, C, h, w)
+        elif w.wrist_cameras:
             batch["wrist"] = torch.stack([self._encode(images[c]) for c in w.wrist_cameras])[None]  # (1, Nw, C, h, w)
         return batch
 

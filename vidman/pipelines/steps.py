@@ -248,7 +248,7 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
         raise ValueError(f"{run_dir}: no held-out episodes recorded; pass --episodes")
     frames = encoded.frames_of(eps)
     train_frames = np.setdiff1d(np.arange(len(encoded)), frames)
-    source = WindowSource(encoded, w, frames=frames, normalizer=policy.normalizer)
+    source = WindowSource(encoded, w, frames=frames, normalizer=policy.normalizer, wrist_history=policy.cfg.wrist_history)
     gen = torch.Generator().manual_seed(seed)
     gts, preds = [], []
     with torch.inference_mode():

@@ -167,8 +167,9 @@ class WindowSource:
     """Training windows over pre-encoded data: ``batch(idx)`` is one gather (see trainer.BatchSource)."""
 
     def __init__(self, data: EncodedData, window: WindowConfig, frames: np.ndarray | None = None,
-                 normalizer: Normalizer | None = None, with_actions: bool = True):
+                 normalizer: Normalizer | None = None, with_actions: bool = True, wrist_history: bool = False):
         self.data, self.window, self.normalizer, self.with_actions = data, window, normalizer, with_actions
+        self.wrist_history = wrist_history  # wrist latents of the m history frames (PolicyConfig.wrist_history)
         self.frames = np.arange(len(data)) if frames is None else np.asarray(frames)
         if with_actions and (data.action is None or normalizer is None):
             raise ValueError("WindowSource(with_actions=True) needs actions in the data and a Normalizer")
@@ -192,7 +193,10 @@ class WindowSource:
             "text": d.text[task],  # (B, L, D)
             "text_mask": d.text_mask[task],  # (B, L)
         }
-        if w.wrist_cameras:
+        if w.wrist_cameras and self.wrist_history:
+            hist = fidx_t[:, : w.history]  # (B, m) the history frames, oldest first
+            out["wrist"] = torch.cat([d.latents[c][hist] for c in w.wrist_cameras], 1)  # (B, Nw*m, C, h, w)
+        elif w.wrist_cameras:
             out["wrist"] = torch.stack([d.latents[c][torch.as_tensor(cur)] for c in w.wrist_cameras], 1)  # (B, Nw, C, h, w)
         if self.with_actions:
             aidx, apad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.action_offsets)  # (B, h)

@@ -201,7 +201,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
              freeze_backbone: bool = False, gate_init: float | None = None, chunk: int | None = None,
              wrist_cameras: tuple[str, ...] | None = None, text_path: str | None = None, val_every: int = 5,
              head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True,
-             schedule: str | None = None, head_state: bool = True, keep_checkpoints: int = 2) -> Path:
+             schedule: str | None = None, head_state: bool = True, keep_checkpoints: int = 2,
+             wrist_history: bool = False) -> Path:
     """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
 
     ``gate_init`` and ``schedule`` (the LR after warm-up) default to the preset's; ``head_state``
@@ -242,7 +243,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     normalizer = Normalizer(action_stats(encoded, train_frames), NORMALIZATION)
     pcfg = stage2_policy_config(p, wcfg, encoded.state.shape[1], encoded.action.shape[1], image_size,
                                 head_prediction=head_prediction, gate_init=gate_init, head_state=head_state,
-                                variant=variant, future_input=future_input, freeze_backbone=freeze_backbone)
+                                variant=variant, future_input=future_input, freeze_backbone=freeze_backbone,
+                                wrist_history=wrist_history)
     tcfg = TrainConfig(steps=steps or p.stage2_steps, batch_size=batch_size or p.batch_size, lr=p.stage2_lr,
                        schedule=schedule or p.stage2_schedule,
                        warmup_steps=min(p.warmup_steps, max((steps or p.stage2_steps) // 10, 1)),
@@ -254,7 +256,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     net = VidManNet(pcfg)
     if world is not None:
         net.world.load_state_dict(world.state_dict())
-    source = WindowSource(encoded, window, frames=train_frames, normalizer=normalizer)
+    source = WindowSource(encoded, window, frames=train_frames, normalizer=normalizer, wrist_history=wrist_history)
     result = train(net, source, tcfg, out, params=net.trainable_parameters(), desc="stage 2: action fine-tuning")
     _ema_into(net, out)
     text_cache = {t: (encoded.text[i], encoded.text_mask[i]) for i, t in enumerate(encoded.tasks)}
