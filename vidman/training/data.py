@@ -223,6 +223,11 @@ class EncodedData:
     dataset: np.ndarray | None = None  # (N,) index into ``roots`` of each frame's dataset
     roots: list[str] = dataclasses.field(default_factory=list)  # the datasets, in order
 
+    def __post_init__(self) -> None:
+        if self.dataset is None:  # one dataset
+            self.dataset = np.zeros(len(self.task), dtype=np.int64)
+            self.roots = self.roots or [""]
+
     def __len__(self) -> int:
         return len(self.task)
 
@@ -399,9 +404,10 @@ class WindowSource:
     resumably. Without weights every frame is equally likely (the datasets' sizes weigh them)."""
 
     def __init__(self, data: EncodedData, window: WindowConfig, frames: np.ndarray | None = None,
-                 normalizer: Normalizer | None = None, with_actions: bool = True,
+                 normalizer: Normalizer | None = None, with_actions: bool = True, wrist_history: bool = False,
                  weights: list[float] | None = None):
         self.data, self.window, self.normalizer, self.with_actions = data, window, normalizer, with_actions
+        self.wrist_history = wrist_history  # wrist latents of the m history frames (PolicyConfig.wrist_history)
         self.frames = np.arange(len(data)) if frames is None else np.asarray(frames)
         if with_actions and (data.action is None or normalizer is None):
             raise ValueError("WindowSource(with_actions=True) needs actions in the data and a Normalizer")
@@ -450,7 +456,10 @@ class WindowSource:
             "text": d.text[task],  # (B, L, D)
             "text_mask": d.text_mask[task],  # (B, L)
         }
-        if w.wrist_cameras:
+        if w.wrist_cameras and self.wrist_history:
+            hist = fidx_t[:, : w.history]  # (B, m) the history frames, oldest first
+            out["wrist"] = torch.cat([d.latents[c][hist].float() for c in w.wrist_cameras], 1)  # (B, Nw*m, C, h, w)
+        elif w.wrist_cameras:
             out["wrist"] = torch.stack([d.latents[c][torch.as_tensor(cur)].float() for c in w.wrist_cameras], 1)  # (B, Nw, C, h, w)
         if self.with_actions:
             aidx, apad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.action_offsets)  # (B, h)
