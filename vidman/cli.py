@@ -64,6 +64,8 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt-every", type=int, default=500, help="steps between checkpoints")
     p.add_argument("--text-encoder-path", default=None, help="local path / hub id of a CLIP or T5 text encoder")
     p.add_argument("--val-every", type=int, default=5, help="hold out every k-th episode per task (0: none)")
+    p.add_argument("--latent-dtype", default="float32", choices=["float32", "float16"],
+                   help="latent cache on disk (float16 halves it; batches are float32 either way)")
 
 
 def _vae_home(spec: str, root: str) -> Path:
@@ -323,7 +325,7 @@ def _run(a) -> int:
 
         pretrain(a.data, a.out, _default_vae(a), a.preset, a.steps, a.batch_size, a.seed, _window(a), a.loss_frames,
                  a.text_encoder_path, a.val_every, a.ckpt_every, prediction_type=a.prediction_type,
-                 residual=a.residual, weights=weights, camera_maps=maps)
+                 residual=a.residual, weights=weights, camera_maps=maps, latent_dtype=a.latent_dtype)
         print(f"stage-1 model: {Path(a.out) / 'model'}")
     elif a.cmd == "finetune":
         from vidman.training.stages import finetune
@@ -334,7 +336,8 @@ def _run(a) -> int:
                  _window(a, ("history", "future", "interval", "cameras")), a.variant,
                  a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
                  a.val_every, a.head_prediction, a.ckpt_every, schedule=a.schedule, head_state=a.head_state,
-                 keep_checkpoints=a.keep_checkpoints, wrist_history=a.wrist_history, weights=weights, camera_maps=maps)
+                 keep_checkpoints=a.keep_checkpoints, wrist_history=a.wrist_history, weights=weights, camera_maps=maps,
+                 latent_dtype=a.latent_dtype)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.pipelines.steps import predict_video

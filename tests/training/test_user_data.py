@@ -268,3 +268,15 @@ def test_a_mixture_file_maps_each_datasets_cameras_to_roles(vae, tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"datasets": [{"weight": 1}]}))
     assert main(["pretrain", "--data", str(bad), "--out", str(tmp_path / "x"), "--vae", vae]) == 2
+
+
+def test_float16_latent_cache_from_the_cli(vae, tmp_path, monkeypatch):
+    from vidman.cli import main
+
+    monkeypatch.setenv("VIDMAN_CACHE", str(tmp_path / "cache"))
+    s1 = tmp_path / "s1"
+    assert main(["pretrain", "--data", str(WRIST), "--out", str(s1), "--vae", vae, "--cameras", "image",
+                 "--steps", "1", "--batch-size", "4", "--latent-dtype", "float16"]) == 0
+    assert json.loads((s1 / "run.json").read_text())["latent_dtype"] == "float16"
+    (lat,) = (tmp_path / "cache").rglob("latents.npy")
+    assert lat.parent.name == "64-float16" and np.load(lat, mmap_mode="r").dtype == np.float16

@@ -147,7 +147,7 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     run = _run_json(run_dir)
     cams = _camera_maps(run, [data])
     encoded = encode_datasets([data], w.cameras, tokenizer, TextEncoder(text_cfg), image_size, with_actions=False,
-                              camera_maps=cams)
+                              camera_maps=cams, latent_dtype=run.get("latent_dtype", "float32"))
     present = np.unique(encoded.episode)
     if episodes is None:  # the run's held-out episodes that belong to this dataset, else its last two
         episodes = [e for e in run.get("val_episodes") or [] if e in present] or present[-2:]
@@ -262,7 +262,7 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
     w = policy.cfg.world.window
     roots = data or run["data"]
     encoded = encode_datasets(roots, (*w.cameras, *w.wrist_cameras), policy.tokenizer, _CachedText(policy), policy.cfg.image_size,
-                              camera_maps=_camera_maps(run, roots))
+                              camera_maps=_camera_maps(run, roots), latent_dtype=run.get("latent_dtype", "float32"))
     eps = np.asarray(episodes if episodes is not None else run.get("val_episodes") or [])
     if len(eps) == 0:
         raise ValueError(f"{run_dir}: no held-out episodes recorded; pass --episodes")

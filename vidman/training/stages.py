@@ -67,9 +67,11 @@ def _patch_for(preset, h: int, w: int) -> tuple[int, int, int]:
     return (1, h // g, w // g)
 
 
-def _mixture_fields(weights, camera_maps) -> dict:
-    """run.json fields of a mixture (evaluation re-reads the camera maps), absent for plain runs."""
-    return {**({"weights": weights} if weights else {}), **({"camera_maps": camera_maps} if camera_maps else {})}
+def _mixture_fields(weights, camera_maps, latent_dtype: str = "float32") -> dict:
+    """run.json fields of a mixture and of a float16 latent cache (evaluation re-reads the camera maps
+    and the dtype), absent for plain runs."""
+    return {**({"weights": weights} if weights else {}), **({"camera_maps": camera_maps} if camera_maps else {}),
+            **({"latent_dtype": latent_dtype} if latent_dtype != "float32" else {})}
 
 
 def _world_config(window: WindowConfig, preset, tokenizer, text, loss_frames: str,
@@ -107,14 +109,15 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
              loss_frames: str = "future", text_path: str | None = None, val_every: int = 5,
              ckpt_every: int = 500, progress: bool = True, prediction_type: str | None = None,
              residual: bool | None = None, weights: list[float] | None = None,
-             camera_maps: list[dict[str, str]] | None = None) -> Path:
+             camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32") -> Path:
     """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
 
     ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
     change from the last history frame, scaled to unit variance over the training windows
     (``WorldModelConfig``); None takes the preset's. ``weights``: per-dataset sampling weights
     (``WindowSource``); None samples frames uniformly across the datasets. ``camera_maps``: each
-    dataset's camera for each camera role (``encode_datasets``), from a mixture file."""
+    dataset's camera for each camera role (``encode_datasets``), from a mixture file.
+    ``latent_dtype`` "float16" halves the on-disk latent cache."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
@@ -123,7 +126,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     tokenizer = FrameTokenizer.from_pretrained(vae)
     text, text_cfg = _text_encoder(p.text_encoder, text_path)
     encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False,
-                              camera_maps=camera_maps)
+                              camera_maps=camera_maps, latent_dtype=latent_dtype)
     train_eps, val_eps = split_episodes(encoded, val_every)
     prediction_type = p.prediction_type if prediction_type is None else prediction_type
     residual = p.residual if residual is None else residual
@@ -136,7 +139,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
                        progress=progress)
     write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg), "image_size": p.image_size}, data,
-                   vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(), **_mixture_fields(weights, camera_maps))
+                   vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(), **_mixture_fields(weights, camera_maps, latent_dtype))
     torch.manual_seed(seed)
     model = VideoWorldModel(wcfg)
     result = train(model, source, tcfg, out, desc="stage 1: video pretraining")
@@ -220,7 +223,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
              head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True,
              schedule: str | None = None, head_state: bool = True, keep_checkpoints: int = 2,
              wrist_history: bool = False, weights: list[float] | None = None,
-             camera_maps: list[dict[str, str]] | None = None) -> Path:
+             camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32") -> Path:
     """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
 
     ``gate_init`` and ``schedule`` (the LR after warm-up) default to the preset's; ``head_state``
@@ -228,7 +231,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves. ``weights``:
     per-dataset sampling weights (``WindowSource``; None samples frames uniformly), and then each
     dataset is normalised with its own statistics; ``camera_maps``: each dataset's camera for each
-    camera role, from a mixture file."""
+    camera role, from a mixture file; ``latent_dtype`` "float16" halves the on-disk latent cache."""
     from vidman.models.vae import FrameTokenizer
     from vidman.models.vidman import VidManNet, VidManPolicy
 
@@ -259,7 +262,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
         wcfg = _world_config(window, p, tokenizer, text, "future")
         world = None
     encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
-                              camera_maps=camera_maps)
+                              camera_maps=camera_maps, latent_dtype=latent_dtype)
     train_eps, val_eps = split_episodes(encoded, val_every)
     train_frames = encoded.frames_of(train_eps)
     modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}  # no state: actions only
@@ -280,7 +283,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
                        progress=progress, keep_checkpoints=keep_checkpoints)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist(),
-                   **_mixture_fields(weights, camera_maps))
+                   **_mixture_fields(weights, camera_maps, latent_dtype))
     torch.manual_seed(seed)
     net = VidManNet(pcfg)
     if world is not None:
