@@ -270,31 +270,34 @@ def _data_specs(specs: list[str]) -> tuple[list[str], list[float] | None]:
     return roots, weights
 
 
-def _mixture_file(path: str) -> tuple[list[str], list[str], list[float] | None, list[dict]]:
-    """A mixture file: {"datasets": [{"data": DIR or org/name, "weight": 0.6, "cameras": {ROLE: KEY}}]}.
-    Returns (specs, roots, weights, camera maps)."""
+def _mixture_file(path: str) -> tuple[list[str], list[str], list[float] | None, list[dict], list[dict | None]]:
+    """A mixture file: {"datasets": [{"data": DIR or org/name, "weight": 0.6, "cameras": {ROLE: KEY},
+    "gripper": {"index": 6, "open": 1.0, "closed": 0.0}}]}. Returns (specs, roots, weights, camera maps, grippers)."""
     try:
         entries = json.loads(Path(path).read_text())["datasets"]
         specs = [str(e["data"]) for e in entries]
         weights = [e.get("weight") for e in entries]
         maps = [dict(e.get("cameras") or {}) for e in entries]
+        grippers = [dict(e["gripper"]) if e.get("gripper") else None for e in entries]
     except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"{path}: a mixture file is {{\"datasets\": [{{\"data\": DIR, \"weight\": W, \"cameras\": "
                          f"{{ROLE: KEY}}}}, ...]}} ({type(e).__name__}: {e})") from None
     if any(w is None for w in weights) and not all(w is None for w in weights):
         raise ValueError(f"{path}: give a weight to every dataset or to none")
     roots, _ = _data_specs(specs)
-    return specs, roots, (None if weights[0] is None else [float(w) for w in weights]), maps
+    if any(grippers) and weights[0] is None:
+        raise ValueError(f"{path}: gripper conventions apply to a weighted mixture (each dataset its own statistics)")
+    return specs, roots, (None if weights[0] is None else [float(w) for w in weights]), maps, grippers
 
 
 def _run(a) -> int:
-    weights, maps = None, None
+    weights, maps, grippers = None, None, None
     if getattr(a, "data", None) is not None:
         a.data_specs = a.data if isinstance(a.data, list) else [a.data]
         if len(a.data_specs) == 1 and a.data_specs[0].endswith(".json") and Path(a.data_specs[0]).is_file():
             if a.cmd not in ("pretrain", "finetune"):
                 raise ValueError(f"a mixture file is for pretrain and finetune; {a.cmd} takes a dataset")
-            a.data_specs, roots, weights, maps = _mixture_file(a.data_specs[0])
+            a.data_specs, roots, weights, maps, grippers = _mixture_file(a.data_specs[0])
         else:
             roots, weights = _data_specs(a.data_specs)
             if weights is not None:  # the specs as given, without their weights
@@ -337,7 +340,7 @@ def _run(a) -> int:
                  a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
                  a.val_every, a.head_prediction, a.ckpt_every, schedule=a.schedule, head_state=a.head_state,
                  keep_checkpoints=a.keep_checkpoints, wrist_history=a.wrist_history, weights=weights, camera_maps=maps,
-                 latent_dtype=a.latent_dtype)
+                 latent_dtype=a.latent_dtype, grippers=grippers if grippers and any(grippers) else None)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.pipelines.steps import predict_video

@@ -218,10 +218,13 @@ def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_
     vae = tmp_path / "vae"
     train_vae_on_dataset(str(big), str(vae), None, 64, steps=1, batch_size=4, progress=False)
     run = finetune([str(big), str(small)], tmp_path / "s2", vae=str(vae), steps=1, batch_size=4, chunk=4,
-                   progress=False, weights=[0.5, 0.5], window=WindowConfig(cameras=("corner",)), val_every=2)
+                   progress=False, weights=[0.5, 0.5], window=WindowConfig(cameras=("corner",)), val_every=2,
+                   grippers=[None, {"index": 3, "open": -1.0, "closed": 1.0}])
     norm = VidManPolicy.from_pretrained(run / "model").normalizer
     assert sorted(norm.modes) == ["action", "action@1", "observation.state", "observation.state@1"]
     assert norm.stats["action"]["max"][1] > 30 and norm.stats[norm_key("action", 1)]["max"][1] <= 6
+    assert norm.stats["action@1"]["min"][3] == 1 and norm.stats["action@1"]["max"][3] == -1  # its gripper convention
+    assert json.loads((run / "run.json").read_text())["grippers"][1] == {"index": 3, "open": -1.0, "closed": 1.0}
     off = eval_offline(str(run))
     assert off["windows"] > 0 and np.isfinite(off["mse"])
 
@@ -280,3 +283,29 @@ def test_float16_latent_cache_from_the_cli(vae, tmp_path, monkeypatch):
     assert json.loads((s1 / "run.json").read_text())["latent_dtype"] == "float16"
     (lat,) = (tmp_path / "cache").rglob("latents.npy")
     assert lat.parent.name == "64-float16" and np.load(lat, mmap_mode="r").dtype == np.float16
+
+
+def test_gripper_conventions_map_every_datasets_open_gripper_to_plus_one(tok, tmp_path):
+    """Dataset 0 opens at +1, dataset 1 (inverted convention) at -1: normalised, open is +1 in both, and
+    unnormalising with dataset 0's statistics (the deployed policy) gives dataset 0's raw values."""
+    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from vidman.cli import _mixture_file
+    from vidman.training.data import per_dataset_stats
+
+    a = write_tiny_dataset(tmp_path / "a", lengths=(20, 17))  # action[3] alternates +1 (even frames), -1
+    b = write_tiny_dataset(tmp_path / "b", lengths=(9, 8))
+    mix = tmp_path / "mix.json"
+    mix.write_text(json.dumps({"datasets": [
+        {"data": str(a), "weight": 0.5, "gripper": {"index": 3, "open": 1, "closed": -1}},
+        {"data": str(b), "weight": 0.5, "gripper": {"index": -1, "open": -1, "closed": 1}}]}))
+    *_, grippers = _mixture_file(str(mix))
+    data = encode_datasets([str(a), str(b)], ("corner",), tok, FakeText(), 16)
+    stats = per_dataset_stats(data, np.arange(len(data)), grippers)
+    norm = Normalizer(stats, {k: "min_max" for k in stats})
+    src = WindowSource(data, WindowConfig(cameras=("corner",), chunk=1), normalizer=norm)
+    g = src.batch(np.array([0, 1, 37, 38]))["action"][:, 0, 3]  # even frames: raw +1 in both datasets
+    assert torch.allclose(g, torch.tensor([1.0, -1.0, -1.0, 1.0]), atol=1e-5)  # b's raw +1 is its closed
+    assert torch.allclose(norm.unnormalize("action", torch.tensor([[0, 0, 0, 1.0]]))[0, 3], torch.tensor(1.0))
+    mix.write_text(json.dumps({"datasets": [{"data": str(a), "gripper": {"index": 3, "open": 1, "closed": -1}}]}))
+    with pytest.raises(ValueError, match="gripper conventions apply to a weighted mixture"):
+        _mixture_file(str(mix))

@@ -365,14 +365,27 @@ def norm_key(key: str, dataset: int) -> str:
     return key if dataset == 0 else f"{key}@{dataset}"
 
 
-def per_dataset_stats(data: EncodedData, frames: np.ndarray) -> dict:
-    """``action_stats`` of each dataset's own training frames, under ``norm_key`` names."""
+def per_dataset_stats(data: EncodedData, frames: np.ndarray, grippers: list[dict | None] | None = None) -> dict:
+    """``action_stats`` of each dataset's own training frames, under ``norm_key`` names.
+
+    ``grippers`` (one per dataset, or None: {"index", "open", "closed"}, a mixture file's gripper
+    convention) set that action dimension's min/max statistics to (closed, open), so min-max
+    normalisation maps every dataset's open gripper to +1 and closed to -1, and the deployed policy's
+    unnormalisation gives the first dataset's own values back."""
     owner = data.dataset[frames]
     if not (owner == 0).any():
         raise ValueError(f"the first dataset ({data.roots[0]}) has no training frames; it sets the deployed action space")
     out = {}
     for k in np.unique(owner):
-        out |= {norm_key(key, int(k)): st for key, st in action_stats(data, frames[owner == k]).items()}
+        stats = action_stats(data, frames[owner == k])
+        spec = (grippers or [None] * len(data.roots))[int(k)]
+        if spec:
+            i, width = int(spec["index"]), stats[ACTION_KEY]["min"].shape[0]
+            if not -width <= i < width or float(spec["open"]) == float(spec["closed"]):
+                raise ValueError(f"{data.roots[k]}: gripper {spec} needs an action index in [0, {width}) and "
+                                 "different open and closed values")
+            stats[ACTION_KEY]["min"][i], stats[ACTION_KEY]["max"][i] = float(spec["closed"]), float(spec["open"])
+        out |= {norm_key(key, int(k)): st for key, st in stats.items()}
     return out
 
 

@@ -223,7 +223,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
              head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True,
              schedule: str | None = None, head_state: bool = True, keep_checkpoints: int = 2,
              wrist_history: bool = False, weights: list[float] | None = None,
-             camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32") -> Path:
+             camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32",
+             grippers: list[dict | None] | None = None) -> Path:
     """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
 
     ``gate_init`` and ``schedule`` (the LR after warm-up) default to the preset's; ``head_state``
@@ -231,7 +232,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves. ``weights``:
     per-dataset sampling weights (``WindowSource``; None samples frames uniformly), and then each
     dataset is normalised with its own statistics; ``camera_maps``: each dataset's camera for each
-    camera role, from a mixture file; ``latent_dtype`` "float16" halves the on-disk latent cache."""
+    camera role, from a mixture file; ``latent_dtype`` "float16" halves the on-disk latent cache;
+    ``grippers``: each dataset's gripper convention in a mixture (``per_dataset_stats``)."""
     from vidman.models.vae import FrameTokenizer
     from vidman.models.vidman import VidManNet, VidManPolicy
 
@@ -267,7 +269,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     train_frames = encoded.frames_of(train_eps)
     modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}  # no state: actions only
     if weights and len(data) > 1:  # a weighted mixture: each dataset normalised with its own statistics
-        stats = per_dataset_stats(encoded, train_frames)
+        stats = per_dataset_stats(encoded, train_frames, grippers)
         modes = {k: modes[k.split("@")[0]] for k in stats}
     else:
         stats = action_stats(encoded, train_frames)
@@ -283,7 +285,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
                        progress=progress, keep_checkpoints=keep_checkpoints)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist(),
-                   **_mixture_fields(weights, camera_maps, latent_dtype))
+                   **_mixture_fields(weights, camera_maps, latent_dtype), **({"grippers": grippers} if grippers else {}))
     torch.manual_seed(seed)
     net = VidManNet(pcfg)
     if world is not None:
