@@ -331,10 +331,10 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
 def split_episodes(data: EncodedData, val_every: int) -> tuple[np.ndarray, np.ndarray]:
     """Hold out every ``val_every``-th episode of each task, and at least one of every task with two or
     more episodes (0 = none). Returns (train, val) global episode ids."""
-    eps = np.unique(data.episode)
+    eps, starts = np.unique(data.episode, return_index=True)  # one pass, not a scan per episode
     if val_every <= 0:
         return eps, eps[:0]
-    first = {e: int(np.flatnonzero(data.episode == e)[0]) for e in eps}
+    first = dict(zip(eps.tolist(), starts.tolist()))
     val, count, last = [], {}, {}
     for e in eps:
         t = int(data.task[first[e]])
