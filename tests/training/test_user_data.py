@@ -138,6 +138,10 @@ def test_stage2_without_proprioception(vae, tmp_path):
     from vidman.serving.protocol import validate_observation  # the server accepts what the policy describes
 
     assert validate_observation(obs, pol.metadata)["images"]["observation.images.top"].shape == (32, 48, 3)
+    from vidman.pipelines.steps import eval_offline
+
+    off = eval_offline(str(s2))  # 14-D actions: rotation dims 3..5 scored, the last dim as gripper
+    assert off["windows"] > 0 and np.isfinite(off["mse"])
     assert json.loads((s2 / "run.json").read_text())["config"]["policy"]["state_dim"] == 0
 
 
