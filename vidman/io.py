@@ -12,17 +12,26 @@ from typing import Iterator
 
 @contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
-    """Write a directory as ``path.tmp`` and rename it into place only when the block succeeds.
+    """Write a directory as ``path.tmp`` and move it into place only when the block succeeds.
 
-    A crash leaves the old directory (or none) plus a ``.tmp`` sibling, never a half-written ``path``.
+    The old directory is renamed aside to ``path.old`` before the new one is renamed in, and deleted
+    after, so a kill at any moment leaves ``path`` or ``path.old`` complete (never only ``.tmp``);
+    the next write puts a stranded ``path.old`` back first.
     """
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp, old = path.with_name(path.name + ".tmp"), path.with_name(path.name + ".old")
+    if old.exists():  # a kill between the two renames of a previous write
+        if path.exists():
+            shutil.rmtree(old)
+        else:
+            os.replace(old, path)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     yield tmp
-    shutil.rmtree(path, ignore_errors=True)
+    if path.exists():
+        os.replace(path, old)
     os.replace(tmp, path)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def save_json(path: str | Path, obj) -> None:
@@ -45,3 +54,29 @@ def read_model_config(directory: str | Path, fmt: str, what: str) -> dict:
     if meta.get("format") != fmt:
         raise ValueError(f"{cfg_file}: format {meta.get('format')!r} is not {fmt!r} (a {what})")
     return meta
+
+
+def read_json(path: str | Path) -> dict:
+    """A JSON object from ``path``; a missing, unreadable or malformed file raises ValueError naming it."""
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: cannot read JSON ({type(e).__name__}: {e})") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def load_safetensors(path: str | Path, device: str = "cpu") -> dict:
+    """``safetensors.torch.load_file`` whose errors name the file (a truncated or corrupt file, or none)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such weights file")
+    try:
+        return load_file(str(path), device=device)
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{path}: not a readable safetensors file (truncated or corrupt?): {type(e).__name__}: {e}") from None

@@ -23,6 +23,15 @@ def test_from_pretrained_errors_name_the_file(tmp_path):
         VidManPolicy.from_pretrained(tmp_path)
 
 
+@pytest.mark.parametrize("name", ["model.safetensors", "normalizer.safetensors", "text_cache.safetensors"])
+def test_corrupt_weights_name_the_file(tmp_path, name):
+    tiny_policy().save_pretrained(tmp_path / "model")
+    f = tmp_path / "model" / name
+    f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 2])  # truncated, as by a full disk or a cut download
+    with pytest.raises(ValueError, match=f"{f}: not a readable safetensors file"):
+        VidManPolicy.from_pretrained(tmp_path / "model")
+
+
 def test_bad_observations_raise_clear_errors():
     pol = tiny_policy()
     obs = random_obs()

@@ -92,14 +92,19 @@ class Normalizer:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"normalizer file not found: {path}")
-        with safe_open(str(path), framework="numpy") as f:
-            meta = f.metadata() or {}
-            if "modes" not in meta:
-                raise ValueError(f"{path} is not a vidman Normalizer (no 'modes' metadata)")
-            stats: dict[str, dict[str, np.ndarray]] = {}
-            for name in f.keys():
-                key, stat = name.rsplit("/", 1)
-                stats.setdefault(key, {})[stat] = f.get_tensor(name)
+        from safetensors import SafetensorError
+
+        try:
+            with safe_open(str(path), framework="numpy") as f:
+                meta = f.metadata() or {}
+                stats: dict[str, dict[str, np.ndarray]] = {}
+                for name in f.keys():
+                    key, stat = name.rsplit("/", 1)
+                    stats.setdefault(key, {})[stat] = f.get_tensor(name)
+        except (SafetensorError, OSError, ValueError) as e:
+            raise ValueError(f"{path}: not a readable safetensors file (truncated or corrupt?): {e}") from None
+        if "modes" not in meta:
+            raise ValueError(f"{path} is not a vidman Normalizer (no 'modes' metadata)")
         return cls(stats, json.loads(meta["modes"]))
 
     def __repr__(self) -> str:

@@ -551,9 +551,9 @@ def _read_state_dict(src: str | Path | dict) -> dict[str, torch.Tensor]:
         if not path.is_file():
             raise FileNotFoundError(f"Open-Sora checkpoint not found: {path}")
         if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
+            from vidman.io import load_safetensors
 
-            sd = load_file(str(path))
+            sd = load_safetensors(path)
         else:
             sd = torch.load(path, map_location="cpu", weights_only=True)
     while isinstance(sd, dict):  # unwrap {"ema": {...}} / {"model": {...}} / {"state_dict": {...}}

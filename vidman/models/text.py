@@ -178,14 +178,14 @@ class TextEmbeddingCache:
     @classmethod
     def load(cls, path: str | Path, encoder: TextEncoder | None = None) -> TextEmbeddingCache:
         """Read a saved cache; with an encoder, its identity must match the file's."""
-        from safetensors.torch import load_file
+        from vidman.io import load_safetensors
 
         path = Path(path).with_suffix(".safetensors")
         meta_path = path.with_suffix(".json")
         if not path.is_file() or not meta_path.is_file():
             raise FileNotFoundError(f"text-embedding cache needs both {path} and {meta_path}")
         meta = json.loads(meta_path.read_text())
-        tensors = load_file(str(path))
+        tensors = load_safetensors(path)
         texts = meta.get("instructions")
         if texts is None or "emb" not in tensors or "mask" not in tensors or len(texts) != len(tensors["emb"]):
             raise ValueError(f"{meta_path}: instruction list does not match the tensors in {path}")

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from vidman.config import from_dict, to_dict
-from vidman.io import atomic_dir, read_model_config
+from vidman.io import atomic_dir, load_safetensors, read_model_config
 from vidman.data.normalize import Normalizer
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
@@ -371,10 +371,10 @@ class VidManPolicy:
         meta = read_model_config(path, FORMAT, "vidman policy")
         cfg = from_dict(PolicyConfig, meta["policy"])
         net = VidManNet(cfg)
-        net.load_state_dict(load_file(path / "model.safetensors"))
+        net.load_state_dict(load_safetensors(path / "model.safetensors"))
         text_cache = {}
         if meta["instructions"]:
-            t = load_file(path / "text_cache.safetensors")
+            t = load_safetensors(path / "text_cache.safetensors")
             text_cache = {n: (t["emb"][i], t["mask"][i]) for i, n in enumerate(meta["instructions"])}
         text_cfg = from_dict(TextConfig, meta["text"]) if meta.get("text") else None
         pol = cls(net, FrameTokenizer.from_pretrained(path / "vae"), Normalizer.load(path / "normalizer.safetensors"),

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from vidman.config import WindowConfig, from_dict, to_dict
@@ -31,7 +31,7 @@ from vidman.data.normalize import Normalizer
 from vidman.data.windows import window_indices
 from vidman.models.bc import BC_PRESETS, BCConfig, BCPolicyNet
 from vidman.models.vidman import History
-from vidman.io import atomic_dir, read_model_config, save_json
+from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
 from vidman.training.data import EncodedData, action_stats, encode_datasets, resize_frames, split_episodes
 from vidman.training.trainer import TrainConfig, train
 
@@ -290,10 +290,10 @@ class BCPolicy:
         path = Path(path)
         meta = read_model_config(path, FORMAT, "BC policy")
         net = BCPolicyNet(from_dict(BCConfig, meta["bc"]))
-        net.load_state_dict(load_file(path / "model.safetensors"))
+        net.load_state_dict(load_safetensors(path / "model.safetensors"))
         text_cache = {}
         if meta["instructions"]:
-            emb = load_file(path / "text_cache.safetensors")["emb"]
+            emb = load_safetensors(path / "text_cache.safetensors")["emb"]
             text_cache = {n: emb[i] for i, n in enumerate(meta["instructions"])}
         text_cfg = None
         if meta.get("text"):

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from vidman.config import WindowConfig, from_dict, to_dict
-from vidman.io import atomic_dir, read_model_config, save_json
+from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
 from vidman.data.normalize import Normalizer
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
@@ -85,7 +85,7 @@ def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
     if ema.exists():
         own = dict(model.named_parameters())
         with torch.no_grad():
-            for k, v in load_file(ema).items():
+            for k, v in load_safetensors(ema).items():
                 own[k].copy_(v)
 
 
@@ -163,7 +163,7 @@ def load_world_model(run_or_model_dir: str | Path):
     path = path / "model" if (path / "model" / "config.json").exists() else path
     meta = read_model_config(path, WORLD_FORMAT, "vidman stage-1 model (did `vidman pretrain` finish?)")
     model = VideoWorldModel(from_dict(WorldModelConfig, meta["world"]))
-    model.load_state_dict(load_file(path / "model.safetensors"))
+    model.load_state_dict(load_safetensors(path / "model.safetensors"))
     return model.eval(), FrameTokenizer.from_pretrained(path / "vae"), from_dict(TextConfig, meta["text"]), meta["image_size"]
 
 

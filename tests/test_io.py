@@ -1,0 +1,43 @@
+import os
+
+import pytest
+
+from vidman.io import atomic_dir, load_safetensors, read_json
+
+
+def _write(path, text):
+    with atomic_dir(path) as tmp:
+        (tmp / "weights").write_text(text)
+
+
+def test_atomic_dir_keeps_a_complete_directory_through_a_kill_between_its_renames(tmp_path, monkeypatch):
+    model = tmp_path / "model"
+    _write(model, "old")
+    real = os.replace
+
+    def killed_before_the_new_one_moves_in(src, dst):
+        if str(src).endswith(".tmp"):
+            raise KeyboardInterrupt("killed")  # the old directory is already out of the way
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed_before_the_new_one_moves_in)
+    with pytest.raises(KeyboardInterrupt):
+        _write(model, "new")
+    monkeypatch.setattr(os, "replace", real)
+    kept = [d for d in (model, tmp_path / "model.old") if (d / "weights").exists()]
+    assert [(d / "weights").read_text() for d in kept] == ["old"]  # the old model survives, complete
+    _write(model, "newer")  # the next write puts things right
+    assert (model / "weights").read_text() == "newer"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]
+
+
+def test_file_readers_name_the_file(tmp_path):
+    bad = tmp_path / "x.safetensors"
+    bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json")
+    with pytest.raises(ValueError, match=f"{bad}: not a readable safetensors file"):
+        load_safetensors(bad)
+    with pytest.raises(FileNotFoundError, match="no such weights file"):
+        load_safetensors(tmp_path / "none.safetensors")
+    (tmp_path / "s.json").write_text("{")
+    with pytest.raises(ValueError, match="s.json: cannot read JSON"):
+        read_json(tmp_path / "s.json")
