@@ -27,6 +27,16 @@ def _widths(s: str) -> tuple[int, ...]:
     return out
 
 
+def _positive(s: str) -> int:
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer (leave it out for the default), got {n}")
+    return n
+
+
 def _ints(s: str) -> list[int]:
     out = []
     for part in s.split(","):
@@ -56,10 +66,10 @@ def _window(a) -> "object | None":
 
 def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="tiny", help="tiny | small | paper (default tiny)")
-    p.add_argument("--steps", type=int, default=None, help="optimizer steps (overrides the preset)")
-    p.add_argument("--batch-size", type=int, default=None, help="per-process batch (overrides the preset)")
+    p.add_argument("--steps", type=_positive, default=None, help="optimizer steps (overrides the preset)")
+    p.add_argument("--batch-size", type=_positive, default=None, help="per-process batch (overrides the preset)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ckpt-every", type=int, default=500, help="steps between checkpoints")
+    p.add_argument("--ckpt-every", type=_positive, default=500, help="steps between checkpoints")
     p.add_argument("--text-encoder-path", default=None, help="local path / hub id of a CLIP or T5 text encoder")
     p.add_argument("--val-every", type=int, default=5, help="hold out every k-th episode per task (0: none)")
 
@@ -112,9 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="default: DATA/vae")
     p.add_argument("--cameras", type=_csv, default=None, help="cameras whose frames to train on (default all)")
     p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--steps", type=int, default=2000,
+    p.add_argument("--steps", type=_positive, default=2000,
                    help="held-out PSNR on the quickstart's 64 px frames: 26.4 dB after 800, 29.2 after 2000, 30.8 after 4000")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=_positive, default=16)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--latent-channels", type=int, default=4, help="latent channels (more keep the same 8x8 grid)")

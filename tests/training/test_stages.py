@@ -110,3 +110,31 @@ def test_a_latent_grid_the_token_grid_does_not_divide_is_refused():
     assert _patch_for(run_preset("tiny"), 8, 8) == (1, 2, 2) and _patch_for(run_preset("paper"), 32, 32) == (1, 2, 2)
     with pytest.raises(ValueError, match="6x6 latents do not divide into the preset's 4x4 token grid"):
         _patch_for(run_preset("tiny"), 6, 6)
+
+
+@pytest.mark.parametrize("kw, needle", [({"steps": 0}, "steps must be a positive integer"),
+                                         ({"steps": -3}, "steps must be a positive integer"),
+                                         ({"batch_size": 0}, "batch_size must be a positive integer")])
+def test_zero_or_negative_steps_and_batch_are_errors_not_the_preset(data, tmp_path, kw, needle):
+    root, vae = data
+    for stage in (lambda: pretrain([str(root)], tmp_path / "a", str(vae), progress=False, **kw),
+                  lambda: finetune([str(root)], tmp_path / "b", vae=str(vae), progress=False, **kw)):
+        with pytest.raises(ValueError, match=needle):
+            stage()
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # refused before any work
+
+
+def test_a_run_directory_refuses_other_settings(data, tmp_path):
+    root, vae = data
+    kw = dict(vae=str(vae), preset="tiny", batch_size=4, ckpt_every=2, progress=False, val_every=0)
+    run = pretrain([str(root)], tmp_path / "s1", steps=2, **kw)
+    before = (run / "run.json").read_text(), (run / "model" / "model.safetensors").read_bytes()
+    with pytest.raises(ValueError, match=r"config.train.seed=0 there, 1 now|train.seed=0 there, 1 now"):
+        pretrain([str(root)], run, steps=2, seed=1, **kw)
+    with pytest.raises(ValueError, match="already taken 2 steps"):  # would export step 2's model as step 1's
+        pretrain([str(root)], run, steps=1, **kw)
+    with pytest.raises(ValueError, match=r"config.preset='tiny' there, 'small' now"):
+        pretrain([str(root)], run, steps=2, **{**kw, "preset": "small"})
+    assert ((run / "run.json").read_text(), (run / "model" / "model.safetensors").read_bytes()) == before
+    pretrain([str(root)], run, steps=3, **kw)  # a longer run whose past schedule is unchanged (constant lr)
+    assert json.loads((run / "run.json").read_text())["config"]["train"]["steps"] == 3

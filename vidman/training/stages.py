@@ -23,7 +23,7 @@ from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
 from vidman.training.data import WindowSource, action_stats, encode_datasets, split_episodes
 from vidman.training.presets import run_preset
-from vidman.training.trainer import TrainConfig, latest_checkpoint, train
+from vidman.training.trainer import TrainConfig, latest_checkpoint, positive_or, refuse_other_settings, train
 
 WORLD_FORMAT = "vidman-world-model/1"
 NORMALIZATION = {"action": "min_max", "observation.state": "mean_std"}  # head diffuses in [-1, 1]
@@ -40,10 +40,13 @@ def code_version() -> str:
 
 
 def write_run_json(out: Path, stage: str, config: dict, data, init=None, **extra) -> None:
+    """RUN_DIR/run.json; refused (naming each differing field) over a run made with other settings."""
     out.mkdir(parents=True, exist_ok=True)
-    save_json(out / "run.json", {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
-                                 "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
-                                 "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra})
+    record = {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
+              "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
+              "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra}
+    refuse_other_settings(out, record)
+    save_json(out / "run.json", record)
 
 
 def _text_encoder(name: str, path: str | None):
@@ -105,6 +108,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
 
     out = Path(out)
     p = run_preset(preset)
+    steps, batch_size = positive_or(steps, p.stage1_steps, "steps"), positive_or(batch_size, p.batch_size, "batch_size")
     window = window or WindowConfig()
     tokenizer = FrameTokenizer.from_pretrained(vae)
     text, text_cfg = _text_encoder(p.text_encoder, text_path)
@@ -183,6 +187,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
 
     out = Path(out)
     p = run_preset(preset)
+    steps, batch_size = positive_or(steps, p.stage2_steps, "steps"), positive_or(batch_size, p.batch_size, "batch_size")
     if init:
         world, tokenizer, text_cfg, image_size = load_world_model(init)
         from vidman.models.text import TextEncoder

@@ -6,18 +6,27 @@ step's sample indices and torch RNG are derived from ``(seed, step, rank)``, so 
 exactly the batches and noise the uninterrupted run would have drawn: resume is bit-identical.
 
 Checkpoints are directories ``checkpoints/step-XXXXXXX`` holding ``model.safetensors``,
-``ema.safetensors``, ``optimizer.pt`` (optimizer, LR scheduler, RNG states) and ``state.json``;
-they are written to a temporary directory and renamed, so a kill never leaves a half checkpoint.
-Only the main process logs and saves. Multi-GPU / multi-node runs go through ``accelerate launch``
-or ``torchrun`` unchanged.
+``ema.safetensors``, ``optimizer.safetensors`` + ``optimizer.json`` (optimizer, LR scheduler and RNG
+states: tensors, and the JSON structure around them) and ``state.json``. Nothing is ever unpickled,
+so a checkpoint from someone else cannot run code. Checkpoints are written to a temporary directory
+and renamed, so a kill never leaves a half checkpoint; a checkpoint that does not load (truncated,
+corrupt, or an old pickle) is skipped for the newest one that does, saying so. Ctrl-C is deferred to
+the end of the step in progress, which is checkpointed, so an interrupted run resumes bit-identically.
+Resuming with other training settings is refused, except a longer ``steps`` that keeps the learning
+rate of the steps already taken. Only the main process logs and saves. Multi-GPU / multi-node runs
+go through ``accelerate launch`` or ``torchrun`` unchanged.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import random
+import re
 import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,10 +34,10 @@ from typing import Protocol
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
-from vidman.io import atomic_dir
+from vidman.io import atomic_dir, load_safetensors, read_json
 
 
 @dataclass
@@ -60,6 +69,15 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         self.betas = tuple(self.betas)
+
+
+def positive_or(value: int | None, default: int, name: str) -> int:
+    """``value``, or ``default`` when it is None (unset); zero or a negative is an error, never "the default"."""
+    if value is None:
+        return default
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer (or unset for the preset's), got {value!r}")
+    return int(value)
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -112,10 +130,69 @@ class EMA:
                 own[k].copy_(v.to(own[k].dtype))
 
 
+_CKPT_NAME = re.compile(r"step-\d+")  # step-XXXXXXX; not the .tmp / .old siblings of a write in progress
+
+
+def checkpoints(run_dir: Path) -> list[Path]:
+    """Complete checkpoint directories of a run, oldest first."""
+    root = Path(run_dir) / "checkpoints"
+    found = [c for c in root.glob("step-*") if _CKPT_NAME.fullmatch(c.name)] if root.is_dir() else []
+    return sorted(c for c in found if (c / "state.json").exists())
+
+
 def latest_checkpoint(run_dir: Path) -> Path | None:
-    ckpts = sorted((Path(run_dir) / "checkpoints").glob("step-[0-9]*"))
-    ckpts = [c for c in ckpts if (c / "state.json").exists() and not c.name.endswith(".tmp")]
+    ckpts = checkpoints(run_dir)
     return ckpts[-1] if ckpts else None
+
+
+# -- pickle-free state: tensors in safetensors, the structure around them in JSON ------------------
+
+def _split(obj, tensors: dict, key: str):
+    """``obj`` as JSON, with each tensor / array moved to ``tensors[key...]`` and left as a reference."""
+    if torch.is_tensor(obj):
+        tensors[key] = obj.detach().cpu().contiguous()
+        return {"__tensor__": key}
+    if isinstance(obj, np.ndarray):
+        tensors[key] = torch.from_numpy(np.ascontiguousarray(obj))
+        return {"__ndarray__": key}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):  # keys kept with their types (optimizer state is keyed by int)
+        return {"__dict__": [[k, _split(v, tensors, f"{key}/{k}")] for k, v in obj.items()]}
+    if isinstance(obj, (list, tuple)):
+        items = [_split(v, tensors, f"{key}/{i}") for i, v in enumerate(obj)]
+        return {"__tuple__": items} if isinstance(obj, tuple) else items
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"checkpoint state at {key!r}: cannot store a {type(obj).__name__} without pickling it")
+
+
+def _join(obj, tensors: dict):
+    """Inverse of ``_split``."""
+    if isinstance(obj, list):
+        return [_join(v, tensors) for v in obj]
+    if not isinstance(obj, dict):
+        return obj
+    if "__tensor__" in obj:
+        return tensors[obj["__tensor__"]]
+    if "__ndarray__" in obj:
+        return tensors[obj["__ndarray__"]].numpy()
+    if "__tuple__" in obj:
+        return tuple(_join(v, tensors) for v in obj["__tuple__"])
+    return {k: _join(v, tensors) for k, v in obj["__dict__"]}
+
+
+def _rng_states() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def _set_rng_states(rng: dict) -> None:
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["python"])
+    if rng["cuda"] and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(rng["cuda"])
 
 
 def _save_checkpoint(run_dir: Path, step: int, model, ema, optimizer, scheduler, cfg: TrainConfig, extra: dict) -> Path:
@@ -126,16 +203,121 @@ def _save_checkpoint(run_dir: Path, step: int, model, ema, optimizer, scheduler,
         save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, tmp / "model.safetensors")
         if ema is not None:
             save_file({k: v.contiguous() for k, v in ema.shadow.items()}, tmp / "ema.safetensors")
-        torch.save(
-            {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-             "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()},
-            tmp / "optimizer.pt",
-        )
+        tensors: dict[str, torch.Tensor] = {}
+        structure = _split({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                            "rng": _rng_states()}, tensors, "state")
+        save_file(tensors, tmp / "optimizer.safetensors")
+        (tmp / "optimizer.json").write_text(json.dumps(structure))
         (tmp / "state.json").write_text(json.dumps({"step": step, "config": _jsonable(cfg.__dict__), **extra}, indent=2))
-    for old in sorted(root.glob("step-[0-9]*"))[: -cfg.keep_checkpoints]:
-        if old != final and not old.name.endswith(".tmp"):
+    for old in checkpoints(run_dir)[: -cfg.keep_checkpoints]:
+        if old != final:
             shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def load_checkpoint(ckpt: Path) -> dict:
+    """Everything a checkpoint holds, read without unpickling anything.
+
+    Returns {"state" (state.json), "model", "ema" (or None), "optimizer", "scheduler", "rng"};
+    raises ValueError naming the file at fault."""
+    ckpt = Path(ckpt)
+    state = read_json(ckpt / "state.json")
+    if not isinstance(state.get("step"), int):
+        raise ValueError(f"{ckpt / 'state.json'}: no integer 'step'")
+    if not (ckpt / "optimizer.safetensors").exists():
+        why = (" (it has an optimizer.pt pickle from an older vidman, which is never loaded: unpickling a file can "
+               "run code)") if (ckpt / "optimizer.pt").exists() else ""
+        raise ValueError(f"{ckpt}: no optimizer.safetensors{why}")
+    structure = read_json(ckpt / "optimizer.json")
+    try:
+        trainer_state = _join(structure, load_safetensors(ckpt / "optimizer.safetensors"))
+        trainer_state["optimizer"], trainer_state["scheduler"], trainer_state["rng"]
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ValueError(f"{ckpt / 'optimizer.json'} does not match {ckpt / 'optimizer.safetensors'} "
+                         f"({type(e).__name__}: {e})") from None
+    ema = load_safetensors(ckpt / "ema.safetensors") if (ckpt / "ema.safetensors").exists() else None
+    return {"state": state, "model": load_safetensors(ckpt / "model.safetensors"), "ema": ema, **trainer_state}
+
+
+def resume_checkpoint(run_dir: Path) -> tuple[Path | None, dict | None]:
+    """The newest checkpoint of ``run_dir`` that loads, and its contents; (None, None) if it has none.
+
+    Checkpoints that do not load are reported on stderr and skipped; if there are some and none loads,
+    ValueError lists why (starting over silently would discard the run)."""
+    failures = []
+    for ckpt in reversed(checkpoints(run_dir)):
+        try:
+            loaded = load_checkpoint(ckpt)
+        except (ValueError, OSError) as e:
+            failures.append(str(e))
+            print(f"warning: checkpoint {ckpt} does not load: {e}", file=sys.stderr)
+            continue
+        if failures:
+            print(f"resuming from {ckpt}, the newest checkpoint that loads", file=sys.stderr)
+        return ckpt, loaded
+    if failures:
+        raise ValueError(f"no checkpoint under {Path(run_dir) / 'checkpoints'} loads: " + "; ".join(failures)
+                         + ". Delete them to start this run over, or use a new --out directory")
+    return None, None
+
+
+# TrainConfig fields that do not change what is trained (steps is checked apart: it may grow)
+_BOOKKEEPING = ("steps", "log_every", "ckpt_every", "keep_checkpoints", "wandb", "progress")
+
+
+def schedule_conflicts(before: dict, cfg: TrainConfig, taken: int) -> list[str]:
+    """Why ``cfg`` cannot continue a run trained ``taken`` steps with the TrainConfig fields ``before``
+    (a list of "field=old there, new now" lines; empty when it can).
+
+    Every field that changes training must match, except ``steps`` (and so a warm-up or cosine length
+    derived from it), which may differ when the learning rate of each step already taken is unchanged
+    and ``steps >= taken``."""
+    before, now = _jsonable(before), _jsonable(cfg.__dict__)
+    out = [f"train.{k}={before.get(k)!r} there, {now.get(k)!r} now" for k in sorted(set(before) | set(now))
+           if k not in (*_BOOKKEEPING, "warmup_steps") and before.get(k) != now.get(k)]
+    if out:
+        return out
+    if cfg.steps < taken:
+        return [f"train.steps={before.get('steps')!r} there, {cfg.steps} now, but the run has already taken {taken} "
+                f"steps (pass --steps >= {taken})"]
+    try:
+        old = TrainConfig(**{k: v for k, v in before.items() if k in TrainConfig.__dataclass_fields__})
+    except (TypeError, ValueError) as e:
+        return [f"train: the recorded settings are not a TrainConfig ({e})"]
+    changed = [s for s in range(taken) if lr_at(s, old) != lr_at(s, cfg)]
+    if changed:
+        return [f"train.steps={old.steps} there, {cfg.steps} now (warmup_steps {old.warmup_steps} there, "
+                f"{cfg.warmup_steps} now; schedule {cfg.schedule}) changes the learning rate of "
+                f"{len(changed)} of the {taken} steps already taken, from step {changed[0]}"]
+    return []
+
+
+def refuse_other_settings(run_dir: Path, record: dict, ignore: tuple[str, ...] = ("created", "code_version")) -> None:
+    """Refuse to write ``record`` as RUN_DIR/run.json over one made with other settings.
+
+    Raises ValueError naming each differing field (dotted keys). ``record["config"]["train"]`` is
+    compared with ``schedule_conflicts``, so a longer ``--steps`` that keeps the past is allowed."""
+    path = Path(run_dir) / "run.json"
+    if not path.exists():
+        return
+    before, now = read_json(path), _jsonable(record)
+    lines = [ln for ln in _differing(before, now, "") if not ln.startswith(tuple(ignore) + ("config.train",))]
+    train_before = (before.get("config") or {}).get("train")
+    train_now = (now.get("config") or {}).get("train")
+    if isinstance(train_before, dict) and isinstance(train_now, dict):
+        ckpt = latest_checkpoint(run_dir)
+        taken = read_json(ckpt / "state.json").get("step", 0) if ckpt else 0
+        lines += schedule_conflicts(train_before, TrainConfig(**train_now), taken)
+    if lines:
+        raise ValueError(f"{run_dir} holds a run with other settings ({path}): " + "; ".join(lines)
+                         + "; use a new --out directory (or delete that one)")
+
+
+def _differing(before, now, key: str) -> list[str]:
+    if isinstance(before, dict) and isinstance(now, dict):
+        return [ln for k in sorted(set(before) | set(now), key=str)
+                for ln in _differing(before.get(k), now.get(k), f"{key}.{k}" if key else str(k))]
+    return [] if before == now else [f"{key}={before!r} there, {now!r} now"]
 
 
 def _jsonable(d: dict) -> dict:
@@ -174,65 +356,105 @@ def train(
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(s, cfg) / cfg.lr)
     start = 0
-    ckpt = latest_checkpoint(run_dir)
+    ckpt, loaded = resume_checkpoint(run_dir)
     if ckpt is not None:
-        model.load_state_dict(load_file(ckpt / "model.safetensors"))
-        state = torch.load(ckpt / "optimizer.pt", weights_only=False)
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        start = json.loads((ckpt / "state.json").read_text())["step"]
+        start = loaded["state"]["step"]
+        conflicts = schedule_conflicts(loaded["state"].get("config", {}), cfg, start)
+        if conflicts:
+            raise ValueError(f"{ckpt} was trained with other settings: " + "; ".join(conflicts)
+                             + "; use a new --out directory (or delete that one)")
+        model.load_state_dict(loaded["model"])
+        optimizer.load_state_dict(loaded["optimizer"])
+        scheduler.load_state_dict(loaded["scheduler"])
+        _set_rng_states(loaded["rng"])
     ema = None
     if cfg.ema_decay > 0:
         ema = EMA({n: p for n, p in named}, cfg.ema_decay)
-        if ckpt is not None and (ckpt / "ema.safetensors").exists():
-            ema.shadow = load_file(ckpt / "ema.safetensors")
+        if ckpt is not None and loaded["ema"] is not None:
+            ema.shadow = loaded["ema"]
     model, optimizer, scheduler = acc.prepare(model, optimizer, scheduler)
     named_live = dict(named)
 
     log = _Logger(run_dir, cfg, acc.is_main_process, start)
     bar = _progress(cfg, start, desc, acc.is_main_process)
     t0, window, step = time.time(), [], start
-    try:
-        for step in range(start, cfg.steps):
-            model.train()
-            metrics_sum: dict[str, float] = {}
-            for micro in range(cfg.grad_accum):
-                torch.manual_seed(_step_seed(cfg.seed, step, micro, acc.process_index))
-                idx = step_indices(len(data), cfg.batch_size, cfg.seed, step, micro, acc.process_index)
-                batch = _to_device(data.batch(idx), acc.device)
-                with acc.autocast():
-                    loss, metrics = model(batch)
-                acc.backward(loss / cfg.grad_accum)
-                for k, v in {"loss": loss, **metrics}.items():
-                    metrics_sum[k] = metrics_sum.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v) / cfg.grad_accum
-            if cfg.grad_clip > 0:
-                metrics_sum["grad_norm"] = float(acc.clip_grad_norm_([p for _, p in named], cfg.grad_clip))
-            optimizer.step()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
-            if ema is not None:
-                ema.update(named_live, step)
-            window.append(metrics_sum["loss"])
-            done = step + 1
-            if done % cfg.log_every == 0 or done == cfg.steps:
-                log.write(done, {**metrics_sum, "lr": scheduler.get_last_lr()[0], "time": time.time() - t0})
+    with _DeferredInterrupt() as interrupt:
+        try:
+            for step in range(start, cfg.steps):
+                model.train()
+                metrics_sum: dict[str, float] = {}
+                for micro in range(cfg.grad_accum):
+                    torch.manual_seed(_step_seed(cfg.seed, step, micro, acc.process_index))
+                    idx = step_indices(len(data), cfg.batch_size, cfg.seed, step, micro, acc.process_index)
+                    batch = _to_device(data.batch(idx), acc.device)
+                    with acc.autocast():
+                        loss, metrics = model(batch)
+                    acc.backward(loss / cfg.grad_accum)
+                    for k, v in {"loss": loss, **metrics}.items():
+                        metrics_sum[k] = metrics_sum.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v) / cfg.grad_accum
+                if cfg.grad_clip > 0:
+                    metrics_sum["grad_norm"] = float(acc.clip_grad_norm_([p for _, p in named], cfg.grad_clip))
+                optimizer.step()
+                scheduler.step()
+                optimizer.zero_grad(set_to_none=True)
+                if ema is not None:
+                    ema.update(named_live, step)
+                window.append(metrics_sum["loss"])
+                done = step + 1
+                if done % cfg.log_every == 0 or done == cfg.steps:
+                    log.write(done, {**metrics_sum, "lr": scheduler.get_last_lr()[0], "time": time.time() - t0})
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{metrics_sum['loss']:.4f}", refresh=False)
+                saved = done % cfg.ckpt_every == 0 or done == cfg.steps
+                if acc.is_main_process and saved:
+                    _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg, {})
+                acc.wait_for_everyone()
+                if interrupt.requested(acc):  # a step boundary: keep the work, then stop
+                    if acc.is_main_process and not saved:
+                        _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg,
+                                         {"interrupted": True})
+                    acc.wait_for_everyone()
+                    raise KeyboardInterrupt
+        finally:
             if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{metrics_sum['loss']:.4f}", refresh=False)
-            if acc.is_main_process and (done % cfg.ckpt_every == 0 or done == cfg.steps):
-                _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg, {})
-            acc.wait_for_everyone()
-    except KeyboardInterrupt:
-        # Keep the work: checkpoint the last completed step, then let the interrupt propagate.
-        if acc.is_main_process and step > start:
-            _save_checkpoint(run_dir, step, acc.unwrap_model(model), ema, optimizer, scheduler, cfg, {"interrupted": True})
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-        log.close()
+                bar.close()
+            log.close()
     tail = window[-max(cfg.log_every, 1):]
     return {"step": cfg.steps, "loss": float(np.mean(tail)) if tail else float("nan"), "seconds": time.time() - t0}
+
+
+class _DeferredInterrupt:
+    """SIGINT sets a flag that the loop reads between steps (the step in progress completes and is
+    checkpointed); a second SIGINT stops at once, saving nothing. Only in the main thread."""
+
+    def __init__(self) -> None:
+        self.flag = False
+        self._installed = False
+        self._previous = None
+
+    def __enter__(self) -> "_DeferredInterrupt":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.flag:
+            raise KeyboardInterrupt
+        self.flag = True
+        print("\ninterrupt: finishing the current step and checkpointing it (Ctrl-C again: stop now, unsaved)",
+              file=sys.stderr, flush=True)
+
+    def requested(self, acc) -> bool:
+        if acc.num_processes == 1:
+            return self.flag
+        flag = torch.tensor([float(self.flag)], device=acc.device)  # every rank stops at the same step
+        return bool(acc.reduce(flag, reduction="sum").item() > 0)
+
+    def __exit__(self, *exc) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous if self._previous is not None else signal.default_int_handler)
 
 
 def _to_device(batch, device):
