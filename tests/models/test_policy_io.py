@@ -61,3 +61,28 @@ def test_temporal_ensemble_runs():
     pol.reset()
     out = [pol.select_action(random_obs(seed=t)) for t in range(5)]
     assert all(np.isfinite(a).all() and a.shape == (4,) for a in out)
+
+
+def test_only_finite_actions_leave_predict_action_chunk():
+    import torch
+
+    pol = tiny_policy()
+    obs = random_obs()
+    with pytest.raises(ValueError, match=r"state \(as float32\): non-finite values .* float64"):
+        pol.predict_action_chunk({**obs, "state": np.array([1e300, 0.0, 0.0, 0.0])})
+    pol.normalizer.stats["observation.state"]["std"][:] = 1e-3  # 3e38 is finite, but not once normalised
+    with pytest.raises(ValueError, match="state after normalisation: non-finite values"):
+        pol.predict_action_chunk({**obs, "state": np.array([3e38, 0, 0, 0], np.float32)})
+    pol.net.sample_actions = lambda batch, **kw: torch.full((1, 4, 4), float("nan"))  # a diverged network
+    with pytest.raises(ValueError, match="actions: non-finite values .* refusing to return them"):
+        pol.predict_action_chunk(obs)
+
+
+def test_state_range_is_a_multiple_of_the_training_statistics():
+    from vidman.data.normalize import Normalizer
+
+    low, high = tiny_policy().state_range(10.0)  # mean 0, std 1
+    np.testing.assert_allclose(low, -10.0) and np.testing.assert_allclose(high, 10.0)
+    mm = Normalizer({"s": {"min": np.array([0.0]), "max": np.array([2.0])}}, {"s": "min_max"})
+    np.testing.assert_allclose(mm.bounds("s", 3.0), ([-2.0], [4.0]), atol=1e-6)  # centre 1, half-range 1
+    assert Normalizer({}, {"s": "identity"}).bounds("s", 3.0) is None

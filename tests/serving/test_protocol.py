@@ -112,6 +112,8 @@ BAD_OBSERVATIONS = {
     "state int": (lambda o: o.update(state=np.zeros(4, np.int32)), "state: expected a floating dtype"),
     "state list": (lambda o: o.update(state=[0.0, 1.0, 2.0, 3.0]), "state: expected a float32 ndarray, got list"),
     "state nan": (lambda o: o["state"].__setitem__(2, np.nan), "state: non-finite values (NaN/inf) at indices [2]"),
+    "state beyond float32": (lambda o: o.update(state=np.array([1e300, 0, 0, 0])),
+                             "state: non-finite values (NaN/inf) at indices [0] as float32 (sent float64 [1e+300])"),
     "instruction bytes": (lambda o: o.update(instruction=b"pick"), "instruction: expected str, got bytes"),
     "instruction int": (lambda o: o.update(instruction=3), "instruction: expected str, got int"),
     "both prompt and instruction": (lambda o: o.update(prompt="x"), "give the instruction once"),

@@ -88,6 +88,58 @@ BAD_FRAMES = {
 }
 
 
+class _RangedPolicy(FakePolicy):
+    """A fake with training statistics (states within 10 x are [-10, 10]) that answers NaN to "nan"."""
+
+    def state_range(self, multiple):
+        return -np.full(4, multiple), np.full(4, multiple)
+
+    def predict_action_chunk(self, obs, history=None):
+        out = super().predict_action_chunk(obs, history)
+        return out * np.nan if obs["instruction"] == "nan" else out
+
+
+def test_non_finite_actions_never_leave_the_server():
+    with ServerThread(_RangedPolicy()) as st:
+        text, code = _raw_send(st, _obs_frame(lambda o: o.update(instruction="nan")))
+        assert "the policy produced non-finite actions" in text and code == 1011
+        assert np.isfinite(openpi(st).infer(make_obs(1.0))["actions"]).all()
+
+
+@pytest.mark.parametrize("mode", ["warn", "error"])
+def test_a_state_outside_the_training_range_is_a_warning_or_an_error(mode):
+    with ServerThread(_RangedPolicy(), out_of_range=mode) as st:
+        c = openpi(st)
+        assert c.get_server_metadata()["state_range"] == {"low": [-10.0] * 4, "high": [10.0] * 4, "multiple": 10.0,
+                                                          "out_of_range": mode}
+        assert "warnings" not in c.infer(make_obs(1.0))
+        far = _obs_frame(lambda o: o["state"].__setitem__(1, np.float32(3e38)))
+        if mode == "warn":
+            with connect(st.uri, max_size=None) as ws:
+                ws.recv()
+                ws.send(far)
+                reply = openpi_msgpack.unpackb(ws.recv(timeout=10))
+            assert reply["warnings"] == ["state[1]=3e+38 is outside the training range [-10, 10]"]
+        else:
+            text, code = _raw_send(st, far)
+            assert "state[1]=3e+38 is outside the training range [-10, 10]" in text and code == 1011
+
+
+def test_extreme_states_never_give_nan_actions_from_a_real_policy():
+    """float32 3e38 (finite, but it overflows in normalisation) and float64 1e300 (inf as float32)."""
+    from tests.helpers.tiny import random_obs, tiny_policy
+
+    pol = tiny_policy()
+    pol.normalizer.stats["observation.state"]["std"][:] = 1e-3
+    with ServerThread(pol, max_message_bytes=2**20) as st:
+        for state, needle in ((np.array([3e38, 0, 0, 0], np.float32), "state after normalisation: non-finite"),
+                              (np.array([1e300, 0, 0, 0]), "non-finite values (NaN/inf) at indices [0] as float32")):
+            obs = {**random_obs(), "state": state}
+            text, code = _raw_send(st, openpi_msgpack.packb(obs))
+            assert needle in text and code == 1011, text
+        assert np.isfinite(openpi(st).infer(random_obs())["actions"]).all()
+
+
 @pytest.mark.parametrize("name", list(BAD_FRAMES))
 def test_bad_request_gets_error_frame_and_server_keeps_serving(server, name):
     frame, needle = BAD_FRAMES[name]
@@ -266,3 +318,12 @@ def test_config_and_loading_errors(tmp_path):
     del p.metadata["chunk"]
     with pytest.raises(ValueError, match=r"policy.metadata lacks \['chunk'\]"):
         ServerThread(p)
+
+
+def test_client_refuses_non_finite_actions_from_a_server_that_sends_them(monkeypatch):
+    from vidman.serving.server import PolicyServer
+
+    monkeypatch.setattr(PolicyServer, "_check_actions", lambda self, a: np.asarray(a, np.float32))  # an unchecked server
+    with ServerThread(_RangedPolicy()) as st:
+        with pytest.raises(ServerError, match="sent non-finite actions"):
+            Client(st.uri).predict_action_chunk({**make_obs(1.0), "instruction": "nan"})

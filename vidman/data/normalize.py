@@ -76,6 +76,17 @@ class Normalizer:
             return x * (b + EPS) + a
         return (x + 1) / 2 * (b - a + EPS) + a
 
+    def bounds(self, key: str, multiple: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Values whose normalised magnitude is at most ``multiple``: mean +- multiple * std
+        ("mean_std"), or the training range widened ``multiple`` times about its centre ("min_max");
+        None for "identity" (no statistics to compare with)."""
+        mode = self._mode(key)
+        if mode == "identity":
+            return None
+        a, b = (self.stats[key][s].astype(np.float64) for s in MODES[mode])
+        centre, half = (a, b + EPS) if mode == "mean_std" else ((a + b) / 2, (b - a + EPS) / 2)
+        return centre - multiple * half, centre + multiple * half
+
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f"{k}/{s}": v for k, st in self.stats.items() for s, v in st.items()}
 
@@ -111,4 +122,14 @@ class Normalizer:
         return f"Normalizer({self.modes})"
 
 
-__all__ = ["Normalizer", "MODES"]
+def require_finite(name: str, x: Any, why: str = "") -> Any:
+    """``x`` (numpy or torch), or ValueError naming ``name`` and the indices of its NaN/inf values."""
+    bad = ~(torch.isfinite(x).cpu().numpy() if isinstance(x, torch.Tensor) else np.isfinite(x))
+    if bad.any():
+        where = np.argwhere(bad).tolist()
+        raise ValueError(f"{name}: non-finite values (NaN/inf) at {where[:8]}{' ...' if len(where) > 8 else ''}"
+                         + (f"; {why}" if why else ""))
+    return x
+
+
+__all__ = ["Normalizer", "MODES", "require_finite"]

@@ -30,7 +30,7 @@ from torch import nn
 
 from vidman.config import from_dict, to_dict
 from vidman.io import atomic_dir, load_safetensors, read_model_config
-from vidman.data.normalize import Normalizer
+from vidman.data.normalize import Normalizer, require_finite
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_condition
@@ -210,6 +210,14 @@ class History:
         return out
 
 
+def policy_state(state) -> np.ndarray:
+    """An observation's state as the float32 (D,) the network takes; values float32 cannot hold are an error
+    (a float64 1e300 would otherwise become inf, and NaN actions)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.asarray(state, dtype=np.float32)
+    return require_finite("state (as float32)", out, f"got {np.asarray(state).dtype} {state}")
+
+
 class VidManPolicy:
     """The deployable policy: network + VAE + text embeddings + Normalizer, self-describing on disk."""
 
@@ -295,9 +303,11 @@ class VidManPolicy:
             hist = [self._latent(history, s, cam) for s in steps]  # m x (C, h, w)
             frames += hist + [torch.zeros_like(hist[0])] * w.future  # future slots: replaced by noise/zeros
         video = torch.stack(frames, dim=1)[None]  # (1, C, T, h, w)
-        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32), device=self.device)[None]
+        state = torch.as_tensor(policy_state(obs["state"]), device=self.device)[None]
         text, mask = self._text(obs["instruction"])
-        batch = {"video": video, "state": self.normalizer.normalize("observation.state", state),
+        state = require_finite("state after normalisation", self.normalizer.normalize("observation.state", state),
+                               f"state {obs['state']} is far outside the training statistics")
+        batch = {"video": video, "state": state,
                  "text": text[None], "text_mask": mask[None]}
         if w.wrist_cameras:
             batch["wrist"] = torch.stack([self._encode(images[c]) for c in w.wrist_cameras])[None]  # (1, Nw, C, h, w)
@@ -314,7 +324,7 @@ class VidManPolicy:
             batch = self.observation_batch(obs, history)
             act = self.net.sample_actions(batch, generator=history.generator, steps=steps, scheduler=scheduler)
             act = self.normalizer.unnormalize("action", act)
-        return act[0].float().cpu().numpy()
+        return require_finite("actions", act[0].float().cpu().numpy(), "refusing to return them")
 
     def select_action(self, obs: dict) -> np.ndarray:
         """Receding horizon: predict a chunk, execute its first ``executed_steps`` actions."""
@@ -333,6 +343,10 @@ class VidManPolicy:
             self.history.observe({c: obs["images"][c] for c in self.cfg.world.window.cameras}, self.t)
         self.t += 1
         return self.queue.popleft()
+
+    def state_range(self, multiple: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(low, high) of the states within ``multiple`` x the training statistics (Normalizer.bounds)."""
+        return self.normalizer.bounds("observation.state", multiple)
 
     def warmup(self) -> None:
         """One dummy inference so the first real request pays no allocation cost."""

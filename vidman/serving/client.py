@@ -59,6 +59,7 @@ class Client:
         self._history: RemoteHistory | None = None  # token of the server-side episode in use
         self._t = 0  # environment steps taken by select_action in this episode
         self.last_timing: dict = {}
+        self.last_warnings: list[str] = []  # the server's notes on the last observation (e.g. state out of range)
 
     @property
     def metadata(self) -> dict:
@@ -101,7 +102,11 @@ class Client:
             self._history = history
         reply = self._call(request)
         self.last_timing = reply.get("server_timing", {})
-        return np.asarray(reply["actions"], dtype=np.float32)
+        self.last_warnings = reply.get("warnings", [])
+        actions = np.asarray(reply["actions"], dtype=np.float32)
+        if not np.isfinite(actions).all():  # a server that does not check: never pass these on to a robot
+            raise ServerError(f"{self.uri} sent non-finite actions (NaN/inf at {np.argwhere(~np.isfinite(actions)).tolist()[:8]})")
+        return actions
 
     def select_action(self, obs: dict) -> np.ndarray:
         """(A,) next action: the first n_action_steps of each chunk are executed before replanning.

@@ -154,10 +154,23 @@ def _check_state(state: Any, state_dim: int | None) -> np.ndarray:
         raise ObservationError(f"state: expected shape (D,), got {state.shape}")
     if state_dim is not None and state.shape[0] != state_dim:
         raise ObservationError(f"state: expected length {state_dim}, got {state.shape[0]}")
-    bad = ~np.isfinite(state)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = state.astype(np.float32)  # always a fresh writable array
+    bad = ~np.isfinite(out)  # after the cast: a float64 1e300 becomes inf in float32
     if bad.any():
-        raise ObservationError(f"state: non-finite values (NaN/inf) at indices {np.flatnonzero(bad).tolist()}")
-    return state.astype(np.float32)  # always a fresh writable array
+        idx = np.flatnonzero(bad).tolist()
+        raise ObservationError(f"state: non-finite values (NaN/inf) at indices {idx} as float32 "
+                               f"(sent {state.dtype} {state[idx].tolist()})")
+    return out
+
+
+def state_outside(state: np.ndarray, low: Any, high: Any) -> list[str]:
+    """One line per state entry outside [low, high] (the metadata's ``state_range``); empty when all are inside."""
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    if low.shape != state.shape:
+        return []
+    return [f"state[{i}]={float(state[i]):.6g} is outside the training range [{low[i]:.6g}, {high[i]:.6g}]"
+            for i in np.flatnonzero((state < low) | (state > high))]
 
 
 def validate_observation(obs: Any, metadata: dict) -> dict:

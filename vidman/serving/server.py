@@ -46,6 +46,7 @@ from vidman.serving.protocol import (
     Packer,
     ProtocolError,
     observation_spec,
+    state_outside,
     unpackb,
     validate_observation,
 )
@@ -69,6 +70,8 @@ class ServerConfig:
     max_batch: int = 8  # most queued requests given to predict_action_chunk_batch at once
     drain_timeout_s: float = 30.0  # on shutdown, wait this long for in-flight requests to be answered
     n_action_steps: int | None = None  # advertised receding-horizon k; None: policy metadata or chunk
+    state_range: float = 10.0  # states beyond this multiple of the training statistics are out of range (0: no check)
+    out_of_range: str = "warn"  # "warn": the reply carries "warnings"; "error": the request fails
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -85,6 +88,10 @@ class ServerConfig:
             raise ValueError("ServerConfig.api_key must be a non-empty string or None, got ''")
         if self.n_action_steps is not None and self.n_action_steps < 1:
             raise ValueError(f"ServerConfig.n_action_steps must be >= 1, got {self.n_action_steps}")
+        if not self.state_range >= 0:
+            raise ValueError(f"ServerConfig.state_range must be >= 0, got {self.state_range}")
+        if self.out_of_range not in ("warn", "error"):
+            raise ValueError(f"ServerConfig.out_of_range must be 'warn' or 'error', got {self.out_of_range!r}")
 
 
 class RequestError(Exception):
@@ -120,6 +127,15 @@ def load_policy(run_dir: str | Path) -> Any:
     from vidman.models.vidman import VidManPolicy  # lazy: serving must not import torch models eagerly
 
     return VidManPolicy.from_pretrained(model_dir)
+
+
+def _state_range(policy: Any, config: ServerConfig) -> dict | None:
+    """The metadata's ``state_range`` from the policy's training statistics (None: no check)."""
+    bounds = policy.state_range(config.state_range) if config.state_range > 0 and hasattr(policy, "state_range") else None
+    if bounds is None:
+        return None
+    low, high = (np.asarray(b, np.float64).tolist() for b in bounds)
+    return {"low": low, "high": high, "multiple": config.state_range, "out_of_range": config.out_of_range}
 
 
 def server_metadata(policy_metadata: dict, config: ServerConfig) -> dict:
@@ -163,6 +179,8 @@ class PolicyServer:
         self.policy = policy
         self.config = config or ServerConfig()
         self.metadata = server_metadata(dict(policy.metadata), self.config)
+        if (state_range := _state_range(policy, self.config)) is not None:
+            self.metadata["state_range"] = state_range
         self._metadata_frame = Packer().pack(self.metadata)
         self._batch_fn = getattr(policy, "predict_action_chunk_batch", None)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vidman-infer")
@@ -194,6 +212,10 @@ class PolicyServer:
         want = (self.metadata["chunk"], self.metadata["action_dim"])
         if actions.shape != want:
             raise RuntimeError(f"policy returned actions of shape {actions.shape}, metadata promises {want}")
+        bad = ~np.isfinite(actions)
+        if bad.any():  # never sent to a robot
+            raise RequestError(f"the policy produced non-finite actions (NaN/inf at {np.argwhere(bad).tolist()[:8]}) "
+                               "for this observation; refusing to send them")
         return actions
 
     def _run_batch(self, jobs: list[_Job]) -> list[tuple[Any, float, float]]:
@@ -277,15 +299,28 @@ class PolicyServer:
             obs = validate_observation(request, self.metadata)
         except ObservationError as e:
             raise RequestError(f"ObservationError: {e}") from None
+        warnings = []
+        if "state_range" in self.metadata:
+            sr = self.metadata["state_range"]
+            warnings = state_outside(obs["state"], sr["low"], sr["high"])
+            if warnings and sr["out_of_range"] == "error":
+                raise RequestError(f"ObservationError: {'; '.join(warnings)} ({sr['multiple']} x the training "
+                                   "statistics; the server was started with out_of_range='error')")
         assert self._queue is not None
         job = _Job(obs, session.history, asyncio.get_running_loop().create_future())
         await self._queue.put(job)
-        actions, timing = await job.future
+        try:
+            actions, timing = await job.future
+        except (ValueError, KeyError) as e:  # the policy refused this observation: say why, without a traceback
+            raise RequestError(f"{type(e).__name__}: {e.args[0] if isinstance(e, KeyError) and e.args else e}") from None
         self.stats["requests"] += 1
         session.chunks += 1
         if session.prev_total_ms is not None:
             timing["prev_total_ms"] = session.prev_total_ms
-        return {"actions": actions, "server_timing": timing, "episode": session.episode, "chunks": session.chunks}
+        reply = {"actions": actions, "server_timing": timing, "episode": session.episode, "chunks": session.chunks}
+        if warnings:
+            reply["warnings"] = warnings
+        return reply
 
     async def _handler(self, conn: ServerConnection) -> None:
         self.stats["connections"] += 1

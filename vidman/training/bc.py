@@ -27,13 +27,13 @@ from torch import nn
 
 from vidman.config import WindowConfig, from_dict, to_dict
 from vidman.data.lerobot import LeRobotMeta, decode_video
-from vidman.data.normalize import Normalizer
+from vidman.data.normalize import Normalizer, require_finite
 from vidman.data.windows import window_indices
 from vidman.models.bc import BC_PRESETS, BCConfig, BCPolicyNet
-from vidman.models.vidman import History
+from vidman.models.vidman import History, policy_state
 from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
 from vidman.training.data import EncodedData, action_stats, encode_datasets, resize_frames, split_episodes
-from vidman.training.trainer import TrainConfig, train
+from vidman.training.trainer import TrainConfig, positive_or, train
 
 PROBE_STEPS = 20  # steps timed to turn a seconds budget into a step count
 NORMALIZATION = {"action": "mean_std", "observation.state": "mean_std"}  # MSE regression: standardised targets
@@ -145,6 +145,9 @@ def train_bc(data: list[str], out: str | Path, window: WindowConfig | None = Non
 
     if (steps is None) == (seconds is None):
         raise ValueError(f"train_bc: give exactly one of steps ({steps}) or seconds ({seconds})")
+    steps = positive_or(steps, None, "steps")
+    if seconds is not None and not seconds > 0:
+        raise ValueError(f"train_bc: seconds must be > 0, got {seconds!r}")
     if preset not in BC_PRESETS:
         raise ValueError(f"unknown BC preset {preset!r}; choose one of {sorted(BC_PRESETS)}")
     out = Path(out)
@@ -250,8 +253,10 @@ class BCPolicy:
         for c in self.window.cameras:
             raw = torch.as_tensor(np.stack([history.raw[s][c] for s in steps]))  # (m, H, W, 3)
             frames[c] = to_uint8(raw, self.cfg.image_size)[None].to(self.device)  # (1, m, 3, S, S)
-        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32), device=self.device)[None]
-        return {"frames": frames, "state": self.normalizer.normalize("observation.state", state),
+        state = torch.as_tensor(policy_state(obs["state"]), device=self.device)[None]
+        state = require_finite("state after normalisation", self.normalizer.normalize("observation.state", state),
+                               f"state {obs['state']} is far outside the training statistics")
+        return {"frames": frames, "state": state,
                 "text": self._text(obs["instruction"])[None]}
 
     def predict_action_chunk(self, obs: dict, history: History | None = None) -> np.ndarray:
@@ -259,7 +264,11 @@ class BCPolicy:
         history = history if history is not None else self.new_history()
         with torch.inference_mode():
             act = self.normalizer.unnormalize("action", self.net.predict(self.observation_batch(obs, history)))
-        return act[0].float().cpu().numpy()
+        return require_finite("actions", act[0].float().cpu().numpy(), "refusing to return them")
+
+    def state_range(self, multiple: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(low, high) of the states within ``multiple`` x the training statistics (Normalizer.bounds)."""
+        return self.normalizer.bounds("observation.state", multiple)
 
     def select_action(self, obs: dict) -> np.ndarray:
         """Receding horizon: predict a chunk, execute its first ``executed_steps`` actions."""
