@@ -181,7 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--videos-per-task", type=int, default=2)
     p.add_argument("--server", default=None, help="ws://host:port: evaluate the policy behind a vidman/openpi server")
-    p.add_argument("--api-key", default=None)
+    p.add_argument("--api-key", default=os.environ.get("VIDMAN_API_KEY"),
+                   help="the server's API key (default $VIDMAN_API_KEY, which keeps it out of `ps`)")
     p.add_argument("--out", default=None, help="default RUN_DIR/eval")
     p = ev.add_parser("offline", help="Octo's offline action metrics on held-out episodes")
     p.add_argument("run_dir")
@@ -197,7 +198,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--api-key", default=os.environ.get("VIDMAN_API_KEY"))
+    p.add_argument("--api-key", default=os.environ.get("VIDMAN_API_KEY"),
+                   help="require 'Authorization: Api-Key KEY' (default $VIDMAN_API_KEY, which keeps it out of `ps`)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a non-loopback --host without an API key (anyone on the network can drive the robot)")
+    p.add_argument("--state-range", type=float, default=10.0,
+                   help="states beyond this multiple of the training statistics are out of range (0: no check)")
+    p.add_argument("--out-of-range", default="warn", choices=["warn", "error"],
+                   help="an out-of-range state: 'warnings' in the reply, or a failed request")
     return ap
 
 
@@ -273,7 +281,8 @@ def _run(a) -> int:
     elif a.cmd == "serve":
         from vidman.serving.server import serve
 
-        serve(a.run_dir, host=a.host, port=a.port, api_key=a.api_key)
+        serve(a.run_dir, host=a.host, port=a.port, api_key=a.api_key, insecure=a.insecure, state_range=a.state_range,
+              out_of_range=a.out_of_range)
     elif a.cmd == "quickstart":
         from vidman.pipelines.quickstart import quickstart
 

@@ -327,3 +327,25 @@ def test_client_refuses_non_finite_actions_from_a_server_that_sends_them(monkeyp
     with ServerThread(_RangedPolicy()) as st:
         with pytest.raises(ServerError, match="sent non-finite actions"):
             Client(st.uri).predict_action_chunk({**make_obs(1.0), "instruction": "nan"})
+
+
+def test_a_non_loopback_bind_needs_an_api_key_or_insecure(capsys):
+    for host in ("0.0.0.0", "", "192.168.1.20", "robot.example.org", "::"):
+        with pytest.raises(ValueError, match="without an API key: pass --api-key KEY .*VIDMAN_API_KEY.*--insecure"):
+            ServerConfig(host=host)
+    for host in ("127.0.0.1", "localhost", "::1", "127.0.0.2"):
+        ServerConfig(host=host)
+    ServerConfig(host="0.0.0.0", api_key="k")
+    with ServerThread(FakePolicy(), host="0.0.0.0", insecure=True) as st:
+        assert Client(f"ws://127.0.0.1:{st.port}").predict_action_chunk(make_obs(1.0)).shape == (5, 4)
+    assert "WARNING: serving on 0.0.0.0 WITHOUT an API key" in capsys.readouterr().err
+
+
+def test_cli_reads_the_api_key_from_the_environment(monkeypatch):
+    from vidman.cli import build_parser
+
+    monkeypatch.setenv("VIDMAN_API_KEY", "from-env")
+    ap = build_parser()
+    assert ap.parse_args(["serve", "run"]).api_key == "from-env"
+    assert ap.parse_args(["eval", "metaworld", "--server", "ws://h:1"]).api_key == "from-env"
+    assert ap.parse_args(["serve", "run", "--host", "0.0.0.0", "--insecure"]).insecure

@@ -24,6 +24,8 @@ from __future__ import annotations
 import asyncio
 import hmac
 import http
+import ipaddress
+import sys
 import logging
 import signal
 import threading
@@ -70,6 +72,7 @@ class ServerConfig:
     max_batch: int = 8  # most queued requests given to predict_action_chunk_batch at once
     drain_timeout_s: float = 30.0  # on shutdown, wait this long for in-flight requests to be answered
     n_action_steps: int | None = None  # advertised receding-horizon k; None: policy metadata or chunk
+    insecure: bool = False  # allow a non-loopback bind without an API key (warned about loudly)
     state_range: float = 10.0  # states beyond this multiple of the training statistics are out of range (0: no check)
     out_of_range: str = "warn"  # "warn": the reply carries "warnings"; "error": the request fails
 
@@ -88,10 +91,28 @@ class ServerConfig:
             raise ValueError("ServerConfig.api_key must be a non-empty string or None, got ''")
         if self.n_action_steps is not None and self.n_action_steps < 1:
             raise ValueError(f"ServerConfig.n_action_steps must be >= 1, got {self.n_action_steps}")
+        if not is_loopback(self.host) and self.api_key is None and not self.insecure:
+            raise ValueError(f"refusing to serve on {self.host!r}, which other machines can reach, without an API key: "
+                             "pass --api-key KEY (or set VIDMAN_API_KEY, which keeps the key out of `ps`), or --insecure "
+                             "to let anyone on the network drive the robot")
         if not self.state_range >= 0:
             raise ValueError(f"ServerConfig.state_range must be >= 0, got {self.state_range}")
         if self.out_of_range not in ("warn", "error"):
             raise ValueError(f"ServerConfig.out_of_range must be 'warn' or 'error', got {self.out_of_range!r}")
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding ``host`` keeps the server reachable from this machine only ("" and 0.0.0.0: every interface)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve to an outside address
+        return False
+
+
+INSECURE_WARNING = ("WARNING: serving on {host} WITHOUT an API key (--insecure): anyone who can reach this port can "
+                    "send observations and receive robot actions. Pass --api-key (or set VIDMAN_API_KEY).")
 
 
 class RequestError(Exception):
@@ -374,6 +395,9 @@ class PolicyServer:
             ) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 logger.info("vidman policy server on ws://%s:%d", cfg.host, self.port)
+                if cfg.api_key is None and not is_loopback(cfg.host):
+                    logger.warning(INSECURE_WARNING.format(host=cfg.host))
+                    print(INSECURE_WARNING.format(host=cfg.host), file=sys.stderr, flush=True)
                 if on_ready is not None:
                     on_ready(self.port)
                 await stop.wait()
@@ -404,6 +428,9 @@ def serve(
     max_batch: int = ServerConfig.max_batch,
     n_action_steps: int | None = None,
     on_ready: Callable[[int], None] | None = None,
+    insecure: bool = False,
+    state_range: float = ServerConfig.state_range,
+    out_of_range: str = ServerConfig.out_of_range,
 ) -> None:
     """Load (if given a run dir) and warm the policy, then serve until SIGINT/SIGTERM; returns cleanly.
 
@@ -412,7 +439,8 @@ def serve(
     """
     config = ServerConfig(
         host=host, port=port, api_key=api_key, max_message_bytes=max_message_bytes,
-        max_batch=max_batch, n_action_steps=n_action_steps,
+        max_batch=max_batch, n_action_steps=n_action_steps, insecure=insecure, state_range=state_range,
+        out_of_range=out_of_range,
     )
     server = PolicyServer(_as_policy(run_dir_or_policy), config)
     server.warmup()
