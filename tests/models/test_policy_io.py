@@ -86,3 +86,22 @@ def test_state_range_is_a_multiple_of_the_training_statistics():
     mm = Normalizer({"s": {"min": np.array([0.0]), "max": np.array([2.0])}}, {"s": "min_max"})
     np.testing.assert_allclose(mm.bounds("s", 3.0), ([-2.0], [4.0]), atol=1e-6)  # centre 1, half-range 1
     assert Normalizer({}, {"s": "identity"}).bounds("s", 3.0) is None
+
+
+def test_history_is_bounded_and_a_step_going_backwards_starts_a_new_episode():
+    pol = tiny_policy()
+    h = pol.new_history()  # interval 3, 2 history frames: at most the frames in [step - 3, step] plus one older
+    img = {"corner": np.zeros((4, 4, 3), np.uint8)}
+    rng = np.random.default_rng(0)
+    step = 0
+    for _ in range(2000):  # the steps a careless client sends: forwards, jumps, backwards, repeats
+        step = max(0, step + int(rng.integers(-40, 41)))
+        h.observe(img, step)
+        assert len(h.raw) <= 5 and all(s <= h.step for s in h.raw)
+    assert h.episodes > 100
+    h = pol.new_history()
+    for t in range(0, 31, 3):
+        a = pol.predict_action_chunk({**random_obs(seed=t), "step": t}, h)
+    again = pol.predict_action_chunk({**random_obs(seed=99), "step": 0}, h)  # the environment started over
+    fresh = pol.predict_action_chunk({**random_obs(seed=99), "step": 0}, pol.new_history())
+    assert np.array_equal(again, fresh) and not np.array_equal(a, fresh)

@@ -349,3 +349,14 @@ def test_cli_reads_the_api_key_from_the_environment(monkeypatch):
     assert ap.parse_args(["serve", "run"]).api_key == "from-env"
     assert ap.parse_args(["eval", "metaworld", "--server", "ws://h:1"]).api_key == "from-env"
     assert ap.parse_args(["serve", "run", "--host", "0.0.0.0", "--insecure"]).insecure
+
+
+def test_a_step_going_backwards_starts_a_new_episode(server):
+    c = openpi(server)
+    obs = make_obs(4.0)
+    assert c.infer({**obs, "step": 10})["chunks"] == 1
+    assert c.infer({**obs, "step": 13})["chunks"] == 2
+    out = c.infer({**obs, "step": 0})
+    np.testing.assert_allclose(out["actions"], expected_chunk(obs, 0))  # a fresh history
+    assert out["episode"] == 1 and out["chunks"] == 1
+    assert c.infer({**obs, "step": 0})["episode"] == 1  # the same step again is not a new episode

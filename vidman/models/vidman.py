@@ -176,21 +176,32 @@ class History:
 
     Frames are stored raw and encoded once, on first use; the window's history frames at
     ``now - j*s`` are then read from here, never re-encoded. Before the episode's first frame the
-    window clamps to it, as training windows do at episode edges.
+    window clamps to it, as training windows do at episode edges. Only the frames the window can
+    still read are kept, so memory is bounded whatever steps arrive; a step lower than the previous
+    one starts a new episode (frames and sampling noise start over, as after a reset).
     """
 
     def __init__(self, interval: int, history: int, stride: int, seed: int = 0, device="cpu"):
         self.interval, self.history, self.stride = interval, history, stride
+        self.seed, self.device = seed, device
+        self.encoded = 0  # frames encoded so far (a test checks history frames are not re-encoded)
+        self.episodes = 0  # episodes started by a step going backwards
+        self._start()
+
+    def _start(self) -> None:
         # the episode's own sampling noise: the same observations give the same actions whether the
         # policy runs in-process or behind a server with many connections
-        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
         self.raw: dict[int, dict[str, np.ndarray]] = {}
         self.latents: dict[int, dict[str, torch.Tensor]] = {}
         self.step = -1
-        self.encoded = 0  # frames encoded so far (a test checks history frames are not re-encoded)
 
     def observe(self, images: dict[str, np.ndarray], step: int | None = None) -> None:
-        self.step = self.step + self.stride if step is None else int(step)
+        step = self.step + self.stride if step is None else int(step)
+        if step < self.step:  # the environment started over without a reset
+            self._start()
+            self.episodes += 1
+        self.step = step
         self.raw[self.step] = images
         oldest = self.step - self.interval * (self.history - 1)
         older = [s for s in self.raw if s < oldest]

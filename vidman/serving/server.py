@@ -10,7 +10,8 @@ Protocol, as ``openpi_client.WebsocketClientPolicy`` speaks it:
    ``instruction``; an optional int ``step`` places the frame in the episode); the reply is
    ``{"actions": float32 (H, A), "server_timing": {...}, "episode", "chunks"}``. ``"reset": True`` in a request (alone, or beside an observation) starts a new episode,
    i.e. a fresh ``policy.new_history()`` for this connection; a bare reset is answered
-   ``{"reset": True, "episode": n}``.
+   ``{"reset": True, "episode": n}``. A ``step`` lower than the connection's previous one also
+   starts a new episode (the environment was reset without telling the server).
 4. A bad request gets a text frame saying exactly what was wrong, then close code 1011; other
    connections are unaffected.
 
@@ -127,6 +128,7 @@ class _Session:
     episode: int = 0  # episodes started on this connection (reset count)
     chunks: int = 0  # chunks answered in the current episode
     prev_total_ms: float | None = None  # previous request's receive-to-reply time (openpi's field)
+    last_step: int = -1  # the latest request's ``step`` (a lower one starts a new episode)
 
 
 @dataclass
@@ -314,12 +316,19 @@ class PolicyServer:
             session.history = await self._new_history()
             session.episode += 1
             session.chunks = 0
+            session.last_step = -1
             if set(request) <= set(CONTROL_KEYS):
                 return {"reset": True, "episode": session.episode}
         try:
             obs = validate_observation(request, self.metadata)
         except ObservationError as e:
             raise RequestError(f"ObservationError: {e}") from None
+        if "step" in obs:
+            if obs["step"] < session.last_step:  # the environment started over without a reset: so does the history
+                session.history = await self._new_history()
+                session.episode += 1
+                session.chunks = 0
+            session.last_step = obs["step"]
         warnings = []
         if "state_range" in self.metadata:
             sr = self.metadata["state_range"]
