@@ -121,3 +121,29 @@ def test_cache_round_trip(tmp_path, clip_dir):
         TextEmbeddingCache.load(path, encoder=other)
     with_enc = TextEmbeddingCache.load(path, encoder=enc)
     assert with_enc.get(["close door"])[0].shape == (1, 1, 24) and len(with_enc) == 3
+
+
+def test_instruction_cache_bounds_length_and_size(minilm):
+    import time
+
+    from vidman.models.text import InstructionCache
+
+    known = {"pick the red block": "kept"}
+    cache = InstructionCache(known, minilm.cfg, lambda emb, mask: emb[0], capacity=3, encoder=minilm)
+    assert cache.get("pick the red block") == "kept"
+    for i in range(10):  # unknown instructions: encoded once, and only the 3 most recent are kept
+        assert cache.get(f"press button {i}").shape == (1, 384)
+    assert list(cache.recent) == ["press button 7", "press button 8", "press button 9"] and len(known) == 1
+    first = cache.get("press button 9")
+    assert cache.get("press button 9") is first  # a hit
+    with pytest.raises(ValueError, match=r"instruction of \d+ tokens is longer than the minilm text encoder reads "
+                                         r"\(32 tokens"):
+        cache.get("open the drawer " * 20)
+    t = time.perf_counter()
+    with pytest.raises(ValueError, match="instruction of 6000000 characters is longer than"):
+        cache.get("x" * 6_000_000)  # refused before tokenising
+    assert time.perf_counter() - t < 0.5
+    with pytest.raises(KeyError, match="unknown instruction"):
+        InstructionCache({}, None, lambda e, m: e).get("juggle")
+    with pytest.raises(TypeError, match="instruction must be a str"):
+        cache.get(7)

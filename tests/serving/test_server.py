@@ -6,6 +6,7 @@ import functools
 import http.client
 import pickle
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -360,3 +361,37 @@ def test_a_step_going_backwards_starts_a_new_episode(server):
     np.testing.assert_allclose(out["actions"], expected_chunk(obs, 0))  # a fresh history
     assert out["episode"] == 1 and out["chunks"] == 1
     assert c.infer({**obs, "step": 0})["episode"] == 1  # the same step again is not a new episode
+
+
+class _SlowTextPolicy(FakePolicy):
+    """Encodes a new instruction slowly (as a long one once did), inside inference unless prepared ahead."""
+
+    def __init__(self):
+        super().__init__()
+        self.encoded: set[str] = set()
+
+    def prepare_instruction(self, instruction):
+        if instruction not in self.encoded:
+            time.sleep(1.5 if instruction == "slow" else 0.0)
+            self.encoded.add(instruction)
+
+    def knows_instruction(self, instruction):
+        return instruction in self.encoded
+
+    def predict_action_chunk(self, obs, history=None):
+        self.prepare_instruction(obs["instruction"])  # a cache hit when the server prepared it
+        return super().predict_action_chunk(obs, history)
+
+
+def test_encoding_a_new_instruction_does_not_hold_other_connections():
+    with ServerThread(_SlowTextPolicy()) as st:
+        fast = openpi(st)
+        fast.infer(make_obs(1.0))  # its instruction is encoded
+        slow = threading.Thread(target=lambda: openpi(st).infer(make_obs(1.0, instruction="slow")))
+        slow.start()
+        time.sleep(0.3)  # the slow instruction is being encoded now
+        t = time.perf_counter()
+        fast.infer(make_obs(2.0))
+        waited = time.perf_counter() - t
+        slow.join()
+    assert waited < 0.8, waited

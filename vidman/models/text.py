@@ -128,6 +128,68 @@ class TextEncoder:
         return emb.float().cpu()[:, None], torch.ones(len(texts), 1, dtype=torch.bool)  # (B, 1, D), (B, 1)
 
 
+class InstructionCache:
+    """Encoded instructions for a deployed policy: the training instructions (``known``, always kept)
+    plus the ``capacity`` most recently used others, encoded on first use.
+
+    An instruction longer than the encoder reads (``TextConfig.max_length`` tokens) is refused with a
+    ValueError rather than silently truncated; one over ``CHARS_PER_TOKEN`` characters a token is
+    refused before tokenising (a 6 MB string would take seconds). Thread-safe, so a server can encode
+    in its own thread (``get`` ahead of time) while the policy infers in another."""
+
+    CHARS_PER_TOKEN = 64  # generous: a word-piece or BPE token of an English instruction is rarely 20 characters
+
+    def __init__(self, known: dict, text_cfg: TextConfig | None, convert, capacity: int = 64, encoder=None) -> None:
+        import threading
+        from collections import OrderedDict
+
+        if capacity < 0:
+            raise ValueError(f"InstructionCache.capacity must be >= 0, got {capacity}")
+        self.known = known  # instruction -> value, shared with the policy (saved with it)
+        self.text_cfg, self.convert, self.capacity = text_cfg, convert, capacity
+        self.encoder = encoder  # built on first use from text_cfg
+        self.recent: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()  # the dicts
+        self._encode_lock = threading.Lock()  # one encoding at a time
+
+    def __contains__(self, instruction: str) -> bool:
+        with self._lock:
+            return instruction in self.known or instruction in self.recent
+
+    def get(self, instruction: str):
+        if not isinstance(instruction, str):
+            raise TypeError(f"instruction must be a str, got {type(instruction).__name__}")
+        with self._lock:
+            if instruction in self.known:
+                return self.known[instruction]
+            if instruction in self.recent:
+                self.recent.move_to_end(instruction)
+                return self.recent[instruction]
+        if self.text_cfg is None:
+            raise KeyError(f"unknown instruction {instruction!r:.200} and no text encoder configured; "
+                           f"known: {sorted(self.known)}")
+        limit = self.text_cfg.max_length
+        if len(instruction) > limit * self.CHARS_PER_TOKEN:
+            raise ValueError(f"instruction of {len(instruction)} characters is longer than the {self.text_cfg.encoder} "
+                             f"text encoder reads ({limit} tokens, TextConfig.max_length)")
+        with self._encode_lock:
+            if self.encoder is None:
+                self.encoder = TextEncoder(self.text_cfg)
+            n = len(self.encoder.tokenizer(instruction, truncation=False, verbose=False)["input_ids"])
+            if n > limit:
+                raise ValueError(f"instruction of {n} tokens is longer than the {self.text_cfg.encoder} text encoder "
+                                 f"reads ({limit} tokens, TextConfig.max_length); shorten it: {instruction[:80]!r}...")
+            emb, mask = self.encoder.encode([instruction])
+        value = self.convert(emb, mask)
+        with self._lock:
+            if self.capacity:
+                self.recent[instruction] = value
+                self.recent.move_to_end(instruction)
+                while len(self.recent) > self.capacity:
+                    self.recent.popitem(last=False)
+        return value
+
+
 class TextEmbeddingCache:
     """Embeddings of each unique instruction, computed once; saved as safetensors + json."""
 

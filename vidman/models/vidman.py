@@ -33,6 +33,7 @@ from vidman.io import atomic_dir, load_safetensors, read_model_config
 from vidman.data.normalize import Normalizer, require_finite
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
+from vidman.models.text import InstructionCache
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_condition
 
 FORMAT = "vidman-policy/1"
@@ -238,9 +239,9 @@ class VidManPolicy:
         self.cfg = net.cfg
         self.tokenizer = tokenizer.to(device) if hasattr(tokenizer, "to") else tokenizer
         self.normalizer = normalizer
-        self.text_cache = text_cache  # instruction -> (emb (L, D), mask (L,))
+        self.text_cache = text_cache  # the training instructions -> (emb (L, D), mask (L,))
         self.text_cfg = text_cfg
-        self._text_encoder = None
+        self.instructions = InstructionCache(text_cache, text_cfg, lambda emb, mask: (emb[0].float().cpu(), mask[0].cpu()))
         self.device = torch.device(device)
         self.seed = seed
         self.fps: float | None = None  # the training data's frame rate (metadata for robot clients)
@@ -287,18 +288,16 @@ class VidManPolicy:
         return cached[cam]
 
     def _text(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        if not isinstance(instruction, str):
-            raise TypeError(f"instruction must be a str, got {type(instruction).__name__}")
-        if instruction not in self.text_cache:
-            if self.text_cfg is None:
-                raise KeyError(f"unknown instruction {instruction!r} and no text encoder configured; known: {sorted(self.text_cache)}")
-            from vidman.models.text import TextEncoder
-
-            self._text_encoder = self._text_encoder or TextEncoder(self.text_cfg)
-            emb, mask = self._text_encoder.encode([instruction])
-            self.text_cache[instruction] = (emb[0].float().cpu(), mask[0].cpu())
-        emb, mask = self.text_cache[instruction]
+        emb, mask = self.instructions.get(instruction)
         return emb.to(self.device), mask.to(self.device)
+
+    def knows_instruction(self, instruction: str) -> bool:
+        """Whether the instruction is encoded already (cheap; ``prepare_instruction`` is not)."""
+        return instruction in self.instructions
+
+    def prepare_instruction(self, instruction: str) -> None:
+        """Encode (and cache) an instruction ahead of inference; a server calls it from another thread."""
+        self.instructions.get(instruction)
 
     def observation_batch(self, obs: dict, history: History) -> dict:
         """Pre-encoded model batch (B=1) for one observation, updating ``history``."""

@@ -17,7 +17,9 @@ Protocol, as ``openpi_client.WebsocketClientPolicy`` speaks it:
 
 Inference runs in ONE worker thread fed by an asyncio queue: requests from all connections are
 queued, and handed over together to ``policy.predict_action_chunk_batch(obs_list, histories)``
-when the policy has it, so a client with a slow network never holds the policy.
+when the policy has it, so a client with a slow network never holds the policy. A new instruction
+is encoded first, by ``policy.prepare_instruction`` in a second thread, so encoding it does not hold
+other connections' inference either.
 """
 
 from __future__ import annotations
@@ -207,6 +209,10 @@ class PolicyServer:
         self._metadata_frame = Packer().pack(self.metadata)
         self._batch_fn = getattr(policy, "predict_action_chunk_batch", None)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vidman-infer")
+        # new instructions are encoded here, beside inference: a long one never holds other connections
+        self._prepare = getattr(policy, "prepare_instruction", None)
+        self._knows = getattr(policy, "knows_instruction", lambda instruction: False)
+        self._text_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vidman-text")
         self._queue: asyncio.Queue[_Job] | None = None
         self._pending = 0  # requests received and not yet answered (shutdown drains these)
         self._warm = False
@@ -336,6 +342,11 @@ class PolicyServer:
             if warnings and sr["out_of_range"] == "error":
                 raise RequestError(f"ObservationError: {'; '.join(warnings)} ({sr['multiple']} x the training "
                                    "statistics; the server was started with out_of_range='error')")
+        if self._prepare is not None and "instruction" in obs and not self._knows(obs["instruction"]):
+            try:
+                await asyncio.get_running_loop().run_in_executor(self._text_executor, self._prepare, obs["instruction"])
+            except (ValueError, KeyError, TypeError) as e:
+                raise RequestError(f"{type(e).__name__}: {e.args[0] if isinstance(e, KeyError) and e.args else e}") from None
         assert self._queue is not None
         job = _Job(obs, session.history, asyncio.get_running_loop().create_future())
         await self._queue.put(job)
@@ -420,6 +431,7 @@ class PolicyServer:
             worker.cancel()
             await asyncio.gather(worker, return_exceptions=True)
             self._executor.shutdown(wait=True)
+            self._text_executor.shutdown(wait=True)
 
 
 def _as_policy(run_dir_or_policy: Any) -> Any:

@@ -30,6 +30,7 @@ from vidman.data.lerobot import LeRobotMeta, decode_video
 from vidman.data.normalize import Normalizer, require_finite
 from vidman.data.windows import window_indices
 from vidman.models.bc import BC_PRESETS, BCConfig, BCPolicyNet
+from vidman.models.text import InstructionCache
 from vidman.models.vidman import History, policy_state
 from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
 from vidman.training.data import EncodedData, action_stats, encode_datasets, resize_frames, split_episodes
@@ -205,7 +206,7 @@ class BCPolicy:
         self.normalizer = normalizer
         self.text_cache = text_cache  # instruction -> pooled embedding (D_text,)
         self.text_cfg = text_cfg
-        self._text_encoder = None
+        self.instructions = InstructionCache(text_cache, text_cfg, lambda emb, mask: pool_text(emb.float().cpu(), mask.cpu())[0])
         self.device = torch.device(device)
         self.seed, self.fps = seed, fps
         self.executed_steps = min(window.interval, window.chunk)  # VidMan's receding horizon
@@ -229,17 +230,15 @@ class BCPolicy:
         torch.manual_seed(self.seed)
 
     def _text(self, instruction: str) -> torch.Tensor:
-        if not isinstance(instruction, str):
-            raise TypeError(f"instruction must be a str, got {type(instruction).__name__}")
-        if instruction not in self.text_cache:
-            if self.text_cfg is None:
-                raise KeyError(f"unknown instruction {instruction!r} and no text encoder configured; known: {sorted(self.text_cache)}")
-            from vidman.models.text import TextEncoder
+        return self.instructions.get(instruction).to(self.device)
 
-            self._text_encoder = self._text_encoder or TextEncoder(self.text_cfg)
-            emb, mask = self._text_encoder.encode([instruction])
-            self.text_cache[instruction] = pool_text(emb.float().cpu(), mask.cpu())[0]
-        return self.text_cache[instruction].to(self.device)
+    def knows_instruction(self, instruction: str) -> bool:
+        """Whether the instruction is encoded already (cheap; ``prepare_instruction`` is not)."""
+        return instruction in self.instructions
+
+    def prepare_instruction(self, instruction: str) -> None:
+        """Encode (and cache) an instruction ahead of inference; a server calls it from another thread."""
+        self.instructions.get(instruction)
 
     def observation_batch(self, obs: dict, history: History) -> dict:
         """Model batch (B=1) for one observation, updating ``history`` with its frames."""
