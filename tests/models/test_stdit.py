@@ -289,3 +289,20 @@ def test_load_opensora_checkpoint_errors():
         load_opensora_checkpoint(model, sd)
     report = load_opensora_checkpoint(model, sd, strict=False)
     assert report.missing == ["blocks.1.mlp.fc1.weight"]
+
+
+class _Evil:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return exec, (f"open({self.marker!r}, 'w').write('pwned')",)
+
+
+def test_a_malicious_opensora_pth_is_refused_without_running(tmp_path):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "OpenSora-v1-HQ-16x256x256.pth"
+    torch.save({"ema": _opensora_state_dict(depth=3), "hook": _Evil(marker)}, path)
+    with pytest.raises(ValueError, match="not a plain tensor checkpoint"):
+        load_opensora_checkpoint(STDiT(STDiTConfig(**_CKPT_CFG)), path)
+    assert not marker.exists()

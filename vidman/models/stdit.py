@@ -554,8 +554,12 @@ def _read_state_dict(src: str | Path | dict) -> dict[str, torch.Tensor]:
             from vidman.io import load_safetensors
 
             sd = load_safetensors(path)
-        else:
-            sd = torch.load(path, map_location="cpu", weights_only=True)
+        else:  # official Open-Sora .pth: torch's restricted unpickler builds tensors and containers, and no other object
+            try:
+                sd = torch.load(path, map_location="cpu", weights_only=True)
+            except Exception as e:  # noqa: BLE001 - UnpicklingError for a global outside the allow-list, or corruption
+                raise ValueError(f"{path}: not a plain tensor checkpoint (torch.load(weights_only=True) refused it: "
+                                 f"{str(e).splitlines()[0]})") from None
     while isinstance(sd, dict):  # unwrap {"ema": {...}} / {"model": {...}} / {"state_dict": {...}}
         key = next((k for k in _WRAPPERS if isinstance(sd.get(k), dict)), None)
         if key is None:
