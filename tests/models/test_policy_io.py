@@ -1,4 +1,5 @@
 import numpy as np
+import torch
 import pytest
 
 from vidman.models.vidman import VidManPolicy
@@ -105,3 +106,17 @@ def test_history_is_bounded_and_a_step_going_backwards_starts_a_new_episode():
     again = pol.predict_action_chunk({**random_obs(seed=99), "step": 0}, h)  # the environment started over
     fresh = pol.predict_action_chunk({**random_obs(seed=99), "step": 0}, pol.new_history())
     assert np.array_equal(again, fresh) and not np.array_equal(a, fresh)
+
+
+def test_wrist_history_reads_the_history_frames_of_the_wrist_camera_once():
+    pol = tiny_policy(wrist_history=True)
+    assert pol.net.wrist_pos.shape[0] == 2  # one camera x m = 2 history frames
+    obs = [random_obs(seed=t) for t in range(7)]
+    hist = pol.new_history()
+    batches = [pol.observation_batch(obs[t], hist) for t in (0, 3, 6)]  # queries every s = 3 steps
+    assert batches[-1]["wrist"].shape[:2] == (1, 2)
+    # the older wrist frame of the query at t = 6 is the current wrist frame of the query at t = 3
+    assert torch.equal(batches[-1]["wrist"][0, 0], batches[-2]["wrist"][0, 1])
+    assert hist.encoded == 6  # corner + wrist, once per queried frame: nothing is re-encoded
+    a = pol.predict_action_chunk(obs[0])
+    assert np.isfinite(a).all()

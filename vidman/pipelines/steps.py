@@ -22,6 +22,48 @@ def _run_json(run_dir: str | Path) -> dict:
     return json.loads(path.read_text())
 
 
+def checkpoint_run(run_dir: str | Path, step: int) -> Path:
+    """A run directory whose policy is the run's checkpoint at ``step`` (its EMA weights, as the final
+    export uses): RUN/curve/step-XXXXXXX with run.json and model/ (the final export's VAE,
+    normaliser and text cache, the checkpoint's weights). Every evaluation of a run then works on it
+    unchanged; learning curves evaluate one per kept checkpoint."""
+    from safetensors.torch import save_file
+
+    from vidman.io import atomic_dir, load_safetensors
+    from vidman.training.trainer import checkpoints
+
+    run_dir = Path(run_dir)
+    ckpt = run_dir / "checkpoints" / f"step-{int(step):07d}"
+    if not (ckpt / "state.json").exists():
+        kept = [int(c.name.split("-")[1]) for c in checkpoints(run_dir)]
+        raise FileNotFoundError(f"{ckpt}: no such checkpoint; kept steps: {kept or 'none'} "
+                                "(train with --keep-checkpoints N to keep more)")
+    out = run_dir / "curve" / ckpt.name
+    if (out / "model" / "model.safetensors").exists():
+        return out
+    export = load_safetensors(run_dir / "model" / "model.safetensors")
+    weights = load_safetensors(ckpt / "model.safetensors")
+    if (ckpt / "ema.safetensors").exists():
+        weights.update(load_safetensors(ckpt / "ema.safetensors"))
+    # the trainer saw the network itself (VidMan) or a wrapper around it (BC's objective: "net." keys)
+    prefix = next((p for p in ("", "net.") if all(p + k in weights for k in export)), None)
+    if prefix is None:
+        missing = sorted(k for k in export if k not in weights and "net." + k not in weights)[:5]
+        raise ValueError(f"{ckpt}: its weights do not match the export in {run_dir / 'model'} (missing {missing})")
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_dir(out / "model") as tmp:
+        for f in (run_dir / "model").iterdir():
+            if f.name != "model.safetensors":
+                (tmp / f.name).symlink_to(f.resolve())
+        save_file({k: weights[prefix + k].contiguous() for k in export}, tmp / "model.safetensors")
+    info = _run_json(run_dir)
+    save_json(out / "run.json", {**info, "checkpoint": int(step), "of_run": str(run_dir.resolve())})
+    for f in ("train_result.json", "metrics.jsonl"):
+        if (run_dir / f).exists() and not (out / f).exists():
+            (out / f).symlink_to((run_dir / f).resolve())
+    return out
+
+
 def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64, steps: int = 1500,
                          batch_size: int = 32, seed: int = 0, max_frames: int = 20000, progress: bool = True,
                          lr: float = 1e-3, latent_channels: int = 4,
@@ -192,7 +234,8 @@ def _write_grid(history: torch.Tensor, future: torch.Tensor, *preds: torch.Tenso
 
 def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_size: int = 64) -> dict:
     """Octo's offline metrics of a stage-2 run on held-out episodes, beside the dataset-mean baseline."""
-    from vidman.evaluation.offline import GRIPPER_THRESHOLD_METAWORLD, offline_metrics, save_offline
+    from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
+                                           offline_metrics, save_offline)
     from vidman.models.vidman import VidManPolicy
 
     run = _run_json(run_dir)
@@ -205,7 +248,7 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
         raise ValueError(f"{run_dir}: no held-out episodes recorded; pass --episodes")
     frames = encoded.frames_of(eps)
     train_frames = np.setdiff1d(np.arange(len(encoded)), frames)
-    source = WindowSource(encoded, w, frames=frames, normalizer=policy.normalizer)
+    source = WindowSource(encoded, w, frames=frames, normalizer=policy.normalizer, wrist_history=policy.cfg.wrist_history)
     gen = torch.Generator().manual_seed(seed)
     gts, preds = [], []
     with torch.inference_mode():
@@ -215,13 +258,14 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
             preds.append(policy.normalizer.unnormalize("action", act)[:, 0].numpy())
             gts.append(encoded.action[torch.as_tensor(frames[i : i + batch_size])].numpy())
     gt, pred = np.concatenate(gts), np.concatenate(preds)
-    norm = lambda x: policy.normalizer.normalize("action", torch.as_tensor(np.array(x))).numpy()  # noqa: E731
+    norm = minmax_normalizer(encoded.action[torch.as_tensor(train_frames)].numpy())
     kw = dict(rotation_dims=None if gt.shape[1] < 6 else (3, 4, 5), gripper_index=-1,
               gripper_threshold=GRIPPER_THRESHOLD_METAWORLD if gt.shape[1] == 4 else 0.5)
     metrics = offline_metrics(gt, pred, norm(gt), norm(pred), **kw)
     mean_action = np.broadcast_to(encoded.action[torch.as_tensor(train_frames)].numpy().mean(0), gt.shape)
     baseline = offline_metrics(gt, mean_action, norm(gt), norm(mean_action), **kw)
-    result = {**metrics, "baseline_mean_action": baseline, "episodes": eps.tolist(), "windows": int(len(frames))}
+    result = {**metrics, "baseline_mean_action": baseline, "episodes": eps.tolist(), "windows": int(len(frames)),
+              "mse_normalization": MSE_NORMALIZATION}
     first = frames[encoded.episode[frames] == eps[0]]
     n = len(first)
     save_offline(Path(run_dir) / "offline.json", _jsonable(result), gt[:n], pred[:n],
