@@ -2,13 +2,15 @@
 # The stage-2 study of docs/results/stage2.md (issue #15), on a 2-core CPU: two processes of one
 # torch thread each, resumable (re-run the same command after an interrupt).
 #   A: VidMan (two-stage) and image BC at VidMan's wall-clock, 3 seeds      (vidman ablate)
-#   B: stage 2 from scratch and no_adapter, seed 0; then the mechanism runs (gates closed, no proprio
-#      token in the head, the paper's inverse-sqrt LR, wrist history frames) from A's seed-0 stage 1, 1200 steps each
+#   B: stage 2 from scratch (2200 steps) and no_adapter (1200 steps), seed 0; then the mechanism
+#      runs, 500 steps each from A's seed-0 stage 1: the defaults, gates closed (Flamingo), the
+#      paper's inverse-sqrt LR, and wrist history frames (short runs: the question is how fast
+#      stage 2 starts learning; 500 steps also fit this machine's budget)
 # Both reuse one quickstart data directory (demos, pretraining videos, VAE): Q=a `vidman quickstart`
 # output, or the data phases of one.
-#   bash scripts/stage2_study.sh Q OUT
+#   bash scripts/stage2_study.sh Q OUT [A|B|all]
 set -euo pipefail
-Q=$(realpath "$1"); OUT=$(realpath -m "$2")
+Q=$(realpath "$1"); OUT=$(realpath -m "$2"); PART=${3:-all}
 V=$(cd "$(dirname "$0")/.." && pwd)/.venv/bin
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
 for d in A B; do
@@ -23,8 +25,8 @@ PY
 done
 ln -sfn "$OUT/A/stage1" "$OUT/B/stage1"
 
-"$V/vidman" ablate --out "$OUT/A" --budget quick --variants vidman,bc --seeds 3 --workers 1 > "$OUT/A.log" 2>&1 &
-(
+[ "$PART" = B ] || "$V/vidman" ablate --out "$OUT/A" --budget quick --variants vidman,bc --seeds 3 --workers 1 > "$OUT/A.log" 2>&1 &
+[ "$PART" = A ] || (
   "$V/vidman" ablate --out "$OUT/B" --budget quick --variants stage2_only --seeds 1 --workers 1
   S1="$OUT/A/stage1/m2n2s3/seed0"
   while [ ! -f "$S1/model/config.json" ]; do sleep 30; done
@@ -35,11 +37,11 @@ b.update({k: v for k, v in a.items() if k.startswith("stage 1 ")})  # A's stage 
 json.dump(b, open(sys.argv[2], "w"), indent=2)
 PY
   "$V/vidman" ablate --out "$OUT/B" --budget quick --variants no_adapter --seeds 1 --workers 1
-  for m in "gates_closed --gate-init 0" "no_head_state --no-head-state" "inverse_sqrt --schedule inverse_sqrt" "wrist_history --wrist-history"; do
+  for m in "defaults" "gates_closed --gate-init 0" "inverse_sqrt --schedule inverse_sqrt" "wrist_history --wrist-history"; do
     set -- $m; name=$1; shift
     R="$OUT/B/mechanism/$name"
     [ -f "$R/eval/eval.json" ] && continue
-    "$V/vidman" finetune --init "$S1" --data "$Q/data/target" --out "$R" --steps 1200 --seed 0 --batch-size 32 \
+    "$V/vidman" finetune --init "$S1" --data "$Q/data/target" --out "$R" --steps 500 --seed 0 --batch-size 32 \
       --wrist-cameras gripperPOV --ckpt-every 250 --keep-checkpoints 1000 "$@"
     "$V/vidman" eval offline "$R" --seed 0
     "$V/vidman" eval metaworld "$R" --episodes-per-task 10 --seed 0 --workers 1 --max-steps 300

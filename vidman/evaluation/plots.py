@@ -183,6 +183,8 @@ def plot_learning_curves(curves: Mapping[str, Sequence[Mapping]], out_png: str |
     for ax in axes.flat:
         ax.grid(alpha=0.3)
         ax.set_ylim(-0.02, 1.02)
-    axes[0, 0].legend(fontsize=8, loc="lower right")
+    with_lines = next((ax for ax in axes.flat if ax.get_legend_handles_labels()[0]), None)
+    if with_lines is not None:  # success is absent when curves were drawn without closed loop
+        with_lines.legend(fontsize=8, loc="lower right")
     fig.suptitle("Learning curves (mean over seeds; band = std)")
     return _finish(fig, out_png)
