@@ -19,7 +19,7 @@ if [ ! -f .venv/.vidman-installed ] || [ pyproject.toml -nt .venv/.vidman-instal
   # torch first and pinned, so nothing below can pull a CUDA build
   .venv/bin/python -m pip install -q "torch==2.13.0"
   .venv/bin/python -m pip install -q -e ".[test]"
-  # openpi's client pins numpy<2; it works with numpy 2 when installed without its deps (METHOD.md 8)
+  # openpi's client pins numpy<2; it works with numpy 2 when installed without its deps (docs/METHOD.md section 8)
   .venv/bin/python -m pip install -q --no-deps "openpi-client==0.1.2" dm-tree
   touch .venv/.vidman-installed
 fi

@@ -16,7 +16,7 @@ import torch
 
 from vidman.data.normalize import Normalizer
 
-# Octo's OXE_MAGIC_SOUP sampling weights (25 datasets), as listed in METHOD.md section 6. Octo's own
+# Octo's OXE_MAGIC_SOUP sampling weights (25 datasets), as listed in docs/METHOD.md section 6. Octo's own
 # names carry suffixes such as "_converted_externally_to_rlds" (e.g. "stanford_hydra_dataset_...").
 OXE_MAGIC_SOUP: dict[str, float] = {
     "fractal20220817_data": 0.54087, "kuka": 0.83410, "bridge": 1.0, "taco_play": 2.0, "jaco_play": 1.0,

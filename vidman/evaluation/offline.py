@@ -1,6 +1,6 @@
 """Offline action metrics: Octo's xyz / angle accuracy and normalised-action MSE (VidMan Table 2).
 
-Definitions (METHOD.md section 5, Octo's evaluation code), with a = ground truth and p = the first
+Definitions (docs/METHOD.md section 5, Octo's evaluation code), with a = ground truth and p = the first
 action of the predicted chunk, both un-normalised, xyz = dims 0..2:
 
 - ``angle = arccos(clip(<a/(|a|+1e-6), p/(|p|+1e-6)>, -1, 1))`` on the xyz vectors;

@@ -23,7 +23,7 @@ import numpy as np
 
 from vidman.evaluation import plots
 
-# The paper's and published reference numbers (METHOD.md sections 2 and 7), shown beside ours.
+# The paper's and published reference numbers (docs/METHOD.md sections 2 and 7), shown beside ours.
 METAWORLD_REFERENCE = {  # MT50, image-based, 50 scripted demos per task: average success
     "RT-1": 0.346, "Diffusion Policy": 0.279, "SuSIE": 0.410, "GR-1": 0.574, "VPP": 0.682,
 }
@@ -278,7 +278,7 @@ def _metaworld_reference(mean: float | None, mt50: bool = False) -> str:
         rows.append(["this run", _fmt(mean, pct=True)])
         ours = {len(rows) - 1}
     return ("<h3>Published Meta-World MT50 results</h3>"
-            '<p class="muted">image-based policies, all 50 tasks, 50 scripted demos per task (METHOD.md section 7); '
+            '<p class="muted">image-based policies, all 50 tasks, 50 scripted demos per task (docs/METHOD.md section 7); '
             "comparable only when this run is evaluated on MT50 with held-out configurations.</p>"
             + _table(["method", "avg success"], rows, ours))
 

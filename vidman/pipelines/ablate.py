@@ -1,4 +1,4 @@
-"""``vidman ablate``: the paper's ablation table (METHOD.md section 2) at small CPU scale.
+"""``vidman ablate``: the paper's ablation table (docs/METHOD.md section 2) at small CPU scale.
 
 Every variant trains on the same data (few demos of hard target tasks; stage 1 also sees videos of
 many other tasks) with the same profile, and is scored by closed-loop success on held-out
@@ -43,7 +43,7 @@ from vidman.training.stages import finetune, pretrain
 # -- profiles ------------------------------------------------------------------------------------
 
 ABLATE_PROFILES: dict[str, Profile] = {
-    # The default: hard target tasks with reliable scripted experts (METHOD.md section 7), 10 demos
+    # The default: hard target tasks with reliable scripted experts (docs/METHOD.md section 7), 10 demos
     # each (8 train, 2 held out), stage 1 also on videos of every other MT50 task. Several hours on 2 CPU cores.
     "ablate": Profile(tasks=["pick-place-v3", "push-v3", "peg-insert-side-v3", "door-open-v3"], pretrain_tasks=["mt50"],
                       demos_per_task=10, pretrain_episodes_per_task=5, stage1_steps=3000, stage2_steps=2000,
@@ -119,7 +119,7 @@ ALIASES = {"two_stage": "vidman", "action_only": "vidman", "adapter": "vidman", 
 
 CALVIN = "CALVIN avg len"
 BRIDGE = "Bridge MSE / xyz / angle"
-# (axis title, paper metric, [(variant, row label, paper number)]), METHOD.md section 2.
+# (axis title, paper metric, [(variant, row label, paper number)]), docs/METHOD.md section 2.
 AXES: list[tuple[str, str, list[tuple[str, str, str]]]] = [
     ("Training stages", CALVIN, [("vidman", "two-stage (video pretraining + action stage)", "3.42"),
                                  ("stage2_only", "stage 2 only (no video pretraining)", "2.89")]),
@@ -420,7 +420,7 @@ def render_markdown(results: dict) -> str:
              f"stage 1 also on {len(results['pretrain_tasks'])} other tasks' videos. Seeds: {results['seeds']} "
              "(mean ± std over seeds). Closed-loop success on held-out configurations "
              f"({results['profile']['eval_episodes']} episodes per task); offline metrics on held-out episodes. "
-             "The paper column is the paper's number for the same row (METHOD.md section 2).", "",
+             "The paper column is the paper's number for the same row (docs/METHOD.md section 2).", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows[1:]:
         if "group" in r:

@@ -1,4 +1,4 @@
-"""openpi-compatible websocket policy server and client (METHOD.md section 8)."""
+"""openpi-compatible websocket policy server and client (docs/METHOD.md section 8)."""
 
 from vidman.serving.client import Client, RemoteHistory, ServerError, make_client
 from vidman.serving.protocol import ObservationError, ProtocolError, packb, unpackb, validate_observation

@@ -1,4 +1,4 @@
-"""openpi-compatible websocket policy server (METHOD.md section 8).
+"""openpi-compatible websocket policy server (docs/METHOD.md section 8).
 
 Protocol, as ``openpi_client.WebsocketClientPolicy`` speaks it:
 

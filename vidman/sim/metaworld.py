@@ -3,7 +3,7 @@
 `MetaWorldEnv` is used by scripted-expert collection *and* closed-loop evaluation, so a policy sees
 exactly the observations it was trained on (docs/DESIGN.md "Observation format"):
 upright RGB images per camera, ``state = obs[0:4]`` (hand xyz + gripper opening; wider state leaks
-object and goal positions, METHOD.md section 7) and the task's instruction.
+object and goal positions, docs/METHOD.md section 7) and the task's instruction.
 
 Configurations: ``gym.make("Meta-World/MT1", env_name=task, seed=config_seed).tasks`` holds 50
 configurations (object/goal placements) per config seed; a configuration is addressed as
