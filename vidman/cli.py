@@ -27,6 +27,16 @@ def _widths(s: str) -> tuple[int, ...]:
     return out
 
 
+def _positive(s: str) -> int:
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer (leave it out for the default), got {n}")
+    return n
+
+
 def _ints(s: str) -> list[int]:
     out = []
     for part in s.split(","):
@@ -58,10 +68,10 @@ def _window(a, keys=("history", "future", "interval", "chunk", "cameras")) -> "o
 
 def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="tiny", help="tiny | small | paper (default tiny)")
-    p.add_argument("--steps", type=int, default=None, help="optimizer steps (overrides the preset)")
-    p.add_argument("--batch-size", type=int, default=None, help="per-process batch (overrides the preset)")
+    p.add_argument("--steps", type=_positive, default=None, help="optimizer steps (overrides the preset)")
+    p.add_argument("--batch-size", type=_positive, default=None, help="per-process batch (overrides the preset)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ckpt-every", type=int, default=500, help="steps between checkpoints")
+    p.add_argument("--ckpt-every", type=_positive, default=500, help="steps between checkpoints")
     p.add_argument("--text-encoder-path", default=None, help="local path / hub id of a CLIP or T5 text encoder")
     p.add_argument("--val-every", type=int, default=5, help="hold out every k-th episode per task (0: none)")
     p.add_argument("--latent-dtype", default="float32", choices=["float32", "float16"],
@@ -126,9 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="default: DATA/vae")
     p.add_argument("--cameras", type=_csv, default=None, help="cameras whose frames to train on (default all)")
     p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--steps", type=int, default=2000,
+    p.add_argument("--steps", type=_positive, default=2000,
                    help="held-out PSNR on the quickstart's 64 px frames: 26.4 dB after 800, 29.2 after 2000, 30.8 after 4000")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=_positive, default=16)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--latent-channels", type=int, default=4, help="latent channels (more keep the same 8x8 grid)")
@@ -168,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="feed proprioception to the action head as a token, besides the adapters (released code)")
     p.add_argument("--wrist-history", action="store_true",
                    help="wrist-camera tokens of the m history frames too, not only of the current frame")
-    p.add_argument("--keep-checkpoints", type=int, default=2,
+    p.add_argument("--keep-checkpoints", type=_positive, default=2,
                    help="checkpoints to keep (more for learning curves: `vidman eval ... --checkpoint STEP`)")
     p.add_argument("--wrist-cameras", type=_csv, default=None, help="extra stage-2 cameras (full keys or short names), e.g. gripperPOV")
     p.add_argument("--head-prediction", default="sample", choices=["sample", "epsilon"])
@@ -197,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--videos-per-task", type=int, default=2)
     p.add_argument("--server", default=None, help="ws://host:port: evaluate the policy behind a vidman/openpi server")
-    p.add_argument("--api-key", default=None)
+    p.add_argument("--api-key", default=os.environ.get("VIDMAN_API_KEY"),
+                   help="the server's API key (default $VIDMAN_API_KEY, which keeps it out of `ps`)")
     p.add_argument("--out", default=None, help="default RUN_DIR/eval")
     p.add_argument("--checkpoint", type=int, default=None,
                    help="evaluate the kept checkpoint of this step (its EMA weights) instead of the final model; "
@@ -229,7 +240,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--api-key", default=os.environ.get("VIDMAN_API_KEY"))
+    p.add_argument("--api-key", default=os.environ.get("VIDMAN_API_KEY"),
+                   help="require 'Authorization: Api-Key KEY' (default $VIDMAN_API_KEY, which keeps it out of `ps`)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a non-loopback --host without an API key (anyone on the network can drive the robot)")
+    p.add_argument("--state-range", type=float, default=10.0,
+                   help="states beyond this multiple of the training statistics are out of range (0: no check)")
+    p.add_argument("--out-of-range", default="warn", choices=["warn", "error"],
+                   help="an out-of-range state: 'warnings' in the reply, or a failed request")
     return ap
 
 
@@ -380,7 +398,8 @@ def _run(a) -> int:
     elif a.cmd == "serve":
         from vidman.serving.server import serve
 
-        serve(a.run_dir, host=a.host, port=a.port, api_key=a.api_key)
+        serve(a.run_dir, host=a.host, port=a.port, api_key=a.api_key, insecure=a.insecure, state_range=a.state_range,
+              out_of_range=a.out_of_range)
     elif a.cmd == "quickstart":
         from vidman.pipelines.quickstart import quickstart
 

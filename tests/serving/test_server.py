@@ -6,6 +6,7 @@ import functools
 import http.client
 import pickle
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -86,6 +87,58 @@ BAD_FRAMES = {
     "oversized": (openpi_msgpack.packb({"pad": np.zeros(100_000, np.uint8)}),
                   "exceeds max_message_bytes=65536"),
 }
+
+
+class _RangedPolicy(FakePolicy):
+    """A fake with training statistics (states within 10 x are [-10, 10]) that answers NaN to "nan"."""
+
+    def state_range(self, multiple):
+        return -np.full(4, multiple), np.full(4, multiple)
+
+    def predict_action_chunk(self, obs, history=None):
+        out = super().predict_action_chunk(obs, history)
+        return out * np.nan if obs["instruction"] == "nan" else out
+
+
+def test_non_finite_actions_never_leave_the_server():
+    with ServerThread(_RangedPolicy()) as st:
+        text, code = _raw_send(st, _obs_frame(lambda o: o.update(instruction="nan")))
+        assert "the policy produced non-finite actions" in text and code == 1011
+        assert np.isfinite(openpi(st).infer(make_obs(1.0))["actions"]).all()
+
+
+@pytest.mark.parametrize("mode", ["warn", "error"])
+def test_a_state_outside_the_training_range_is_a_warning_or_an_error(mode):
+    with ServerThread(_RangedPolicy(), out_of_range=mode) as st:
+        c = openpi(st)
+        assert c.get_server_metadata()["state_range"] == {"low": [-10.0] * 4, "high": [10.0] * 4, "multiple": 10.0,
+                                                          "out_of_range": mode}
+        assert "warnings" not in c.infer(make_obs(1.0))
+        far = _obs_frame(lambda o: o["state"].__setitem__(1, np.float32(3e38)))
+        if mode == "warn":
+            with connect(st.uri, max_size=None) as ws:
+                ws.recv()
+                ws.send(far)
+                reply = openpi_msgpack.unpackb(ws.recv(timeout=10))
+            assert reply["warnings"] == ["state[1]=3e+38 is outside the training range [-10, 10]"]
+        else:
+            text, code = _raw_send(st, far)
+            assert "state[1]=3e+38 is outside the training range [-10, 10]" in text and code == 1011
+
+
+def test_extreme_states_never_give_nan_actions_from_a_real_policy():
+    """float32 3e38 (finite, but it overflows in normalisation) and float64 1e300 (inf as float32)."""
+    from tests.helpers.tiny import random_obs, tiny_policy
+
+    pol = tiny_policy()
+    pol.normalizer.stats["observation.state"]["std"][:] = 1e-3
+    with ServerThread(pol, max_message_bytes=2**20) as st:
+        for state, needle in ((np.array([3e38, 0, 0, 0], np.float32), "state after normalisation: non-finite"),
+                              (np.array([1e300, 0, 0, 0]), "non-finite values (NaN/inf) at indices [0] as float32")):
+            obs = {**random_obs(), "state": state}
+            text, code = _raw_send(st, openpi_msgpack.packb(obs))
+            assert needle in text and code == 1011, text
+        assert np.isfinite(openpi(st).infer(random_obs())["actions"]).all()
 
 
 @pytest.mark.parametrize("name", list(BAD_FRAMES))
@@ -266,3 +319,79 @@ def test_config_and_loading_errors(tmp_path):
     del p.metadata["chunk"]
     with pytest.raises(ValueError, match=r"policy.metadata lacks \['chunk'\]"):
         ServerThread(p)
+
+
+def test_client_refuses_non_finite_actions_from_a_server_that_sends_them(monkeypatch):
+    from vidman.serving.server import PolicyServer
+
+    monkeypatch.setattr(PolicyServer, "_check_actions", lambda self, a: np.asarray(a, np.float32))  # an unchecked server
+    with ServerThread(_RangedPolicy()) as st:
+        with pytest.raises(ServerError, match="sent non-finite actions"):
+            Client(st.uri).predict_action_chunk({**make_obs(1.0), "instruction": "nan"})
+
+
+def test_a_non_loopback_bind_needs_an_api_key_or_insecure(capsys):
+    for host in ("0.0.0.0", "", "192.168.1.20", "robot.example.org", "::"):
+        with pytest.raises(ValueError, match="without an API key: pass --api-key KEY .*VIDMAN_API_KEY.*--insecure"):
+            ServerConfig(host=host)
+    for host in ("127.0.0.1", "localhost", "::1", "127.0.0.2"):
+        ServerConfig(host=host)
+    ServerConfig(host="0.0.0.0", api_key="k")
+    with ServerThread(FakePolicy(), host="0.0.0.0", insecure=True) as st:
+        assert Client(f"ws://127.0.0.1:{st.port}").predict_action_chunk(make_obs(1.0)).shape == (5, 4)
+    assert "WARNING: serving on 0.0.0.0 WITHOUT an API key" in capsys.readouterr().err
+
+
+def test_cli_reads_the_api_key_from_the_environment(monkeypatch):
+    from vidman.cli import build_parser
+
+    monkeypatch.setenv("VIDMAN_API_KEY", "from-env")
+    ap = build_parser()
+    assert ap.parse_args(["serve", "run"]).api_key == "from-env"
+    assert ap.parse_args(["eval", "metaworld", "--server", "ws://h:1"]).api_key == "from-env"
+    assert ap.parse_args(["serve", "run", "--host", "0.0.0.0", "--insecure"]).insecure
+
+
+def test_a_step_going_backwards_starts_a_new_episode(server):
+    c = openpi(server)
+    obs = make_obs(4.0)
+    assert c.infer({**obs, "step": 10})["chunks"] == 1
+    assert c.infer({**obs, "step": 13})["chunks"] == 2
+    out = c.infer({**obs, "step": 0})
+    np.testing.assert_allclose(out["actions"], expected_chunk(obs, 0))  # a fresh history
+    assert out["episode"] == 1 and out["chunks"] == 1
+    assert c.infer({**obs, "step": 0})["episode"] == 1  # the same step again is not a new episode
+
+
+class _SlowTextPolicy(FakePolicy):
+    """Encodes a new instruction slowly (as a long one once did), inside inference unless prepared ahead."""
+
+    def __init__(self):
+        super().__init__()
+        self.encoded: set[str] = set()
+
+    def prepare_instruction(self, instruction):
+        if instruction not in self.encoded:
+            time.sleep(1.5 if instruction == "slow" else 0.0)
+            self.encoded.add(instruction)
+
+    def knows_instruction(self, instruction):
+        return instruction in self.encoded
+
+    def predict_action_chunk(self, obs, history=None):
+        self.prepare_instruction(obs["instruction"])  # a cache hit when the server prepared it
+        return super().predict_action_chunk(obs, history)
+
+
+def test_encoding_a_new_instruction_does_not_hold_other_connections():
+    with ServerThread(_SlowTextPolicy()) as st:
+        fast = openpi(st)
+        fast.infer(make_obs(1.0))  # its instruction is encoded
+        slow = threading.Thread(target=lambda: openpi(st).infer(make_obs(1.0, instruction="slow")))
+        slow.start()
+        time.sleep(0.3)  # the slow instruction is being encoded now
+        t = time.perf_counter()
+        fast.infer(make_obs(2.0))
+        waited = time.perf_counter() - t
+        slow.join()
+    assert waited < 0.8, waited

@@ -138,6 +138,11 @@ def test_stage2_without_proprioception(vae, tmp_path):
     from vidman.serving.protocol import validate_observation  # the server accepts what the policy describes
 
     assert validate_observation(obs, pol.metadata)["images"]["observation.images.top"].shape == (32, 48, 3)
+    from vidman.serving.client import Client
+    from vidman.serving.server import ServerThread
+
+    with ServerThread(pol) as st, Client(st.uri) as client:  # no state statistics: no state-range check
+        assert "state_range" not in client.metadata and client.predict_action_chunk(obs).shape == (4, 14)
     from vidman.pipelines.steps import eval_offline
 
     off = eval_offline(str(s2))  # 14-D actions: rotation dims 3..5 scored, the last dim as gripper

@@ -25,15 +25,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from vidman.config import from_dict, to_dict
-from vidman.io import atomic_dir, read_model_config
-from vidman.data.normalize import Normalizer
+from vidman.io import atomic_dir, load_safetensors, read_model_config
+from vidman.data.normalize import Normalizer, require_finite
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
 from vidman.models.stdit import spatial_pos_embed
+from vidman.models.text import InstructionCache
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_condition
 
 FORMAT = "vidman-policy/1"
@@ -194,21 +195,32 @@ class History:
 
     Frames are stored raw and encoded once, on first use; the window's history frames at
     ``now - j*s`` are then read from here, never re-encoded. Before the episode's first frame the
-    window clamps to it, as training windows do at episode edges.
+    window clamps to it, as training windows do at episode edges. Only the frames the window can
+    still read are kept, so memory is bounded whatever steps arrive; a step lower than the previous
+    one starts a new episode (frames and sampling noise start over, as after a reset).
     """
 
     def __init__(self, interval: int, history: int, stride: int, seed: int = 0, device="cpu"):
         self.interval, self.history, self.stride = interval, history, stride
+        self.seed, self.device = seed, device
+        self.encoded = 0  # frames encoded so far (a test checks history frames are not re-encoded)
+        self.episodes = 0  # episodes started by a step going backwards
+        self._start()
+
+    def _start(self) -> None:
         # the episode's own sampling noise: the same observations give the same actions whether the
         # policy runs in-process or behind a server with many connections
-        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
         self.raw: dict[int, dict[str, np.ndarray]] = {}
         self.latents: dict[int, dict[str, torch.Tensor]] = {}
         self.step = -1
-        self.encoded = 0  # frames encoded so far (a test checks history frames are not re-encoded)
 
     def observe(self, images: dict[str, np.ndarray], step: int | None = None) -> None:
-        self.step = self.step + self.stride if step is None else int(step)
+        step = self.step + self.stride if step is None else int(step)
+        if step < self.step:  # the environment started over without a reset
+            self._start()
+            self.episodes += 1
+        self.step = step
         self.raw[self.step] = images
         oldest = self.step - self.interval * (self.history - 1)
         older = [s for s in self.raw if s < oldest]
@@ -228,6 +240,14 @@ class History:
         return out
 
 
+def policy_state(state) -> np.ndarray:
+    """An observation's state as the float32 (D,) the network takes; values float32 cannot hold are an error
+    (a float64 1e300 would otherwise become inf, and NaN actions)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.asarray(state, dtype=np.float32)
+    return require_finite("state (as float32)", out, f"got {np.asarray(state).dtype} {state}")
+
+
 class VidManPolicy:
     """The deployable policy: network + VAE + text embeddings + Normalizer, self-describing on disk."""
 
@@ -237,9 +257,9 @@ class VidManPolicy:
         self.cfg = net.cfg
         self.tokenizer = tokenizer.to(device) if hasattr(tokenizer, "to") else tokenizer
         self.normalizer = normalizer
-        self.text_cache = text_cache  # instruction -> (emb (L, D), mask (L,))
+        self.text_cache = text_cache  # the training instructions -> (emb (L, D), mask (L,))
         self.text_cfg = text_cfg
-        self._text_encoder = None
+        self.instructions = InstructionCache(text_cache, text_cfg, lambda emb, mask: (emb[0].float().cpu(), mask[0].cpu()))
         self.device = torch.device(device)
         self.seed = seed
         self.fps: float | None = None  # the training data's frame rate (metadata for robot clients)
@@ -286,18 +306,16 @@ class VidManPolicy:
         return cached[cam]
 
     def _text(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        if not isinstance(instruction, str):
-            raise TypeError(f"instruction must be a str, got {type(instruction).__name__}")
-        if instruction not in self.text_cache:
-            if self.text_cfg is None:
-                raise KeyError(f"unknown instruction {instruction!r} and no text encoder configured; known: {sorted(self.text_cache)}")
-            from vidman.models.text import TextEncoder
-
-            self._text_encoder = self._text_encoder or TextEncoder(self.text_cfg)
-            emb, mask = self._text_encoder.encode([instruction])
-            self.text_cache[instruction] = (emb[0].float().cpu(), mask[0].cpu())
-        emb, mask = self.text_cache[instruction]
+        emb, mask = self.instructions.get(instruction)
         return emb.to(self.device), mask.to(self.device)
+
+    def knows_instruction(self, instruction: str) -> bool:
+        """Whether the instruction is encoded already (cheap; ``prepare_instruction`` is not)."""
+        return instruction in self.instructions
+
+    def prepare_instruction(self, instruction: str) -> None:
+        """Encode (and cache) an instruction ahead of inference; a server calls it from another thread."""
+        self.instructions.get(instruction)
 
     def observation_batch(self, obs: dict, history: History) -> dict:
         """Pre-encoded model batch (B=1) for one observation, updating ``history``."""
@@ -315,8 +333,9 @@ class VidManPolicy:
             frames += hist + [torch.zeros_like(hist[0])] * w.future  # future slots: replaced by noise/zeros
         video = torch.stack(frames, dim=1)[None]  # (1, C, T, h, w)
         if self.cfg.state_dim:
-            state = self.normalizer.normalize("observation.state", torch.as_tensor(
-                np.asarray(obs["state"], dtype=np.float32), device=self.device)[None])  # (1, D)
+            state = torch.as_tensor(policy_state(obs["state"]), device=self.device)[None]
+            state = require_finite("state after normalisation", self.normalizer.normalize("observation.state", state),
+                                   f"state {obs['state']} is far outside the training statistics")
         else:  # trained without proprioception: any state sent is ignored
             state = torch.zeros(1, 0, device=self.device)
         text, mask = self._text(obs["instruction"])
@@ -339,7 +358,7 @@ class VidManPolicy:
             batch = self.observation_batch(obs, history)
             act = self.net.sample_actions(batch, generator=history.generator, steps=steps, scheduler=scheduler)
             act = self.normalizer.unnormalize("action", act)
-        return act[0].float().cpu().numpy()
+        return require_finite("actions", act[0].float().cpu().numpy(), "refusing to return them")
 
     def select_action(self, obs: dict) -> np.ndarray:
         """Receding horizon: predict a chunk, execute its first ``executed_steps`` actions."""
@@ -358,6 +377,11 @@ class VidManPolicy:
             self.history.observe({c: obs["images"][c] for c in self.cfg.world.window.cameras}, self.t)
         self.t += 1
         return self.queue.popleft()
+
+    def state_range(self, multiple: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(low, high) of the states within ``multiple`` x the training statistics (Normalizer.bounds);
+        None without proprioception (nothing to check)."""
+        return self.normalizer.bounds("observation.state", multiple) if self.cfg.state_dim else None
 
     def warmup(self) -> None:
         """One dummy inference so the first real request pays no allocation cost."""
@@ -396,10 +420,10 @@ class VidManPolicy:
         meta = read_model_config(path, FORMAT, "vidman policy")
         cfg = from_dict(PolicyConfig, meta["policy"])
         net = VidManNet(cfg)
-        net.load_state_dict(load_file(path / "model.safetensors"))
+        net.load_state_dict(load_safetensors(path / "model.safetensors"))
         text_cache = {}
         if meta["instructions"]:
-            t = load_file(path / "text_cache.safetensors")
+            t = load_safetensors(path / "text_cache.safetensors")
             text_cache = {n: (t["emb"][i], t["mask"][i]) for i, n in enumerate(meta["instructions"])}
         text_cfg = from_dict(TextConfig, meta["text"]) if meta.get("text") else None
         pol = cls(net, FrameTokenizer.from_pretrained(path / "vae"), Normalizer.load(path / "normalizer.safetensors"),

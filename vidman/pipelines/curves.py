@@ -20,8 +20,9 @@ from vidman.pipelines.steps import checkpoint_run, eval_metaworld, eval_offline
 
 
 def kept_steps(run_dir: str | Path) -> list[int]:
-    ckpts = Path(run_dir) / "checkpoints"
-    return sorted(int(c.name.split("-")[1]) for c in ckpts.glob("step-[0-9]*") if (c / "state.json").exists())
+    from vidman.training.trainer import checkpoints  # complete ones, not the .tmp/.old of a write in progress
+
+    return [int(c.name.split("-")[1]) for c in checkpoints(run_dir)]
 
 
 def wallclock(run_dir: str | Path) -> dict[int, float]:

@@ -27,24 +27,24 @@ def checkpoint_run(run_dir: str | Path, step: int) -> Path:
     export uses): RUN/curve/step-XXXXXXX with run.json and model/ (the final export's VAE,
     normaliser and text cache, the checkpoint's weights). Every evaluation of a run then works on it
     unchanged; learning curves evaluate one per kept checkpoint."""
-    from safetensors.torch import load_file, save_file
+    from safetensors.torch import save_file
 
-    from vidman.io import atomic_dir
+    from vidman.io import atomic_dir, load_safetensors
+    from vidman.training.trainer import checkpoints
 
     run_dir = Path(run_dir)
     ckpt = run_dir / "checkpoints" / f"step-{int(step):07d}"
     if not (ckpt / "state.json").exists():
-        kept = sorted(int(c.name.split("-")[1]) for c in (run_dir / "checkpoints").glob("step-[0-9]*")
-                      if (c / "state.json").exists())
+        kept = [int(c.name.split("-")[1]) for c in checkpoints(run_dir)]
         raise FileNotFoundError(f"{ckpt}: no such checkpoint; kept steps: {kept or 'none'} "
                                 "(train with --keep-checkpoints N to keep more)")
     out = run_dir / "curve" / ckpt.name
     if (out / "model" / "model.safetensors").exists():
         return out
-    export = load_file(run_dir / "model" / "model.safetensors")
-    weights = load_file(ckpt / "model.safetensors")
+    export = load_safetensors(run_dir / "model" / "model.safetensors")
+    weights = load_safetensors(ckpt / "model.safetensors")
     if (ckpt / "ema.safetensors").exists():
-        weights.update(load_file(ckpt / "ema.safetensors"))
+        weights.update(load_safetensors(ckpt / "ema.safetensors"))
     # the trainer saw the network itself (VidMan) or a wrapper around it (BC's objective: "net." keys)
     prefix = next((p for p in ("", "net.") if all(p + k in weights for k in export)), None)
     if prefix is None:

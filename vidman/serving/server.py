@@ -1,4 +1,4 @@
-"""openpi-compatible websocket policy server (METHOD.md section 8).
+"""openpi-compatible websocket policy server (docs/METHOD.md section 8).
 
 Protocol, as ``openpi_client.WebsocketClientPolicy`` speaks it:
 
@@ -10,13 +10,16 @@ Protocol, as ``openpi_client.WebsocketClientPolicy`` speaks it:
    ``instruction``; an optional int ``step`` places the frame in the episode); the reply is
    ``{"actions": float32 (H, A), "server_timing": {...}, "episode", "chunks"}``. ``"reset": True`` in a request (alone, or beside an observation) starts a new episode,
    i.e. a fresh ``policy.new_history()`` for this connection; a bare reset is answered
-   ``{"reset": True, "episode": n}``.
+   ``{"reset": True, "episode": n}``. A ``step`` lower than the connection's previous one also
+   starts a new episode (the environment was reset without telling the server).
 4. A bad request gets a text frame saying exactly what was wrong, then close code 1011; other
    connections are unaffected.
 
 Inference runs in ONE worker thread fed by an asyncio queue: requests from all connections are
 queued, and handed over together to ``policy.predict_action_chunk_batch(obs_list, histories)``
-when the policy has it, so a client with a slow network never holds the policy.
+when the policy has it, so a client with a slow network never holds the policy. A new instruction
+is encoded first, by ``policy.prepare_instruction`` in a second thread, so encoding it does not hold
+other connections' inference either.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from __future__ import annotations
 import asyncio
 import hmac
 import http
+import ipaddress
+import sys
 import logging
 import signal
 import threading
@@ -46,6 +51,7 @@ from vidman.serving.protocol import (
     Packer,
     ProtocolError,
     observation_spec,
+    state_outside,
     unpackb,
     validate_observation,
 )
@@ -69,6 +75,9 @@ class ServerConfig:
     max_batch: int = 8  # most queued requests given to predict_action_chunk_batch at once
     drain_timeout_s: float = 30.0  # on shutdown, wait this long for in-flight requests to be answered
     n_action_steps: int | None = None  # advertised receding-horizon k; None: policy metadata or chunk
+    insecure: bool = False  # allow a non-loopback bind without an API key (warned about loudly)
+    state_range: float = 10.0  # states beyond this multiple of the training statistics are out of range (0: no check)
+    out_of_range: str = "warn"  # "warn": the reply carries "warnings"; "error": the request fails
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -85,6 +94,28 @@ class ServerConfig:
             raise ValueError("ServerConfig.api_key must be a non-empty string or None, got ''")
         if self.n_action_steps is not None and self.n_action_steps < 1:
             raise ValueError(f"ServerConfig.n_action_steps must be >= 1, got {self.n_action_steps}")
+        if not is_loopback(self.host) and self.api_key is None and not self.insecure:
+            raise ValueError(f"refusing to serve on {self.host!r}, which other machines can reach, without an API key: "
+                             "pass --api-key KEY (or set VIDMAN_API_KEY, which keeps the key out of `ps`), or --insecure "
+                             "to let anyone on the network drive the robot")
+        if not self.state_range >= 0:
+            raise ValueError(f"ServerConfig.state_range must be >= 0, got {self.state_range}")
+        if self.out_of_range not in ("warn", "error"):
+            raise ValueError(f"ServerConfig.out_of_range must be 'warn' or 'error', got {self.out_of_range!r}")
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding ``host`` keeps the server reachable from this machine only ("" and 0.0.0.0: every interface)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve to an outside address
+        return False
+
+
+INSECURE_WARNING = ("WARNING: serving on {host} WITHOUT an API key (--insecure): anyone who can reach this port can "
+                    "send observations and receive robot actions. Pass --api-key (or set VIDMAN_API_KEY).")
 
 
 class RequestError(Exception):
@@ -99,6 +130,7 @@ class _Session:
     episode: int = 0  # episodes started on this connection (reset count)
     chunks: int = 0  # chunks answered in the current episode
     prev_total_ms: float | None = None  # previous request's receive-to-reply time (openpi's field)
+    last_step: int = -1  # the latest request's ``step`` (a lower one starts a new episode)
 
 
 @dataclass
@@ -120,6 +152,15 @@ def load_policy(run_dir: str | Path) -> Any:
     from vidman.models.vidman import VidManPolicy  # lazy: serving must not import torch models eagerly
 
     return VidManPolicy.from_pretrained(model_dir)
+
+
+def _state_range(policy: Any, config: ServerConfig) -> dict | None:
+    """The metadata's ``state_range`` from the policy's training statistics (None: no check)."""
+    bounds = policy.state_range(config.state_range) if config.state_range > 0 and hasattr(policy, "state_range") else None
+    if bounds is None:
+        return None
+    low, high = (np.asarray(b, np.float64).tolist() for b in bounds)
+    return {"low": low, "high": high, "multiple": config.state_range, "out_of_range": config.out_of_range}
 
 
 def server_metadata(policy_metadata: dict, config: ServerConfig) -> dict:
@@ -163,9 +204,15 @@ class PolicyServer:
         self.policy = policy
         self.config = config or ServerConfig()
         self.metadata = server_metadata(dict(policy.metadata), self.config)
+        if (state_range := _state_range(policy, self.config)) is not None:
+            self.metadata["state_range"] = state_range
         self._metadata_frame = Packer().pack(self.metadata)
         self._batch_fn = getattr(policy, "predict_action_chunk_batch", None)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vidman-infer")
+        # new instructions are encoded here, beside inference: a long one never holds other connections
+        self._prepare = getattr(policy, "prepare_instruction", None)
+        self._knows = getattr(policy, "knows_instruction", lambda instruction: False)
+        self._text_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vidman-text")
         self._queue: asyncio.Queue[_Job] | None = None
         self._pending = 0  # requests received and not yet answered (shutdown drains these)
         self._warm = False
@@ -194,6 +241,10 @@ class PolicyServer:
         want = (self.metadata["chunk"], self.metadata["action_dim"])
         if actions.shape != want:
             raise RuntimeError(f"policy returned actions of shape {actions.shape}, metadata promises {want}")
+        bad = ~np.isfinite(actions)
+        if bad.any():  # never sent to a robot
+            raise RequestError(f"the policy produced non-finite actions (NaN/inf at {np.argwhere(bad).tolist()[:8]}) "
+                               "for this observation; refusing to send them")
         return actions
 
     def _run_batch(self, jobs: list[_Job]) -> list[tuple[Any, float, float]]:
@@ -271,21 +322,46 @@ class PolicyServer:
             session.history = await self._new_history()
             session.episode += 1
             session.chunks = 0
+            session.last_step = -1
             if set(request) <= set(CONTROL_KEYS):
                 return {"reset": True, "episode": session.episode}
         try:
             obs = validate_observation(request, self.metadata)
         except ObservationError as e:
             raise RequestError(f"ObservationError: {e}") from None
+        if "step" in obs:
+            if obs["step"] < session.last_step:  # the environment started over without a reset: so does the history
+                session.history = await self._new_history()
+                session.episode += 1
+                session.chunks = 0
+            session.last_step = obs["step"]
+        warnings = []
+        if "state_range" in self.metadata:
+            sr = self.metadata["state_range"]
+            warnings = state_outside(obs["state"], sr["low"], sr["high"])
+            if warnings and sr["out_of_range"] == "error":
+                raise RequestError(f"ObservationError: {'; '.join(warnings)} ({sr['multiple']} x the training "
+                                   "statistics; the server was started with out_of_range='error')")
+        if self._prepare is not None and "instruction" in obs and not self._knows(obs["instruction"]):
+            try:
+                await asyncio.get_running_loop().run_in_executor(self._text_executor, self._prepare, obs["instruction"])
+            except (ValueError, KeyError, TypeError) as e:
+                raise RequestError(f"{type(e).__name__}: {e.args[0] if isinstance(e, KeyError) and e.args else e}") from None
         assert self._queue is not None
         job = _Job(obs, session.history, asyncio.get_running_loop().create_future())
         await self._queue.put(job)
-        actions, timing = await job.future
+        try:
+            actions, timing = await job.future
+        except (ValueError, KeyError) as e:  # the policy refused this observation: say why, without a traceback
+            raise RequestError(f"{type(e).__name__}: {e.args[0] if isinstance(e, KeyError) and e.args else e}") from None
         self.stats["requests"] += 1
         session.chunks += 1
         if session.prev_total_ms is not None:
             timing["prev_total_ms"] = session.prev_total_ms
-        return {"actions": actions, "server_timing": timing, "episode": session.episode, "chunks": session.chunks}
+        reply = {"actions": actions, "server_timing": timing, "episode": session.episode, "chunks": session.chunks}
+        if warnings:
+            reply["warnings"] = warnings
+        return reply
 
     async def _handler(self, conn: ServerConnection) -> None:
         self.stats["connections"] += 1
@@ -339,6 +415,9 @@ class PolicyServer:
             ) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 logger.info("vidman policy server on ws://%s:%d", cfg.host, self.port)
+                if cfg.api_key is None and not is_loopback(cfg.host):
+                    logger.warning(INSECURE_WARNING.format(host=cfg.host))
+                    print(INSECURE_WARNING.format(host=cfg.host), file=sys.stderr, flush=True)
                 if on_ready is not None:
                     on_ready(self.port)
                 await stop.wait()
@@ -352,6 +431,7 @@ class PolicyServer:
             worker.cancel()
             await asyncio.gather(worker, return_exceptions=True)
             self._executor.shutdown(wait=True)
+            self._text_executor.shutdown(wait=True)
 
 
 def _as_policy(run_dir_or_policy: Any) -> Any:
@@ -369,6 +449,9 @@ def serve(
     max_batch: int = ServerConfig.max_batch,
     n_action_steps: int | None = None,
     on_ready: Callable[[int], None] | None = None,
+    insecure: bool = False,
+    state_range: float = ServerConfig.state_range,
+    out_of_range: str = ServerConfig.out_of_range,
 ) -> None:
     """Load (if given a run dir) and warm the policy, then serve until SIGINT/SIGTERM; returns cleanly.
 
@@ -377,7 +460,8 @@ def serve(
     """
     config = ServerConfig(
         host=host, port=port, api_key=api_key, max_message_bytes=max_message_bytes,
-        max_batch=max_batch, n_action_steps=n_action_steps,
+        max_batch=max_batch, n_action_steps=n_action_steps, insecure=insecure, state_range=state_range,
+        out_of_range=out_of_range,
     )
     server = PolicyServer(_as_policy(run_dir_or_policy), config)
     server.warmup()

@@ -22,18 +22,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from vidman.config import WindowConfig, from_dict, to_dict
 from vidman.data.lerobot import LeRobotMeta, decode_frames
-from vidman.data.normalize import Normalizer
+from vidman.data.normalize import Normalizer, require_finite
 from vidman.data.windows import window_indices
 from vidman.models.bc import BC_PRESETS, BCConfig, BCPolicyNet
-from vidman.models.vidman import History
-from vidman.io import atomic_dir, read_model_config, save_json
+from vidman.models.text import InstructionCache
+from vidman.models.vidman import History, policy_state
+from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
 from vidman.training.data import EncodedData, action_stats, encode_datasets, resize_frames, split_episodes
-from vidman.training.trainer import TrainConfig, train
+from vidman.training.trainer import TrainConfig, positive_or, train
 
 PROBE_STEPS = 20  # steps timed to turn a seconds budget into a step count
 NORMALIZATION = {"action": "mean_std", "observation.state": "mean_std"}  # MSE regression: standardised targets
@@ -142,6 +143,9 @@ def train_bc(data: list[str], out: str | Path, window: WindowConfig | None = Non
 
     if (steps is None) == (seconds is None):
         raise ValueError(f"train_bc: give exactly one of steps ({steps}) or seconds ({seconds})")
+    steps = positive_or(steps, None, "steps")
+    if seconds is not None and not seconds > 0:
+        raise ValueError(f"train_bc: seconds must be > 0, got {seconds!r}")
     if preset not in BC_PRESETS:
         raise ValueError(f"unknown BC preset {preset!r}; choose one of {sorted(BC_PRESETS)}")
     out = Path(out)
@@ -199,7 +203,7 @@ class BCPolicy:
         self.normalizer = normalizer
         self.text_cache = text_cache  # instruction -> pooled embedding (D_text,)
         self.text_cfg = text_cfg
-        self._text_encoder = None
+        self.instructions = InstructionCache(text_cache, text_cfg, lambda emb, mask: pool_text(emb.float().cpu(), mask.cpu())[0])
         self.device = torch.device(device)
         self.seed, self.fps = seed, fps
         self.executed_steps = min(window.interval, window.chunk)  # VidMan's receding horizon
@@ -223,17 +227,15 @@ class BCPolicy:
         torch.manual_seed(self.seed)
 
     def _text(self, instruction: str) -> torch.Tensor:
-        if not isinstance(instruction, str):
-            raise TypeError(f"instruction must be a str, got {type(instruction).__name__}")
-        if instruction not in self.text_cache:
-            if self.text_cfg is None:
-                raise KeyError(f"unknown instruction {instruction!r} and no text encoder configured; known: {sorted(self.text_cache)}")
-            from vidman.models.text import TextEncoder
+        return self.instructions.get(instruction).to(self.device)
 
-            self._text_encoder = self._text_encoder or TextEncoder(self.text_cfg)
-            emb, mask = self._text_encoder.encode([instruction])
-            self.text_cache[instruction] = pool_text(emb.float().cpu(), mask.cpu())[0]
-        return self.text_cache[instruction].to(self.device)
+    def knows_instruction(self, instruction: str) -> bool:
+        """Whether the instruction is encoded already (cheap; ``prepare_instruction`` is not)."""
+        return instruction in self.instructions
+
+    def prepare_instruction(self, instruction: str) -> None:
+        """Encode (and cache) an instruction ahead of inference; a server calls it from another thread."""
+        self.instructions.get(instruction)
 
     def observation_batch(self, obs: dict, history: History) -> dict:
         """Model batch (B=1) for one observation, updating ``history`` with its frames."""
@@ -247,8 +249,10 @@ class BCPolicy:
         for c in self.window.cameras:
             raw = torch.as_tensor(np.stack([history.raw[s][c] for s in steps]))  # (m, H, W, 3)
             frames[c] = to_uint8(raw, self.cfg.image_size)[None].to(self.device)  # (1, m, 3, S, S)
-        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32), device=self.device)[None]
-        return {"frames": frames, "state": self.normalizer.normalize("observation.state", state),
+        state = torch.as_tensor(policy_state(obs["state"]), device=self.device)[None]
+        state = require_finite("state after normalisation", self.normalizer.normalize("observation.state", state),
+                               f"state {obs['state']} is far outside the training statistics")
+        return {"frames": frames, "state": state,
                 "text": self._text(obs["instruction"])[None]}
 
     def predict_action_chunk(self, obs: dict, history: History | None = None) -> np.ndarray:
@@ -256,7 +260,11 @@ class BCPolicy:
         history = history if history is not None else self.new_history()
         with torch.inference_mode():
             act = self.normalizer.unnormalize("action", self.net.predict(self.observation_batch(obs, history)))
-        return act[0].float().cpu().numpy()
+        return require_finite("actions", act[0].float().cpu().numpy(), "refusing to return them")
+
+    def state_range(self, multiple: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(low, high) of the states within ``multiple`` x the training statistics (Normalizer.bounds)."""
+        return self.normalizer.bounds("observation.state", multiple)
 
     def select_action(self, obs: dict) -> np.ndarray:
         """Receding horizon: predict a chunk, execute its first ``executed_steps`` actions."""
@@ -287,10 +295,10 @@ class BCPolicy:
         path = Path(path)
         meta = read_model_config(path, FORMAT, "BC policy")
         net = BCPolicyNet(from_dict(BCConfig, meta["bc"]))
-        net.load_state_dict(load_file(path / "model.safetensors"))
+        net.load_state_dict(load_safetensors(path / "model.safetensors"))
         text_cache = {}
         if meta["instructions"]:
-            emb = load_file(path / "text_cache.safetensors")["emb"]
+            emb = load_safetensors(path / "text_cache.safetensors")["emb"]
             text_cache = {n: emb[i] for i, n in enumerate(meta["instructions"])}
         text_cfg = None
         if meta.get("text"):

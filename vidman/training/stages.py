@@ -14,16 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from vidman.config import WindowConfig, from_dict, to_dict
-from vidman.io import atomic_dir, read_model_config, save_json
+from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
 from vidman.data.normalize import Normalizer
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
 from vidman.training.data import WindowSource, action_stats, encode_datasets, per_dataset_stats, split_episodes
 from vidman.training.presets import run_preset
-from vidman.training.trainer import TrainConfig, latest_checkpoint, train
+from vidman.training.trainer import TrainConfig, latest_checkpoint, positive_or, refuse_other_settings, train
 
 WORLD_FORMAT = "vidman-world-model/1"
 NORMALIZATION = {"action": "min_max", "observation.state": "mean_std"}  # head diffuses in [-1, 1]
@@ -40,10 +40,13 @@ def code_version() -> str:
 
 
 def write_run_json(out: Path, stage: str, config: dict, data, init=None, **extra) -> None:
+    """RUN_DIR/run.json; refused (naming each differing field) over a run made with other settings."""
     out.mkdir(parents=True, exist_ok=True)
-    save_json(out / "run.json", {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
-                                 "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
-                                 "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra})
+    record = {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
+              "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
+              "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra}
+    refuse_other_settings(out, record)
+    save_json(out / "run.json", record)
 
 
 def _text_encoder(name: str, path: str | None):
@@ -98,7 +101,7 @@ def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
     if ema.exists():
         own = dict(model.named_parameters())
         with torch.no_grad():
-            for k, v in load_file(ema).items():
+            for k, v in load_safetensors(ema).items():
                 own[k].copy_(v)
 
 
@@ -122,6 +125,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
 
     out = Path(out)
     p = run_preset(preset)
+    steps, batch_size = positive_or(steps, p.stage1_steps, "steps"), positive_or(batch_size, p.batch_size, "batch_size")
     window = window or WindowConfig()
     tokenizer = FrameTokenizer.from_pretrained(vae)
     text, text_cfg = _text_encoder(p.text_encoder, text_path)
@@ -181,7 +185,7 @@ def load_world_model(run_or_model_dir: str | Path):
     path = path / "model" if (path / "model" / "config.json").exists() else path
     meta = read_model_config(path, WORLD_FORMAT, "vidman stage-1 model (did `vidman pretrain` finish?)")
     model = VideoWorldModel(from_dict(WorldModelConfig, meta["world"]))
-    model.load_state_dict(load_file(path / "model.safetensors"))
+    model.load_state_dict(load_safetensors(path / "model.safetensors"))
     return model.eval(), FrameTokenizer.from_pretrained(path / "vae"), from_dict(TextConfig, meta["text"]), meta["image_size"]
 
 
@@ -239,6 +243,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
 
     out = Path(out)
     p = run_preset(preset)
+    steps, batch_size = positive_or(steps, p.stage2_steps, "steps"), positive_or(batch_size, p.batch_size, "batch_size")
     if init:
         world, tokenizer, text_cfg, image_size = load_world_model(init)
         from vidman.models.text import TextEncoder
