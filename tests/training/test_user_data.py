@@ -81,6 +81,9 @@ def test_mixed_fps_fails_with_one_line(tok):
     with pytest.raises(ValueError, match=r"v30_bimanual_nostate: fps 15 differs from 10 of .*v30_image_wrist; one run "
                                          r"trains on one fps, because the window's interval s counts dataset frames"):
         encode_datasets([str(WRIST), str(BIMANUAL)], ("image",), tok, FakeText(), 16)
+    from vidman.training.data import cache_root
+
+    assert not list(cache_root().rglob("latents.npy"))  # refused before encoding the first dataset
 
 
 def test_state_or_action_widths_that_differ_fail(tok, tmp_path):

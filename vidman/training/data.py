@@ -271,26 +271,32 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
     states, actions, tasks_col, episodes, lengths, owners = [], [], [], [], [], []
     tasks: list[str] = []
     sizes: dict[str, tuple[int, int]] = {}
-    fps, first, dims = None, None, None
-    ep_offset = 0
-    for i, root in enumerate(roots):
-        meta = LeRobotMeta.load(root)
-        fps, first = fps or meta.fps, first or root
+    # every dataset is checked (fps, cameras, widths) before any is encoded: a bad one fails at once
+    metas = [LeRobotMeta.load(root) for root in roots]
+    first, fps = roots[0], metas[0].fps
+    names = camera_maps or [{}] * len(roots)
+    dims = None
+    for root, meta, nm in zip(roots, metas, names):
         if meta.fps != fps:
             raise ValueError(f"{root}: fps {meta.fps} differs from {fps} of {first}; one run trains on one fps, "
                              f"because the window's interval s counts dataset frames (resample, or train them apart)")
-        names = camera_maps[i] if camera_maps else {}
         for c in cameras:
-            sizes.setdefault(c, meta.image_size(meta.camera_key(names.get(c, c))))
-            lat[c].append(encode_camera(meta, names.get(c, c), tokenizer, image_size, dtype=latent_dtype))
-        keys = ["task_index", "episode_index"]
+            meta.camera_key(nm.get(c, c))
         if with_actions:
             d = (_vector_key(meta, STATE_KEY) if STATE_KEY in meta.features else 0, _vector_key(meta, ACTION_KEY))
             if dims is not None and d != dims:
                 raise ValueError(f"{root}: (state, action) widths {d} differ from {dims} of {first}; one run trains "
                                  f"one state and action space (state 0 = no observation.state)")
             dims = d
-            keys += [ACTION_KEY] + ([STATE_KEY] if d[0] else [])
+    ep_offset = 0
+    for i, (root, meta) in enumerate(zip(roots, metas)):
+        for c in cameras:
+            key = meta.camera_key(names[i].get(c, c))
+            sizes.setdefault(c, meta.image_size(key))
+            lat[c].append(encode_camera(meta, key, tokenizer, image_size, dtype=latent_dtype))
+        keys = ["task_index", "episode_index"]
+        if with_actions:
+            keys += [ACTION_KEY] + ([STATE_KEY] if dims[0] else [])
         cols = read_columns(meta, keys)
         for t in meta.tasks:  # one task table across datasets, keyed by instruction text
             if t not in tasks:
