@@ -6,6 +6,8 @@ runs three phases, each in a fresh process whose peak resident memory (``ru_maxr
   encode   every frame resized to 64 px and VAE-encoded into the latent cache (quickstart-sized VAE)
   train    the cached latents opened (memory-mapped) and 300 batches of 32 stage-1 windows gathered,
            what a training step asks of the data
+  pretrain a real stage-1 run (tiny preset, 30 steps of batch 16) on the cached latents: model,
+           optimizer and data together
     python benchmarks/data_memory.py                         # 20 and 200 episodes of 50 frames
     python benchmarks/data_memory.py --episodes 20,200 --length 50
 Run it with another checkout on PYTHONPATH to compare (older code has no iter_frames: the decode
@@ -71,6 +73,16 @@ def phase(name: str, root: str, cache: str) -> dict:
     elif name == "encode":
         z = encode_camera(meta, "corner", tok, 64)
         out["frames_per_s"] = len(z) / (time.perf_counter() - t0)
+    elif name == "pretrain":
+        from vidman.training.stages import pretrain
+
+        vae = Path(cache) / "vae"
+        if not (vae / "vidman_vae.json").exists():
+            tok.save_pretrained(vae)
+        t0 = time.perf_counter()
+        pretrain([root], Path(cache) / "run", str(vae), "tiny", steps=30, batch_size=16, progress=False, val_every=0,
+                 ckpt_every=1000)
+        out["steps_per_s"] = 30 / (time.perf_counter() - t0)
     else:
         class Text:
             def encode(self, texts):
@@ -107,18 +119,18 @@ def main() -> None:
         cache = str(work / f"cache_{eps}")
         subprocess.run(["rm", "-rf", cache], check=True)
         row = {"episodes": eps}
-        for name in ("decode", "encode", "train"):
+        for name in ("decode", "encode", "train", "pretrain"):
             res = subprocess.run([sys.executable, __file__, "--phase", name, str(root), cache], capture_output=True,
                                  text=True, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
             row[name] = json.loads(res.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(json.dumps(row), flush=True)
-    print("\n| episodes | frames | decode frames/s | encode frames/s | peak RSS decode / encode / train (MB) |")
+    print("\n| episodes | frames | decode frames/s | encode frames/s | peak RSS decode / encode / train / pretrain (MB) |")
     print("|---|---|---|---|---|")
     for r in rows:
-        d, e, t = r["decode"], r["encode"], r["train"]
+        d, e, t, p = r["decode"], r["encode"], r["train"], r["pretrain"]
         print(f"| {r['episodes']} | {d['frames']} | {d['frames_per_s']:.0f} | {e['frames_per_s']:.0f} | "
-              f"{d['peak_rss_mb']:.0f} / {e['peak_rss_mb']:.0f} / {t['peak_rss_mb']:.0f} |")
+              f"{d['peak_rss_mb']:.0f} / {e['peak_rss_mb']:.0f} / {t['peak_rss_mb']:.0f} / {p['peak_rss_mb']:.0f} |")
     print(f"\n(python {shlex.join(sys.argv)}; PYTHONPATH={os.environ.get('PYTHONPATH', '')})")
 
 
