@@ -37,8 +37,8 @@ def test_hub_id_resolves_to_the_cached_snapshot(hub, tmp_path, monkeypatch):
 
 
 def test_offline_missing_dataset_says_where_a_copy_goes(hub):
-    with pytest.raises(FileNotFoundError, match=r"vidman/other: not in the local hub cache .*hub and HF_HUB_OFFLINE "
-                                                r"is set; on a machine with network run `huggingface-cli download "
+    with pytest.raises(FileNotFoundError, match=r"vidman/other: no such local directory, and not in the local hub cache "
+                                                r".*hub while HF_HUB_OFFLINE is set; on a machine with network run `huggingface-cli download "
                                                 r"--repo-type dataset vidman/other` with HF_HUB_CACHE="):
         resolve_dataset("vidman/other")
     with pytest.raises(FileNotFoundError, match=r"no_such/dir/here: no such dataset directory"):

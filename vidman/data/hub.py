@@ -30,7 +30,7 @@ def resolve_dataset(spec: str) -> Path:
             raise FileNotFoundError(f"{spec}: no such dataset directory (nor a hub id such as lerobot/pusht[@rev])")
         return path
     from huggingface_hub import snapshot_download
-    from huggingface_hub.errors import LocalEntryNotFoundError
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
     repo, _, revision = spec.partition("@")
     offline = os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes", "on")
@@ -39,11 +39,14 @@ def resolve_dataset(spec: str) -> Path:
         return Path(snapshot_download(repo, repo_type="dataset", revision=revision or None, cache_dir=cache,
                                       local_files_only=offline))
     except LocalEntryNotFoundError:
-        how = "HF_HUB_OFFLINE is set" if offline else "the hub is unreachable"
+        how = "HF_HUB_OFFLINE is set" if offline else "the hub is unreachable or has no such dataset"
         raise FileNotFoundError(
-            f"{spec}: not in the local hub cache {cache} and {how}; on a machine with network run "
+            f"{spec}: no such local directory, and not in the local hub cache {cache} while {how}; on a machine with network run "
             f"`huggingface-cli download --repo-type dataset {repo}{' --revision ' + revision if revision else ''}` "
             f"with HF_HUB_CACHE={cache} (or copy the dataset directory here and pass its path)") from None
+    except HfHubHTTPError as e:  # no such repo or revision, gated, ...: one line, not a traceback
+        raise FileNotFoundError(f"{spec}: no such local directory, and the hub refused it: "
+                                f"{type(e).__name__}: {str(e).splitlines()[0]}") from None
 
 
 __all__ = ["resolve_dataset", "hub_cache"]
