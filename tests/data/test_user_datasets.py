@@ -157,3 +157,13 @@ def test_a_dataset_spread_over_chunks_and_files():
     item = LeRobotDataset(MULTIFILE, delta_timestamps={"observation.images.front": [-0.1, 0.0]})[17]  # episode 2, frame 1
     left = item["observation.images.front"][:, :, :, :16].mean((1, 2, 3)) * 255
     assert np.allclose(left.numpy(), [level(2, 0, 0), level(2, 1, 0)], atol=6)
+
+
+def test_a_depth_camera_is_refused_naming_file_and_key(tmp_path):
+    root = copy(WRIST, tmp_path)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.image"]["info"]["is_depth_map"] = True
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"info\.json: camera 'observation\.image' is a depth map"):
+        LeRobotMeta.load(root).camera_key("image")
+    assert LeRobotMeta.load(root).rgb_camera_keys == ["observation.wrist"]  # what train-vae takes by default

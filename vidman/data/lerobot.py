@@ -274,17 +274,34 @@ class LeRobotMeta:
             if dtype not in VISUAL_DTYPES:
                 raise DatasetError(f"{self.root / INFO_PATH}: feature {camera!r} has dtype {dtype!r}; a camera must be "
                                    f"one of {VISUAL_DTYPES}. Cameras here: {self.camera_list()}")
-            return camera
+            return self._rgb(camera)
         hits = [k for k in self.camera_keys if camera_name(k) == camera]
         if len(hits) == 1:
-            return hits[0]
+            return self._rgb(hits[0])
         if hits:
             raise DatasetError(f"{self.root / INFO_PATH}: camera name {camera!r} is ambiguous ({hits}); pass the full key")
         raise DatasetError(f"{self.root / INFO_PATH}: no camera {camera!r}. Cameras here: {self.camera_list()}")
 
+    @property
+    def rgb_camera_keys(self) -> list[str]:
+        """Cameras the video model can take: every camera but depth maps."""
+        return [k for k in self.camera_keys if not _is_depth(self.features[k])]
+
+    def _rgb(self, key: str) -> str:
+        """``key``, unless it is a depth camera (lerobot's ``is_depth_map`` videos), which the RGB VAE cannot take."""
+        if _is_depth(self.features[key]):
+            raise DatasetError(f"{self.root / INFO_PATH}: camera {key!r} is a depth map (is_depth_map); vidman's "
+                               f"video model takes RGB cameras: {self.camera_list()}")
+        return key
+
     def camera_list(self) -> str:
         """"short (full key)" for every camera, what ``--cameras`` accepts."""
         return ", ".join(f"{camera_name(k)} ({k})" for k in self.camera_keys) or "none"
+
+
+def _is_depth(ft: dict) -> bool:
+    info = ft.get("info") or {}
+    return bool(info.get("is_depth_map") or info.get("video.is_depth_map"))
 
 
 def camera_name(key: str) -> str:

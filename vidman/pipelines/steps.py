@@ -77,7 +77,7 @@ def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64
     from vidman.training.vae import train_vae
 
     meta = LeRobotMeta.load(data)
-    keys = [meta.camera_key(c) for c in cameras] if cameras else meta.camera_keys
+    keys = [meta.camera_key(c) for c in cameras] if cameras else meta.rgb_camera_keys
     if not keys:
         raise ValueError(f"{data}: no camera features (video or image) to train a VAE on")
     frames = []
