@@ -553,12 +553,13 @@ def iter_frames(root_or_meta: str | Path | LeRobotMeta, key: str, episodes: list
     for path, file_eps in by_file.items():
         t = _read_columns_of(path, [key, "index"])
         index = _column_to_numpy(t.column("index"), (1,)).astype(np.int64)
+        order = np.argsort(index, kind="stable")  # rows by frame index: an episode is one slice of it
         col = t.column(key).combine_chunks()
         data = col.field("bytes") if pa.types.is_struct(col.type) else col
         for e in file_eps:
             row = meta.episodes[e]
-            rows = np.flatnonzero((index >= row["dataset_from_index"]) & (index < row["dataset_to_index"]))
-            rows = rows[np.argsort(index[rows], kind="stable")]
+            lo, hi = np.searchsorted(index[order], [row["dataset_from_index"], row["dataset_to_index"]])
+            rows = order[lo:hi]
             if len(rows) != row["length"]:
                 raise DatasetError(f"{path}: episode {e} has {len(rows)} rows of {key!r}, the episodes parquet says "
                                    f"{row['length']}")
