@@ -554,11 +554,12 @@ def iter_frames(root_or_meta: str | Path | LeRobotMeta, key: str, episodes: list
         t = _read_columns_of(path, [key, "index"])
         index = _column_to_numpy(t.column("index"), (1,)).astype(np.int64)
         order = np.argsort(index, kind="stable")  # rows by frame index: an episode is one slice of it
+        sorted_index = index[order]
         col = t.column(key).combine_chunks()
         data = col.field("bytes") if pa.types.is_struct(col.type) else col
         for e in file_eps:
             row = meta.episodes[e]
-            lo, hi = np.searchsorted(index[order], [row["dataset_from_index"], row["dataset_to_index"]])
+            lo, hi = np.searchsorted(sorted_index, [row["dataset_from_index"], row["dataset_to_index"]])
             rows = order[lo:hi]
             if len(rows) != row["length"]:
                 raise DatasetError(f"{path}: episode {e} has {len(rows)} rows of {key!r}, the episodes parquet says "
