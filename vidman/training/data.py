@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 
 from vidman.config import WindowConfig
 from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, iter_frames, read_columns
