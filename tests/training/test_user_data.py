@@ -203,6 +203,9 @@ def test_pretrain_with_weights_records_them(vae, tmp_path):
     s1 = pretrain(data, tmp_path / "s1", vae, "tiny", steps=1, batch_size=4, progress=False,
                   window=WindowConfig(cameras=("image",), interval=2), weights=[0.25, 0.75])
     assert json.loads((s1 / "run.json").read_text())["weights"] == [0.25, 0.75]
+    with pytest.raises(ValueError, match="weights"):  # resuming with other weights is refused, naming them
+        pretrain(data, s1, vae, "tiny", steps=1, batch_size=4, progress=False,
+                 window=WindowConfig(cameras=("image",), interval=2), weights=[0.5, 0.5])
 
 
 def test_an_action_of_unsupported_dtype_names_the_file_and_the_key(tok, tmp_path):
