@@ -17,9 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
+
+from vidman.models.stdit import attention
 
 
 @dataclass
@@ -61,7 +62,7 @@ class GatedSelfAttentionAdapter(nn.Module):
         q = rearrange(self.q(q_in), "b n (h d) -> b h n d", h=heads)
         k, v = rearrange(self.kv(kv_in), "b n (two h d) -> two b h n d", two=2, h=heads)
         drop = self.cfg.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=drop)  # (B, heads, h, d)
+        out = attention(q, k, v, dropout_p=drop)  # (B, heads, h, d)
         out = self.proj(rearrange(out, "b h n d -> b n (h d)"))
         action = action + torch.tanh(self.attn_gate) * out
         return action + torch.tanh(self.ff_gate) * self.ff(self.norm_ff(action))

@@ -170,6 +170,18 @@ def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch
     return x * (1 + scale) + shift
 
 
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, attn_mask: torch.Tensor | None = None,
+              dropout_p: float = 0.0) -> torch.Tensor:
+    """F.scaled_dot_product_attention, computed in fp32 when given bf16 on the CPU: torch's bf16 CPU
+    attention kernel is slow (its backward took ~8x the fp32 one on tiny-preset shapes, and ~45% of
+    a bf16 stage-2 step), while the matmuls around it are what bf16 autocast speeds up."""
+    if q.dtype == torch.bfloat16 and q.device.type == "cpu":
+        with torch.autocast("cpu", enabled=False):
+            out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=attn_mask, dropout_p=dropout_p)
+        return out.to(q.dtype)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
+
+
 def _heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
     return rearrange(x, "b n (h d) -> b h n d", h=num_heads)
 
@@ -253,7 +265,7 @@ class Attention(nn.Module):
 
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         p = self.attn_drop if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=p)  # (b, h, n, d)
+        out = attention(q, k, v, dropout_p=p)  # (b, h, n, d)
         return self.proj(rearrange(out, "b h n d -> b n (h d)"))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -283,7 +295,7 @@ class MultiHeadCrossAttention(nn.Module):
         q = _heads(self.q_linear(x), self.num_heads)  # (B, h, N, d)
         k, v = (_heads(z, self.num_heads) for z in self.kv_linear(cond).chunk(2, dim=-1))  # (B, h, L, d)
         attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, L), True = attend
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=p)
+        out = attention(q, k, v, attn_mask=attn_mask, dropout_p=p)
         return self.proj(rearrange(out, "b h n d -> b n (h d)"))  # (B, N, C)
 
 
