@@ -5,7 +5,7 @@
 #   B: stage 2 from scratch (2200 steps) and no_adapter (1200 steps), seed 0; then the mechanism
 #      runs, 500 steps each from A's seed-0 stage 1: the defaults, gates closed (Flamingo), the
 #      paper's inverse-sqrt LR, and wrist history frames (short runs: the question is how fast
-#      stage 2 starts learning; 500 steps also fit this machine's budget)
+#      stage 2 starts learning; 500 steps and 5 episodes per task also fit this machine's budget)
 # Both reuse one quickstart data directory (demos, pretraining videos, VAE): Q=a `vidman quickstart`
 # output, or the data phases of one.
 #   bash scripts/stage2_study.sh Q OUT [A|B|all]
@@ -44,7 +44,7 @@ PY
     "$V/vidman" finetune --init "$S1" --data "$Q/data/target" --out "$R" --steps 500 --seed 0 --batch-size 32 \
       --wrist-cameras gripperPOV --ckpt-every 250 --keep-checkpoints 1000 "$@"
     "$V/vidman" eval offline "$R" --seed 0
-    "$V/vidman" eval metaworld "$R" --episodes-per-task 10 --seed 0 --workers 1 --max-steps 300
+    "$V/vidman" eval metaworld "$R" --episodes-per-task 5 --seed 0 --workers 1 --max-steps 300
   done
 ) > "$OUT/B.log" 2>&1 &
 wait
