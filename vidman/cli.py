@@ -213,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--every", type=int, default=1, help="score every N-th kept checkpoint (the last always)")
+    p.add_argument("--closed-loop-points", type=int, default=None,
+                   help="closed loop only at the last checkpoint and K evenly spaced others (default: all)")
 
     p = sub.add_parser("report", help="one self-contained HTML page for a run")
     p.add_argument("run_dir")
@@ -311,7 +313,8 @@ def _run(a) -> int:
             if "=" not in r:
                 raise ValueError(f"curves: {r!r} is not LABEL=RUN_DIR")
             runs.append(tuple(r.split("=", 1)))
-        res = learning_curves(runs, a.out, a.closed_loop, a.episodes_per_task, a.workers, a.max_steps, a.every)
+        res = learning_curves(runs, a.out, a.closed_loop, a.episodes_per_task, a.workers, a.max_steps, a.every,
+                              a.closed_loop_points)
         print(json.dumps(res["curves"], indent=2))
         print(f"figure: {Path(a.out) / 'curves.png'}")
     elif a.cmd == "report":

@@ -182,3 +182,14 @@ def test_learning_curves_from_kept_checkpoints(data, tmp_path):
     (tmp_path / "r" / "metrics.jsonl").write_text("".join(json.dumps({"step": s, "time": t}) + "\n"
                                                           for s, t in ((10, 5.0), (20, 10.0), (30, 4.0))))
     assert wallclock(tmp_path / "r") == {0: 0.0, 10: 5.0, 20: 10.0, 30: 14.0}
+
+
+def test_closed_loop_points_pick_the_last_and_evenly_spaced_checkpoints():
+    from vidman.pipelines.curves import closed_loop_steps
+
+    steps = [250, 500, 750, 1000, 1200]
+    assert closed_loop_steps(steps, None) == set(steps)
+    assert closed_loop_steps(steps, 0) == {1200}
+    assert closed_loop_steps(steps, 1) == {500, 1200}
+    assert closed_loop_steps(steps, 3) == {250, 500, 750, 1200}
+    assert closed_loop_steps(steps, 10) == set(steps)

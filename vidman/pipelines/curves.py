@@ -43,11 +43,28 @@ def wallclock(run_dir: str | Path) -> dict[int, float]:
     return out
 
 
+def closed_loop_steps(steps: list[int], k: int | None) -> set[int]:
+    """The checkpoints scored in closed loop: all (k None), else the last and k evenly spaced others."""
+    if k is None:
+        return set(steps)
+    inner = steps[:-1]
+    if k >= len(inner):
+        return set(steps)
+    n = len(inner)
+    return {steps[-1]} | {inner[round((i + 1) * n / (k + 1)) - 1] for i in range(k)}
+
+
+def _final_step(run_dir: Path) -> int | None:
+    res = run_dir / "train_result.json"
+    return int(json.loads(res.read_text())["step"]) if res.exists() and (run_dir / "model").is_dir() else None
+
+
 def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: int, seed: int, max_steps: int) -> dict:
     from vidman.pipelines.ablate import eval_closed_loop_bc, eval_offline_bc
 
     bc = json.loads((run_dir / "run.json").read_text())["stage"] == "bc"
-    run = checkpoint_run(run_dir, step)
+    # the last checkpoint's EMA weights are the final export: reuse the run's own scores when it has them
+    run = run_dir if step == _final_step(run_dir) else checkpoint_run(run_dir, step)
     off_file = run / "offline.json"
     off = json.loads(off_file.read_text()) if off_file.exists() else (eval_offline_bc if bc else eval_offline)(str(run), seed=seed)
     success = None
@@ -66,9 +83,11 @@ def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: 
 
 
 def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: bool = True, episodes: int = 10,
-                    workers: int = 2, max_steps: int = 300, every: int = 1) -> dict:
+                    workers: int = 2, max_steps: int = 300, every: int = 1, closed_loop_points: int | None = None) -> dict:
     """Score every ``every``-th kept checkpoint (and the last) of each (label, run_dir); write
-    OUT/curves.{json,png}. The evaluation seed is each run's training seed."""
+    OUT/curves.{json,png}. The evaluation seed is each run's training seed. ``closed_loop_points``
+    K limits closed-loop evaluation (the costly part) to the last checkpoint and K evenly spaced
+    others; offline metrics are scored at every point."""
     from vidman.evaluation.plots import plot_learning_curves
 
     out = Path(out)
@@ -79,6 +98,7 @@ def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: b
         if not steps:
             raise FileNotFoundError(f"{run_dir}: no kept checkpoints to draw a curve from")
         steps = sorted(set(steps[every - 1 :: every]) | {steps[-1]})
+        with_loop = closed_loop_steps(steps, closed_loop_points)
         seed = int(json.loads((run_dir / "run.json").read_text())["config"]["train"]["seed"])
         clock = wallclock(run_dir)
         logged = np.array(sorted(clock))
@@ -86,7 +106,7 @@ def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: b
             # checkpoints of the CLI's runs fall on logged steps; others are interpolated between them
             seconds = clock.get(step, float(np.interp(step, logged, [clock[s] for s in logged])))
             rec = {"run": str(run_dir), "step": step, "seconds": seconds,
-                   **_score(run_dir, step, closed_loop, episodes, workers, seed, max_steps)}
+                   **_score(run_dir, step, closed_loop and step in with_loop, episodes, workers, seed, max_steps)}
             per_label.setdefault(label, {}).setdefault(step, []).append(rec)
     curves = {}
     for label, by_step in per_label.items():
