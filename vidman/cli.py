@@ -100,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", default="ablate", help="profile (default ablate)")
     p.add_argument("--variants", type=_csv, default=None, help="comma list of variant names (default: all)")
     p.add_argument("--seeds", type=int, default=1, help="repeat each variant with this many seeds")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
     p.add_argument("--workers", type=int, default=2)
 
     ds = sub.add_parser("dataset", help="dataset tools").add_subparsers(dest="dcmd", required=True)
@@ -334,7 +336,7 @@ def _run(a) -> int:
     elif a.cmd == "ablate":
         from vidman.pipelines.ablate import ablate
 
-        ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers)
+        ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers, first_seed=a.first_seed)
     return 0
 
 

@@ -312,7 +312,7 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
 
 
 def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[str] | None = None, seeds: int = 1,
-           workers: int = 2) -> dict:
+           workers: int = 2, first_seed: int = 0) -> dict:
     """Run the ablation variants (None = all) for ``seeds`` seeds on one dataset; write OUT/results.{md,html,json}.
 
     Re-running resumes: finished phases are skipped and training resumes from its checkpoints."""
@@ -331,16 +331,17 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
     targets, tgt, video_data = prepare_data(out, prof, phases, console, workers)
     extra = [t for t in _expand(prof.pretrain_tasks) if t not in targets]
     records: dict[str, dict[int, dict]] = {}
-    for k in range(seeds):
-        seed = prof.seed + k
+    seed_list = [prof.seed + first_seed + k for k in range(seeds)]  # --first-seed: run seeds apart, in parallel
+    for seed in seed_list:
         for name in names:
             records.setdefault(name, {})[seed] = run_variant(VARIANTS[name], prof, seed, out, phases, console, video_data,
                                                              str(tgt), targets, workers)
     summary = summarize(records)
     command = (f"vidman ablate --out {out} --budget {budget} --seeds {seeds} --workers {workers}"
+               + (f" --first-seed {first_seed}" if first_seed else "")
                + (f" --variants {','.join(variants)}" if variants else ""))
     results = {"budget": budget, "profile": asdict(prof), "tasks": targets, "pretrain_tasks": extra,
-               "seeds": [prof.seed + k for k in range(seeds)], "variants": summary, "runs": records,
+               "seeds": seed_list, "variants": summary, "runs": records,
                "command": command, "argv": sys.argv, "machine": machine_info(),
                "seconds": time.time() - t_start,
                # a resumed run's own wall time says little: the sum of every phase's recorded time does
