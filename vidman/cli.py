@@ -114,6 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", default="ablate", help="profile (default ablate)")
     p.add_argument("--variants", type=_csv, default=None, help="comma list of variant names (default: all)")
     p.add_argument("--seeds", type=int, default=1, help="repeat each variant with this many seeds")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
     p.add_argument("--workers", type=int, default=2)
 
     ds = sub.add_parser("dataset", help="dataset tools").add_subparsers(dest="dcmd", required=True)
@@ -230,6 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--every", type=int, default=1, help="score every N-th kept checkpoint (the last always)")
+    p.add_argument("--closed-loop-points", type=int, default=None,
+                   help="closed loop only at the last checkpoint and K evenly spaced others (default: all)")
 
     p = sub.add_parser("report", help="one self-contained HTML page for a run")
     p.add_argument("run_dir")
@@ -387,7 +391,8 @@ def _run(a) -> int:
             if "=" not in r:
                 raise ValueError(f"curves: {r!r} is not LABEL=RUN_DIR")
             runs.append(tuple(r.split("=", 1)))
-        res = learning_curves(runs, a.out, a.closed_loop, a.episodes_per_task, a.workers, a.max_steps, a.every)
+        res = learning_curves(runs, a.out, a.closed_loop, a.episodes_per_task, a.workers, a.max_steps, a.every,
+                              a.closed_loop_points)
         print(json.dumps(res["curves"], indent=2))
         print(f"figure: {Path(a.out) / 'curves.png'}")
     elif a.cmd == "report":
@@ -407,7 +412,7 @@ def _run(a) -> int:
     elif a.cmd == "ablate":
         from vidman.pipelines.ablate import ablate
 
-        ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers)
+        ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers, first_seed=a.first_seed)
     return 0
 
 
