@@ -156,3 +156,17 @@ def test_unchanged_files_are_not_read_again_to_key_the_cache(tmp_path, tok, monk
     os.replace(tmp_path / "copy.mp4", a / VIDEO)  # same bytes, but a new file (inode, mtime): read again
     encode_camera(LeRobotMeta.load(a), "corner", tok, 16)
     assert reads == [a / VIDEO]
+
+
+def test_unreadable_leftovers_of_an_encode_start_it_again(tmp_path, tok, monkeypatch):
+    a = _write(tmp_path / "a")
+    whole = encode_camera(LeRobotMeta.load(a), "corner", tok, 16, chunk=16).clone()
+    monkeypatch.setenv("VIDMAN_CACHE", str(tmp_path / "fresh"))
+    import vidman.training.data as data_mod
+
+    root = data_mod.cache_root() / "latents" / data_mod.camera_fingerprint(LeRobotMeta.load(a), "observation.images.corner")
+    entry = root / tok.identity / "16-float32"
+    entry.mkdir(parents=True)
+    (entry / "latents.partial.npy").write_bytes(b"truncated")
+    (entry / "progress.json").write_text('{"frames": 32, "chunk": 16}')
+    assert torch.equal(encode_camera(LeRobotMeta.load(a), "corner", tok, 16, chunk=16), whole)

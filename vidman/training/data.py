@@ -143,9 +143,15 @@ def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk:
     starts, total = np.r_[0, np.cumsum(lengths)[:-1]], int(lengths.sum())
     done, out = 0, None
     if partial.exists() and progress.exists():
-        saved = json.loads(progress.read_text())
-        if saved.get("chunk") == chunk:
-            done, out = int(saved["frames"]), np.lib.format.open_memmap(partial, mode="r+")
+        try:
+            saved = json.loads(progress.read_text())
+            if saved.get("chunk") == chunk:
+                out = np.lib.format.open_memmap(partial, mode="r+")
+                if out.shape[0] != total or not 0 <= int(saved["frames"]) <= total:
+                    raise ValueError(f"{partial} holds {out.shape[0]} frames, the dataset {total}")
+                done = int(saved["frames"])
+        except (ValueError, KeyError, OSError, json.JSONDecodeError):  # unreadable leftovers: start again
+            done, out = 0, None
     first = int(np.searchsorted(starts, done, side="right") - 1)  # episode holding frame `done`
     skip = done - int(starts[first])  # its frames already encoded
 
