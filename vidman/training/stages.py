@@ -23,7 +23,8 @@ from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
 from vidman.training.data import WindowSource, action_stats, encode_datasets, split_episodes
 from vidman.training.presets import run_preset
-from vidman.training.trainer import TrainConfig, latest_checkpoint, positive_or, refuse_other_settings, train
+from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first, positive_or,
+                                     refuse_other_settings, train, wait_for_everyone)
 
 WORLD_FORMAT = "vidman-world-model/1"
 NORMALIZATION = {"action": "min_max", "observation.state": "mean_std"}  # head diffuses in [-1, 1]
@@ -41,12 +42,13 @@ def code_version() -> str:
 
 def write_run_json(out: Path, stage: str, config: dict, data, init=None, **extra) -> None:
     """RUN_DIR/run.json; refused (naming each differing field) over a run made with other settings."""
-    out.mkdir(parents=True, exist_ok=True)
     record = {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
               "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
               "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra}
-    refuse_other_settings(out, record)
-    save_json(out / "run.json", record)
+    refuse_other_settings(out, record)  # every process refuses alike; only the main one writes
+    if is_main_process():
+        out.mkdir(parents=True, exist_ok=True)
+        save_json(out / "run.json", record)
 
 
 def _text_encoder(name: str, path: str | None):
@@ -118,7 +120,8 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     window = window or WindowConfig()
     tokenizer = FrameTokenizer.from_pretrained(vae)
     text, text_cfg = _text_encoder(p.text_encoder, text_path)
-    encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False)
+    with main_process_first():  # the main process fills the latent cache, the others read it
+        encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False)
     train_eps, val_eps = split_episodes(encoded, val_every)
     prediction_type = p.prediction_type if prediction_type is None else prediction_type
     residual = p.residual if residual is None else residual
@@ -136,8 +139,10 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     model = VideoWorldModel(wcfg)
     result = train(model, source, tcfg, out, desc="stage 1: video pretraining")
     _ema_into(model, out)
-    save_world_model(model, out / "model", tokenizer, text_cfg, p.image_size)
-    save_json(out / "train_result.json", result)
+    if is_main_process():
+        save_world_model(model, out / "model", tokenizer, text_cfg, p.image_size)
+        save_json(out / "train_result.json", result)
+    wait_for_everyone()  # the export is complete before any process returns it
     return out
 
 
@@ -242,7 +247,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
         image_size = p.image_size
         wcfg = _world_config(window, p, tokenizer, text, "future")
         world = None
-    encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size)
+    with main_process_first():  # the main process fills the latent cache, the others read it
+        encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size)
     train_eps, val_eps = split_episodes(encoded, val_every)
     train_frames = encoded.frames_of(train_eps)
     normalizer = Normalizer(action_stats(encoded, train_frames), NORMALIZATION)
@@ -271,6 +277,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
 
     h, w_ = LeRobotMeta.load(data[0]).image_size(f"observation.images.{window.cameras[0]}")
     policy.input_image_size = h if h == w_ else [h, w_]
-    policy.save_pretrained(out / "model", extra={"val_episodes": val_eps.tolist(), "data": [str(Path(d).resolve()) for d in data]})
-    save_json(out / "train_result.json", result)
+    if is_main_process():
+        policy.save_pretrained(out / "model", extra={"val_episodes": val_eps.tolist(), "data": [str(Path(d).resolve()) for d in data]})
+        save_json(out / "train_result.json", result)
+    wait_for_everyone()  # the export is complete before any process returns it
     return out

@@ -19,8 +19,10 @@ go through ``accelerate launch`` or ``torchrun`` unchanged.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import random
 import re
 import shutil
@@ -43,13 +45,13 @@ from vidman.io import atomic_dir, load_safetensors, read_json
 @dataclass
 class TrainConfig:
     steps: int = 1000  # optimizer steps
-    batch_size: int = 32  # per-process batch (global = batch_size * processes * grad_accum)
+    batch_size: int = 32  # global batch of one optimizer step, split over processes and micro-batches
     lr: float = 2e-5  # peak learning rate (paper: 2e-5 stage 1, 1e-4 stage 2)
     weight_decay: float = 0.1  # AdamW weight decay (paper: 0.1)
     betas: tuple[float, float] = (0.9, 0.999)  # AdamW betas
     schedule: str = "constant"  # "constant" (paper stage 1), "inverse_sqrt" (paper stage 2) or "cosine"
     warmup_steps: int = 0  # linear warm-up before the schedule
-    grad_accum: int = 1  # micro-batches per optimizer step
+    grad_accum: int = 1  # micro-batches per optimizer step (each process runs batch_size / (processes * grad_accum))
     grad_clip: float = 1.0  # max global grad norm (0 disables)
     ema_decay: float = 0.999  # EMA of trainable weights (0 disables)
     seed: int = 0  # data order, noise and dropout all derive from it
@@ -57,6 +59,7 @@ class TrainConfig:
     ckpt_every: int = 500  # steps between checkpoints (a final one is always written)
     keep_checkpoints: int = 2  # older checkpoints are deleted
     mixed_precision: str = "auto"  # "auto" (bf16 on CUDA and on CPUs with AMX, else fp32), "no", "bf16"
+    compile: bool = False  # torch.compile the model (GPUs: faster steps after a one-off compile)
     wandb: bool = False  # also log to Weights & Biases when installed
     progress: bool = True  # show a progress bar with loss and ETA
 
@@ -68,6 +71,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "grad_accum", "log_every", "ckpt_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_size % self.grad_accum:
+            raise ValueError(f"TrainConfig.batch_size {self.batch_size} is not a multiple of grad_accum {self.grad_accum}")
         self.betas = tuple(self.betas)
 
 
@@ -100,14 +105,32 @@ class BatchSource(Protocol):
     def batch(self, indices: np.ndarray) -> dict: ...
 
 
-def step_indices(n: int, batch_size: int, seed: int, step: int, micro: int = 0, rank: int = 0) -> np.ndarray:
-    """Sample positions of one micro-batch, a pure function of (seed, step, micro, rank)."""
-    rng = np.random.default_rng([seed, step, micro, rank])
-    return rng.integers(0, n, size=batch_size)
+def step_indices(n: int, batch_size: int, seed: int, step: int, micro: int = 0, rank: int = 0,
+                 processes: int = 1, grad_accum: int = 1) -> np.ndarray:
+    """Sample positions of one process's micro-batch, a pure function of the arguments.
+
+    A step's global batch (``batch_size`` positions in [0, n), drawn with replacement) is one draw
+    keyed by (seed, step) whatever the number of processes and micro-batches. It is cut into
+    ``processes * grad_accum`` equal shards; micro-batch ``micro`` of process ``rank`` is shard
+    ``micro * processes + rank`` (``shard_of``). So the shards of a step are disjoint slices that
+    together are the global batch, and 2 processes see exactly the samples that 1 process with twice
+    the micro-batches sees (and, with ``_step_seed`` keyed by the shard, the same noise)."""
+    shards = processes * grad_accum
+    if batch_size % shards:
+        raise ValueError(f"batch_size {batch_size} (the global batch) does not split into {processes} processes x "
+                         f"{grad_accum} micro-batches; pick a multiple of {shards}")
+    everything = np.random.default_rng([seed, step, 0, 0]).integers(0, n, size=batch_size)
+    size, k = batch_size // shards, shard_of(micro, rank, processes)
+    return everything[k * size:(k + 1) * size]
 
 
-def _step_seed(seed: int, step: int, micro: int, rank: int) -> int:
-    return int(np.random.default_rng([seed, step, micro, rank, 7]).integers(0, 2**62))
+def shard_of(micro: int, rank: int, processes: int) -> int:
+    """Which shard of a step's global batch micro-batch ``micro`` of process ``rank`` trains on."""
+    return micro * processes + rank
+
+
+def _step_seed(seed: int, step: int, shard: int) -> int:
+    return int(np.random.default_rng([seed, step, shard, 0, 7]).integers(0, 2**62))
 
 
 class EMA:
@@ -144,6 +167,40 @@ def resolve_mixed_precision(mode: str) -> str:
     except AttributeError:  # a torch without the probe
         amx = False
     return "bf16" if amx else "no"
+
+
+def is_main_process() -> bool:
+    """True in the process that writes files (global rank 0, as torchrun and accelerate launch set
+    ``RANK``), and in a plain 1-process run."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def _distributed() -> bool:
+    return int(os.environ.get("WORLD_SIZE", "1")) > 1
+
+
+@contextlib.contextmanager
+def main_process_first():
+    """The main process runs the block first (e.g. filling a cache), the others after it."""
+    if not _distributed():
+        yield
+        return
+    with _state().main_process_first():
+        yield
+
+
+def wait_for_everyone() -> None:
+    """A barrier across the processes of a multi-process run; nothing in a 1-process run."""
+    if _distributed():
+        _state().wait_for_everyone()
+
+
+def _state():
+    """accelerate's process state, made as ``train``'s Accelerator makes it (it is a singleton that
+    the first maker configures: without ``cpu=True`` on a CPU machine it would be 1-process)."""
+    from accelerate import PartialState
+
+    return PartialState(cpu=not torch.cuda.is_available())
 
 
 _CKPT_NAME = re.compile(r"step-\d+")  # step-XXXXXXX; not the .tmp / .old siblings of a write in progress
@@ -288,7 +345,8 @@ def schedule_conflicts(before: dict, cfg: TrainConfig, taken: int) -> list[str]:
     Every field that changes training must match, except ``steps`` (and so a warm-up or cosine length
     derived from it), which may differ when the learning rate of each step already taken is unchanged
     and ``steps >= taken``."""
-    before, now = _jsonable(before), _jsonable(cfg.__dict__)
+    # a field recorded before it existed (e.g. ``compile``) ran as its default
+    before, now = {**_jsonable(TrainConfig().__dict__), **_jsonable(before)}, _jsonable(cfg.__dict__)
     out = [f"train.{k}={before.get(k)!r} there, {now.get(k)!r} now" for k in sorted(set(before) | set(now))
            if k not in (*_BOOKKEEPING, "warmup_steps") and before.get(k) != now.get(k)]
     if out:
@@ -356,9 +414,17 @@ def train(
     from accelerate import Accelerator
 
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     mp = resolve_mixed_precision(cfg.mixed_precision)
-    acc = Accelerator(cpu=not torch.cuda.is_available(), mixed_precision=mp)
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    # find_unused_parameters: a trainable parameter may sit out a forward (STDiT's cross-attention
+    # q_linear with a one-token caption: 2 gloo processes on the tiny preset fail without it)
+    acc = Accelerator(cpu=not torch.cuda.is_available(), mixed_precision=mp,
+                      kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+    if acc.is_main_process:  # only the main process writes under run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)
+    processes = acc.num_processes
+    step_indices(1, cfg.batch_size, cfg.seed, 0, processes=processes, grad_accum=cfg.grad_accum)  # divisible?
     named = params if params is not None else [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
         raise ValueError("train(): the model has no trainable parameters")
@@ -377,6 +443,10 @@ def train(
         if conflicts:
             raise ValueError(f"{ckpt} was trained with other settings: " + "; ".join(conflicts)
                              + "; use a new --out directory (or delete that one)")
+        before = loaded["state"].get("processes", 1)
+        if before != processes and acc.is_main_process:
+            print(f"warning: {ckpt} was trained by {before} process(es), this run has {processes}: the batches are "
+                  "the same, the noise of each shard is not, so the continuation is not bit-identical", file=sys.stderr)
         model.load_state_dict(loaded["model"])
         optimizer.load_state_dict(loaded["optimizer"])
         scheduler.load_state_dict(loaded["scheduler"])
@@ -386,7 +456,10 @@ def train(
         ema = EMA({n: p for n, p in named}, cfg.ema_decay)
         if ckpt is not None and loaded["ema"] is not None:
             ema.shadow = loaded["ema"]
-    model, optimizer, scheduler = acc.prepare(model, optimizer, scheduler)
+    # The scheduler is not prepared: accelerate steps a prepared one once per process at each step,
+    # which would run the schedule `processes` times too fast. Ours steps once per optimizer step.
+    model, optimizer = acc.prepare(model, optimizer)
+    forward = torch.compile(model) if cfg.compile else model
     named_live = dict(named)
 
     log = _Logger(run_dir, cfg, acc.is_main_process, start)
@@ -398,14 +471,20 @@ def train(
                 model.train()
                 metrics_sum: dict[str, float] = {}
                 for micro in range(cfg.grad_accum):
-                    torch.manual_seed(_step_seed(cfg.seed, step, micro, acc.process_index))
-                    idx = step_indices(len(data), cfg.batch_size, cfg.seed, step, micro, acc.process_index)
+                    shard = shard_of(micro, acc.process_index, processes)
+                    torch.manual_seed(_step_seed(cfg.seed, step, shard))
+                    idx = step_indices(len(data), cfg.batch_size, cfg.seed, step, micro, acc.process_index,
+                                       processes, cfg.grad_accum)
                     batch = _to_device(data.batch(idx), acc.device)
-                    with acc.autocast():
-                        loss, metrics = model(batch)
-                    acc.backward(loss / cfg.grad_accum)
+                    # gradients are all-reduced once per step, on its last micro-batch
+                    with acc.no_sync(model) if micro < cfg.grad_accum - 1 else contextlib.nullcontext():
+                        with acc.autocast():
+                            loss, metrics = forward(batch)
+                        acc.backward(loss / cfg.grad_accum)
                     for k, v in {"loss": loss, **metrics}.items():
                         metrics_sum[k] = metrics_sum.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v) / cfg.grad_accum
+                if processes > 1:  # the logged metrics are the global batch's, as a 1-process run logs them
+                    metrics_sum = _mean_over_processes(acc, metrics_sum)
                 if cfg.grad_clip > 0:
                     metrics_sum["grad_norm"] = float(acc.clip_grad_norm_([p for _, p in named], cfg.grad_clip))
                 optimizer.step()
@@ -421,13 +500,14 @@ def train(
                     bar.update(1)
                     bar.set_postfix(loss=f"{metrics_sum['loss']:.4f}", refresh=False)
                 saved = done % cfg.ckpt_every == 0 or done == cfg.steps
+                extra = {"processes": processes}
                 if acc.is_main_process and saved:
-                    _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg, {})
+                    _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg, extra)
                 acc.wait_for_everyone()
                 if interrupt.requested(acc):  # a step boundary: keep the work, then stop
                     if acc.is_main_process and not saved:
                         _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg,
-                                         {"interrupted": True})
+                                         {**extra, "interrupted": True})
                     acc.wait_for_everyone()
                     raise KeyboardInterrupt
         finally:
@@ -436,6 +516,14 @@ def train(
             log.close()
     tail = window[-max(cfg.log_every, 1):]
     return {"step": cfg.steps, "loss": float(np.mean(tail)) if tail else float("nan"), "seconds": time.time() - t0}
+
+
+def _mean_over_processes(acc, metrics: dict[str, float]) -> dict[str, float]:
+    """Each metric averaged over the processes (one all-reduce for all of them): equal shards, so
+    the mean of the shard means is the global batch's mean."""
+    keys = sorted(metrics)
+    t = torch.tensor([metrics[k] for k in keys], dtype=torch.float64, device=acc.device)
+    return dict(zip(keys, acc.reduce(t, reduction="mean").tolist()))
 
 
 class _DeferredInterrupt:

@@ -1,0 +1,92 @@
+"""One process of a multi-process run, launched by tests/training/test_distributed.py through torchrun.
+
+    torchrun --standalone --nproc_per_node 2 tests/training/dist_worker.py toy RUN_DIR REPORT_DIR STEPS
+    torchrun --standalone --nproc_per_node 2 tests/training/dist_worker.py stages DATA VAE OUT REPORT_DIR
+
+Each process writes REPORT_DIR/<name>-rank<r>.json (outside the run directory): the sample indices it
+trained on, a digest of its parameters after training, and every write under the run directory that
+its audit hook saw. Nothing here asserts; the test compares the reports.
+"""
+
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+WRITE_FLAGS = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_TRUNC
+
+
+def audit_writes(under: list[Path]) -> list[str]:
+    """Record the file-system changes (open for writing, mkdir, rename, remove) this process makes under ``under``."""
+    seen: list[str] = []
+    roots = [str(Path(u).resolve()) for u in under]
+
+    def hook(event, args):
+        if event == "open" and args and isinstance(args[0], (str, bytes, os.PathLike)):
+            mode, flags = args[1] or "", args[2] if len(args) > 2 and isinstance(args[2], int) else 0
+            if not (any(c in str(mode) for c in "wax+") or flags & WRITE_FLAGS):
+                return
+            paths = [args[0]]
+        elif event in ("os.mkdir", "os.rename", "os.remove", "os.rmdir", "shutil.rmtree", "os.truncate"):
+            paths = [a for a in args if isinstance(a, (str, bytes, os.PathLike))]
+        else:
+            return
+        for p in paths:
+            p = os.path.abspath(os.fsdecode(p))
+            if any(p.startswith(r) for r in roots):
+                seen.append(f"{event} {p}")
+
+    sys.addaudithook(hook)
+    return seen
+
+
+def digest(module: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(module.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().float().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def toy(run_dir: str, report: str, steps: str, grad_accum: str = "1") -> None:
+    from tests.training.test_distributed import RecordingSource, Toy, toy_config
+    from vidman.training.trainer import train
+
+    rank = int(os.environ["RANK"])
+    writes = audit_writes([Path(run_dir)])
+    model, data = Toy(), RecordingSource()
+    train(model, data, toy_config(int(steps), grad_accum=int(grad_accum)), run_dir)
+    out = {"indices": data.seen, "digest": digest(model), "writes": writes}
+    Path(report, f"{Path(run_dir).name}-{steps}-rank{rank}.json").write_text(json.dumps(out))
+
+
+def stages(data: str, vae: str, out: str, report: str) -> None:
+    import vidman.training.stages as stages_mod
+    from vidman.training.stages import finetune, pretrain
+
+    rank = int(os.environ["RANK"])
+    writes = audit_writes([Path(out)])
+    digests = {}
+    real_train = stages_mod.train
+
+    def train_and_digest(model, source, cfg, run_dir, **kw):  # the model each process holds after training
+        result = real_train(model, source, cfg, run_dir, **kw)
+        digests[Path(run_dir).name] = digest(model)
+        return result
+
+    stages_mod.train = train_and_digest
+    s1 = pretrain([data], Path(out) / "s1", vae, "tiny", steps=2, batch_size=4, seed=1, progress=False, val_every=0)
+    finetune([data], Path(out) / "s2", init=str(s1), steps=2, batch_size=4, seed=1, progress=False, val_every=0,
+             wrist_cameras=("gripperPOV",))
+    Path(report, f"stages-rank{rank}.json").write_text(json.dumps({"digest": digests, "writes": writes}))
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    {"toy": toy, "stages": stages}[sys.argv[1]](*sys.argv[2:])

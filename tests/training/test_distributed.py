@@ -1,0 +1,149 @@
+"""Multi-process training on the CPU: 2 gloo processes launched by torchrun, as a user launches them.
+
+The workers (tests/training/dist_worker.py) report what each rank trained on and wrote; these tests
+compare the reports with each other and with 1-process runs.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from torch import nn
+
+from vidman.training.trainer import TrainConfig, latest_checkpoint, lr_at, shard_of, step_indices, train
+
+ROOT = Path(__file__).resolve().parents[2]
+N = 64  # samples in the toy data set
+
+
+class RecordingSource:
+    """Toy regression data that records the indices of every batch it gathers."""
+
+    def __init__(self, n=N):
+        g = torch.Generator().manual_seed(0)
+        self.x = torch.randn(n, 8, generator=g)
+        self.y = self.x @ torch.randn(8, 2, generator=g)
+        self.seen: list[list[int]] = []
+
+    def __len__(self):
+        return len(self.x)
+
+    def batch(self, idx):
+        self.seen.append([int(i) for i in idx])
+        return {"x": self.x[idx], "y": self.y[idx]}
+
+
+class Toy(nn.Module):
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.net = nn.Sequential(nn.Linear(8, 16), nn.Dropout(0.1), nn.Linear(16, 2))
+
+    def forward(self, batch):
+        loss = ((self.net(batch["x"]) - batch["y"]) ** 2).mean()
+        return loss, {"noise": torch.randn(()).item()}  # the per-shard RNG
+
+
+def toy_config(steps, grad_accum=1):
+    # inverse-sqrt after a warm-up: a schedule stepped once per process (accelerate's prepared
+    # scheduler) would show in the logged lr
+    return TrainConfig(steps=steps, batch_size=8, grad_accum=grad_accum, lr=1e-2, warmup_steps=3,
+                       schedule="inverse_sqrt", ckpt_every=3, log_every=1, progress=False, mixed_precision="no")
+
+
+def torchrun(*args, procs=2, timeout=300):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}",
+           str(ROOT / "tests" / "training" / "dist_worker.py"), *map(str, args)]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-6000:]
+
+
+def rows(run):
+    return [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_shards_are_disjoint_slices_that_make_the_global_batch():
+    for procs, accum in [(1, 1), (2, 1), (1, 2), (2, 2), (4, 3)]:
+        whole = step_indices(50, 24, seed=5, step=7)
+        shards = {shard_of(m, r, procs): step_indices(50, 24, 5, 7, m, r, procs, accum)
+                  for m in range(accum) for r in range(procs)}
+        assert sorted(shards) == list(range(procs * accum))
+        assert np.array_equal(np.concatenate([shards[k] for k in sorted(shards)]), whole)  # same samples, any layout
+        assert all(len(s) == 24 // (procs * accum) for s in shards.values())
+        assert np.array_equal(step_indices(50, 24, 5, 7, 0, procs - 1, procs, accum), shards[procs - 1])  # deterministic
+    assert not np.array_equal(step_indices(50, 24, 5, 7), step_indices(50, 24, 5, 8))  # a new draw each step
+    with pytest.raises(ValueError, match="multiple of 6"):
+        step_indices(50, 8, 0, 0, processes=2, grad_accum=3)
+    with pytest.raises(ValueError, match="multiple of grad_accum"):
+        TrainConfig(batch_size=10, grad_accum=3)
+
+
+@pytest.mark.slow
+def test_two_gloo_processes_match_one_process_and_resume_bit_identically(tmp_path):
+    """2 processes x 4 samples = 1 process x 2 micro-batches x 4: the same shards and noise, so the
+    losses agree to float rounding (rtol 1e-5; measured ~1e-7), parameters agree on both ranks,
+    only rank 0 writes, and a run stopped at step 3 resumes bit-identically."""
+    rep = tmp_path / "reports"
+    rep.mkdir()
+    torchrun("toy", tmp_path / "a", rep, 6)
+    torchrun("toy", tmp_path / "b", rep, 3)  # the "interrupted" run: only its checkpoint survives
+    torchrun("toy", tmp_path / "b", rep, 6)  # fresh processes resume from step 3
+    one = RecordingSource()
+    train(Toy(), one, toy_config(6, grad_accum=2), tmp_path / "one")
+
+    a0, a1 = (json.loads((rep / f"a-6-rank{r}.json").read_text()) for r in (0, 1))
+    assert a0["digest"] == a1["digest"]  # parameters identical on both ranks
+    for step in range(6):  # each rank trained on its own shard of the step's global batch
+        assert a0["indices"][step] == list(step_indices(N, 8, 0, step, 0, 0, 2))
+        assert a1["indices"][step] == list(step_indices(N, 8, 0, step, 0, 1, 2))
+        assert a0["indices"][step] + a1["indices"][step] == one.seen[2 * step] + one.seen[2 * step + 1]
+    ra, r1 = rows(tmp_path / "a"), rows(tmp_path / "one")
+    assert [r["step"] for r in ra] == list(range(1, 7))  # one row per step: rank 1 logged nothing
+    # the schedule steps once per optimizer step (the logged lr is the next step's, as in a 1-process run)
+    assert [r["lr"] for r in ra] == pytest.approx([lr_at(s, toy_config(6)) for s in range(1, 7)])
+    assert [r["loss"] for r in ra] == pytest.approx([r["loss"] for r in r1], rel=1e-5)
+    # only rank 0 writes checkpoints, metrics, TensorBoard
+    assert a1["writes"] == [] and any("metrics.jsonl" in w for w in a0["writes"])
+    assert any("/tb" in w for w in a0["writes"]) and any("checkpoints" in w for w in a0["writes"])
+    assert json.loads((latest_checkpoint(tmp_path / "a") / "state.json").read_text())["processes"] == 2
+
+    # the resumed run's continuation is bit-identical to the uninterrupted run
+    b0, b1 = (json.loads((rep / f"b-6-rank{r}.json").read_text()) for r in (0, 1))
+    assert b0["digest"] == b1["digest"] == a0["digest"]
+    assert b0["indices"] == a0["indices"][3:] and b1["indices"] == a1["indices"][3:]
+    ma, mb = (load_file(latest_checkpoint(tmp_path / d) / "model.safetensors") for d in "ab")
+    assert all(torch.equal(ma[k], mb[k]) for k in ma)
+    ea, eb = (load_file(latest_checkpoint(tmp_path / d) / "ema.safetensors") for d in "ab")
+    assert all(torch.equal(ea[k], eb[k]) for k in ea)
+    assert [r["loss"] for r in rows(tmp_path / "b")] == [r["loss"] for r in ra]
+
+
+@pytest.mark.slow
+def test_stage1_and_stage2_train_in_two_gloo_processes(tmp_path):
+    """The library's stages under torchrun: identical parameters on both ranks after each stage, and
+    every file of the run directories (run.json, checkpoints, metrics, TensorBoard, model export)
+    written by rank 0 alone."""
+    from vidman.pipelines.steps import train_vae_on_dataset
+
+    from tests.data.lerobot_fixtures import write_tiny_dataset
+
+    root = write_tiny_dataset(tmp_path / "ds" / "tiny")
+    vae = tmp_path / "vae"
+    train_vae_on_dataset(str(root), str(vae), None, 64, steps=2, batch_size=4, progress=False)
+    rep = tmp_path / "reports"
+    rep.mkdir()
+    torchrun("stages", root, vae, tmp_path / "runs", rep)
+    r0, r1 = (json.loads((rep / f"stages-rank{r}.json").read_text()) for r in (0, 1))
+    assert set(r0["digest"]) == {"s1", "s2"} and r0["digest"] == r1["digest"]
+    assert r1["writes"] == []
+    for stage in ("s1", "s2"):
+        run = tmp_path / "runs" / stage
+        assert (run / "model" / "config.json").exists() and (run / "run.json").exists()
+        assert [r["step"] for r in rows(run)] == [2]
+        assert any(f"{stage}/model" in w for w in r0["writes"]) and any(f"{stage}/run.json" in w for w in r0["writes"])
