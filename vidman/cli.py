@@ -67,7 +67,7 @@ def _window(a) -> "object | None":
 def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="tiny", help="tiny | small | paper (default tiny)")
     p.add_argument("--steps", type=_positive, default=None, help="optimizer steps (overrides the preset)")
-    p.add_argument("--batch-size", type=_positive, default=None, help="per-process batch (overrides the preset)")
+    p.add_argument("--batch-size", type=_positive, default=None, help="global batch of an optimizer step, split over the processes (overrides the preset)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=_positive, default=500, help="steps between checkpoints")
     p.add_argument("--text-encoder-path", default=None, help="local path / hub id of a CLIP or T5 text encoder")

@@ -412,15 +412,26 @@ def train(
     Returns {"step", "loss" (mean of the last logged window), "seconds"}.
     """
     from accelerate import Accelerator
+    from accelerate.state import AcceleratorState
 
     run_dir = Path(run_dir)
     mp = resolve_mixed_precision(cfg.mixed_precision)
-    from accelerate.utils import DistributedDataParallelKwargs
+    from accelerate.utils import DistributedDataParallelKwargs, DistributedType
 
     # find_unused_parameters: a trainable parameter may sit out a forward (STDiT's cross-attention
     # q_linear with a one-token caption: 2 gloo processes on the tiny preset fail without it)
+    # Each train() sets its own precision: accelerate keeps the first Accelerator's in a process-wide
+    # singleton and refuses another (a pipeline may run an fp32 stage after a bf16 one). The process
+    # group (PartialState) is kept.
+    AcceleratorState._reset_state(reset_partial_state=False)
     acc = Accelerator(cpu=not torch.cuda.is_available(), mixed_precision=mp,
                       kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+    if acc.distributed_type == DistributedType.FSDP:
+        raise NotImplementedError(
+            "train() does not support FSDP (an accelerate config with distributed_type FSDP): its EMA and "
+            "checkpoints read whole parameters on the main process, which FSDP shards. The paper preset does "
+            "not need it: DDP with activation checkpointing fits a 24 GB card (README, Scale-out); launch with "
+            "configs/paper/accelerate_8gpu.yaml (distributed_type MULTI_GPU)")
     if acc.is_main_process:  # only the main process writes under run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
     processes = acc.num_processes
@@ -447,6 +458,10 @@ def train(
         if before != processes and acc.is_main_process:
             print(f"warning: {ckpt} was trained by {before} process(es), this run has {processes}: the batches are "
                   "the same, the noise of each shard is not, so the continuation is not bit-identical", file=sys.stderr)
+        was = loaded["state"].get("mixed_precision", mp)
+        if was != mp and acc.is_main_process:  # "auto" resolves per machine (CUDA, AMX)
+            print(f"warning: {ckpt} was trained with mixed_precision={was}, this machine resolves "
+                  f"{cfg.mixed_precision!r} to {mp}: the continuation is not bit-identical", file=sys.stderr)
         model.load_state_dict(loaded["model"])
         optimizer.load_state_dict(loaded["optimizer"])
         scheduler.load_state_dict(loaded["scheduler"])
@@ -500,7 +515,7 @@ def train(
                     bar.update(1)
                     bar.set_postfix(loss=f"{metrics_sum['loss']:.4f}", refresh=False)
                 saved = done % cfg.ckpt_every == 0 or done == cfg.steps
-                extra = {"processes": processes}
+                extra = {"processes": processes, "mixed_precision": mp}
                 if acc.is_main_process and saved:
                     _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg, extra)
                 acc.wait_for_everyone()
