@@ -72,6 +72,59 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt-every", type=_positive, default=500, help="steps between checkpoints")
     p.add_argument("--text-encoder-path", default=None, help="local path / hub id of a CLIP or T5 text encoder")
     p.add_argument("--val-every", type=int, default=5, help="hold out every k-th episode per task (0: none)")
+    p.add_argument("--grad-accum", type=_positive, default=None,
+                   help="micro-batches per step: each process runs batch-size / (processes x grad-accum) at once")
+    p.add_argument("--compile", action="store_true", help="train under torch.compile")
+    _config_arg(p)
+
+
+def _config_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None,
+                   help="JSON file of this command's option defaults, or a name under configs/ (e.g. paper/stage1); "
+                        "flags given on the command line win")
+
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"  # in a source checkout
+
+
+def load_config(name_or_path: str) -> dict:
+    """The "args" of a config file: a path, or a name such as ``paper/stage1`` under ``configs/``."""
+    path = Path(name_or_path)
+    if not path.exists():
+        path = CONFIG_DIR / (name_or_path if name_or_path.endswith(".json") else f"{name_or_path}.json")
+    if not path.exists():
+        names = sorted(str(q.relative_to(CONFIG_DIR).with_suffix("")) for q in CONFIG_DIR.rglob("*.json")) if CONFIG_DIR.is_dir() else []
+        raise FileNotFoundError(f"--config {name_or_path}: no such file, nor a config name (known: {names})")
+    cfg = json.loads(path.read_text())
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("args"), dict):
+        raise ValueError(f"{path}: a config is a JSON object with an \"args\" object of option names and values")
+    return {k.replace("-", "_"): v for k, v in cfg["args"].items()}
+
+
+def _subcommand(ap: argparse.ArgumentParser, a) -> argparse.ArgumentParser:
+    """The (sub-)subparser that parsed ``a``."""
+    p = ap
+    for dest in ("cmd", "ecmd"):
+        subs = [x for x in p._actions if isinstance(x, argparse._SubParsersAction)]
+        if not subs or getattr(a, dest, None) is None:
+            break
+        p = subs[0].choices[getattr(a, dest)]
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse ``argv``; with ``--config``, its values become the subcommand's defaults and ``argv`` is parsed again."""
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    if getattr(a, "config", None) is None:
+        return a
+    sub, cfg = _subcommand(ap, a), load_config(a.config)
+    known = {x.dest for x in sub._actions} - {"help", "config"}
+    unknown = sorted(set(cfg) - known)
+    if unknown:
+        raise ValueError(f"--config {a.config}: unknown option(s) {unknown} for `vidman {a.cmd}`")
+    sub.set_defaults(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+    return ap.parse_args(argv)
 
 
 def _default_vae(a) -> str:
@@ -202,6 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_ints, default=None, help="default: the run's held-out episodes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint", type=int, default=None, help="as for `eval metaworld`")
+    _config_arg(p)
 
     p = sub.add_parser("curves", help="learning curves from kept checkpoints: success and offline xyz accuracy "
                                       "against steps and wall-clock")
@@ -235,8 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
     try:
+        a = parse_args(argv)
         return _run(a)
     except (ValueError, KeyError, FileNotFoundError, FileExistsError, RuntimeError) as e:
         if os.environ.get("VIDMAN_DEBUG"):
@@ -273,7 +327,7 @@ def _run(a) -> int:
 
         pretrain(a.data, a.out, _default_vae(a), a.preset, a.steps, a.batch_size, a.seed, _window(a), a.loss_frames,
                  a.text_encoder_path, a.val_every, a.ckpt_every, prediction_type=a.prediction_type,
-                 residual=a.residual)
+                 residual=a.residual, grad_accum=a.grad_accum, compile=a.compile)
         print(f"stage-1 model: {Path(a.out) / 'model'}")
     elif a.cmd == "finetune":
         from vidman.training.stages import finetune
@@ -282,7 +336,8 @@ def _run(a) -> int:
         finetune(a.data, a.out, a.init, vae, a.preset, a.steps, a.batch_size, a.seed, _window(a), a.variant,
                  a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
                  a.val_every, a.head_prediction, a.ckpt_every, schedule=a.schedule, head_state=a.head_state,
-                 keep_checkpoints=a.keep_checkpoints, wrist_history=a.wrist_history)
+                 keep_checkpoints=a.keep_checkpoints, wrist_history=a.wrist_history, grad_accum=a.grad_accum,
+                 compile=a.compile)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.pipelines.steps import predict_video

@@ -106,12 +106,13 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
              batch_size: int | None = None, seed: int = 0, window: WindowConfig | None = None,
              loss_frames: str = "future", text_path: str | None = None, val_every: int = 5,
              ckpt_every: int = 500, progress: bool = True, prediction_type: str | None = None,
-             residual: bool | None = None) -> Path:
+             residual: bool | None = None, grad_accum: int | None = None, compile: bool = False) -> Path:
     """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
 
     ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
     change from the last history frame, scaled to unit variance over the training windows
-    (``WorldModelConfig``); None takes the preset's."""
+    (``WorldModelConfig``); None takes the preset's. ``grad_accum`` micro-batches per step (default: the
+    preset's) reach a global ``batch_size`` on fewer GPUs; ``compile`` runs the model under torch.compile."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
@@ -130,7 +131,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     if residual:
         wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, seed))
     tcfg = TrainConfig(steps=steps or p.stage1_steps, batch_size=batch_size or p.batch_size, lr=p.stage1_lr,
-                       seed=seed, ckpt_every=ckpt_every, grad_accum=p.grad_accum, ema_decay=p.ema_decay,
+                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, ema_decay=p.ema_decay,
                        progress=progress)
     write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg), "image_size": p.image_size}, data,
@@ -211,12 +212,13 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
              wrist_cameras: tuple[str, ...] | None = None, text_path: str | None = None, val_every: int = 5,
              head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True,
              schedule: str | None = None, head_state: bool = True, keep_checkpoints: int = 2,
-             wrist_history: bool = False) -> Path:
+             wrist_history: bool = False, grad_accum: int | None = None, compile: bool = False) -> Path:
     """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
 
     ``gate_init`` and ``schedule`` (the LR after warm-up) default to the preset's; ``head_state``
     also feeds the proprioception to the action head as a token (the released code's design);
-    ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves."""
+    ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves; ``grad_accum`` and
+    ``compile`` as for ``pretrain``."""
     from vidman.models.vae import FrameTokenizer
     from vidman.models.vidman import VidManNet, VidManPolicy
 
@@ -259,7 +261,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     tcfg = TrainConfig(steps=steps or p.stage2_steps, batch_size=batch_size or p.batch_size, lr=p.stage2_lr,
                        schedule=schedule or p.stage2_schedule,
                        warmup_steps=min(p.warmup_steps, max((steps or p.stage2_steps) // 10, 1)),
-                       seed=seed, ckpt_every=ckpt_every, grad_accum=p.grad_accum, ema_decay=p.ema_decay,
+                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, ema_decay=p.ema_decay,
                        progress=progress, keep_checkpoints=keep_checkpoints)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist())
