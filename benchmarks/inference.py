@@ -22,24 +22,22 @@ import torch
 
 from vidman.config import WindowConfig
 from vidman.data.normalize import Normalizer
-from vidman.models.action_head import ActionHeadConfig
-from vidman.models.stdit import stdit_config
 from vidman.models.vae import FrameTokenizer, VAEConfig
-from vidman.models.vidman import PolicyConfig, VidManNet, VidManPolicy
-from vidman.models.world_model import WorldModelConfig
+from vidman.models.vidman import VidManNet, VidManPolicy
 from vidman.training.presets import run_preset
+from vidman.training.stages import stage2_policy_config, world_config_for
 
 
 def build_policy(preset: str, device: str) -> VidManPolicy:
+    """A freshly initialised stage-2 policy as ``finetune`` builds it for ``preset`` (corner + wrist camera)."""
     p = run_preset(preset)
     window = WindowConfig(wrist_cameras=("gripperPOV",))
     vae_cfg = VAEConfig(image_size=p.image_size)
     tok = FrameTokenizer.from_config(vae_cfg)
     lat = p.image_size // vae_cfg.downsample
     text = (120, 4096) if p.text_encoder == "t5" else (1, 384)
-    s = stdit_config(p.stdit, input_size=(window.num_frames, lat, lat), caption_channels=text[1], model_max_length=text[0])
-    cfg = PolicyConfig(world=WorldModelConfig(stdit=s, window=window), image_size=p.image_size,
-                       head=ActionHeadConfig(cond_dim=s.hidden_size, hidden=p.head_hidden))
+    wcfg = world_config_for(window, p, (vae_cfg.latent_channels, lat, lat), text)
+    cfg = stage2_policy_config(p, wcfg, 4, 4, p.image_size)
     stats = {"action": {"min": -np.ones(4), "max": np.ones(4)}, "observation.state": {"mean": np.zeros(4), "std": np.ones(4)}}
     norm = Normalizer(stats, {"action": "min_max", "observation.state": "mean_std"})
     cache = {"push the puck to the goal": (torch.randn(*text), torch.ones(text[0], dtype=torch.bool))}
@@ -71,7 +69,10 @@ def time_calls(fn, calls: int, device: str) -> tuple[float, float]:
     return float(np.percentile(out, 50)), float(np.percentile(out, 90))
 
 
-def bench(policy: VidManPolicy, label: str, calls: int, device: str) -> list[tuple]:
+def bench(policy: VidManPolicy, label: str, calls: int, device: str,
+          methods: tuple[str, ...] = ("vidman", "ddpm-100", "video+act")) -> list[tuple]:
+    """(label, device, method, calls, p50 ms, p90 ms) per method: "vidman" (the head's default
+    sampler), "ddim-N" / "ddpm-N" (the head with N steps), "video+act" (denoise the video first)."""
     size = policy.input_image_size or policy.cfg.image_size
     rng = np.random.default_rng(0)
     cams = (*policy.cfg.world.window.cameras, *policy.cfg.world.window.wrist_cameras)
@@ -79,12 +80,16 @@ def bench(policy: VidManPolicy, label: str, calls: int, device: str) -> list[tup
            "state": np.zeros(policy.cfg.state_dim, np.float32), "instruction": next(iter(policy.text_cache))}
     hist = policy.new_history()
     rows = []
-    for name, fn, calls_ in [
-        ("vidman", lambda: policy.predict_action_chunk(obs, hist), calls),
-        ("ddpm-100", lambda: policy.predict_action_chunk(obs, hist, steps=100, scheduler="ddpm"), max(calls // 4, 5)),
-        ("video+act", lambda: explicit_video_then_action(policy, obs, hist), max(calls // 10, 5)),
-    ]:
-        rows.append((label, device, name, calls_, *time_calls(fn, calls_, device)))
+    for name in methods:
+        if name == "vidman":
+            fn, n = (lambda: policy.predict_action_chunk(obs, hist)), calls
+        elif name == "video+act":
+            fn, n = (lambda: explicit_video_then_action(policy, obs, hist)), max(calls // 10, 5)
+        else:
+            kind, steps = name.split("-")
+            fn = (lambda k=kind, s=int(steps): policy.predict_action_chunk(obs, hist, steps=s, scheduler=k))
+            n = calls if int(steps) <= 10 else max(calls // 4, 5)
+        rows.append((label, device, name, n, *time_calls(fn, n, device)))
     return rows
 
 

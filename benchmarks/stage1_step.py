@@ -16,10 +16,11 @@ import numpy as np
 import torch
 
 from vidman.config import WindowConfig
-from vidman.models.stdit import stdit_config
-from vidman.models.world_model import VideoWorldModel, WorldModelConfig
+from vidman.models.world_model import VideoWorldModel
 from vidman.training.data import EncodedData, WindowSource
 from vidman.training.presets import run_preset
+from vidman.training.stages import world_config_for
+from vidman.training.trainer import resolve_mixed_precision
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}  # dense bf16 FLOP/s
 
@@ -34,47 +35,67 @@ def synthetic_data(latent: tuple[int, int, int], frames: int = 4000, episode: in
                        tasks=["t"], text=torch.randn(1, *text), text_mask=torch.ones(1, text[0], dtype=torch.bool), fps=20.0)
 
 
-def measure(preset: str, steps: int, batch_size: int, device: str) -> dict:
+def measure(preset: str, steps: int, batch_size: int, device: str, compile: bool = False,
+            mixed_precision: str = "auto") -> dict:
+    """Samples/s of the preset's stage-1 training step (fwd + bwd + AdamW) on synthetic latents.
+
+    mixed_precision: "auto" is the trainer's choice (bf16 on CUDA and on AMX CPUs), "bf16" or "no"."""
     p = run_preset(preset)
     window = WindowConfig()
-    down = 8
-    lat = (4, p.image_size // down, p.image_size // down)
-    text = (120, 4096) if p.text_encoder == "t5" else (1, 384)
-    s = stdit_config(p.stdit, input_size=(window.num_frames, lat[1], lat[2]), caption_channels=text[1],
-                     model_max_length=text[0], **p.stdit_overrides)
-    model = VideoWorldModel(WorldModelConfig(stdit=s, window=window)).to(device).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    lat = (4, p.image_size // 8, p.image_size // 8)  # an 8x VAE (sd-vae-ft-ema)
+    text = text_shape(preset)
+    wcfg = world_config_for(window, p, lat, text, prediction_type=p.prediction_type)
+    s = wcfg.stdit
+    model = VideoWorldModel(wcfg).to(device).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=True)
+    forward = torch.compile(model) if compile else model
     source = WindowSource(synthetic_data(lat, text=text), window, with_actions=False)
     rng = np.random.default_rng(0)
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device == "cuda" else torch.autocast("cpu", enabled=False)
+    t_total, t_data, amp = time_steps(forward, opt, source, rng, steps, batch_size, device, mixed_precision)
+    params = sum(q.numel() for q in model.net.parameters())
+    tokens = int(np.prod(s.grid))
+    attn = 4 * s.depth * s.hidden_size * (tokens * s.grid[1] * s.grid[2] + tokens * s.grid[0])  # spatial + temporal QK/AV
+    flops = 3 * (2 * params * tokens + attn) * batch_size * steps  # forward + backward = 3 x forward
+    out = {"preset": preset, "device": device, "batch": batch_size, "params_M": params / 1e6, "tokens": tokens,
+           "precision": amp, "compile": compile, "grad_checkpointing": s.grad_checkpointing,
+           "samples_per_s": batch_size * steps / t_total, "data_share": t_data / t_total, "mfu": None}
+    if device == "cuda":
+        name = torch.cuda.get_device_name()
+        peak = next((v for k, v in PEAK_BF16.items() if k in name), None)
+        out["gpu"] = name
+        out["mfu"] = flops / t_total / peak if peak else None
+        out["peak_memory_GB"] = torch.cuda.max_memory_allocated() / 1e9
+    return out
+
+
+def text_shape(preset: str) -> tuple[int, int]:
+    """(tokens, width) of the preset's caption embeddings: T5 v1.1 XXL 120 x 4096, pooled MiniLM 1 x 384."""
+    return (120, 4096) if run_preset(preset).text_encoder == "t5" else (1, 384)
+
+
+def time_steps(forward, opt, source, rng, steps: int, batch_size: int, device: str, mixed_precision: str = "auto",
+               warmup: int = 3) -> tuple[float, float, str]:
+    """(seconds of ``steps`` training steps, of which gathering data, precision used); ``warmup``
+    steps first (allocation, compilation) are not counted."""
+    mp = resolve_mixed_precision(mixed_precision) if device == "cpu" or mixed_precision != "auto" else "bf16"
+    amp = torch.autocast(device, dtype=torch.bfloat16, enabled=mp == "bf16")
     t_data = t_total = 0.0
-    for i in range(steps + 3):
+    for i in range(steps + warmup):
         sync(device)
         t0 = time.perf_counter()
         batch = {k: v.to(device, non_blocking=True) for k, v in source.batch(rng.integers(0, len(source), batch_size)).items()}
         sync(device)
         t1 = time.perf_counter()
         with amp:
-            loss, _ = model(batch)
+            loss, _ = forward(batch)
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
         sync(device)
-        if i >= 3:  # warm-up steps excluded
+        if i >= warmup:
             t_data += t1 - t0
             t_total += time.perf_counter() - t0
-    params = sum(q.numel() for q in model.net.parameters())
-    tokens = int(np.prod(s.grid))
-    attn = 4 * s.depth * s.hidden_size * (tokens * s.grid[1] * s.grid[2] + tokens * s.grid[0])  # spatial + temporal QK/AV
-    flops = 3 * (2 * params * tokens + attn) * batch_size * steps  # forward + backward = 3 x forward
-    out = {"preset": preset, "device": device, "batch": batch_size, "params_M": params / 1e6, "tokens": tokens,
-           "samples_per_s": batch_size * steps / t_total, "data_share": t_data / t_total}
-    if device == "cuda":
-        name = torch.cuda.get_device_name()
-        peak = next((v for k, v in PEAK_BF16.items() if k in name), None)
-        out["gpu"] = name
-        out["mfu"] = flops / t_total / peak if peak else None
-    return out
+    return t_total, t_data, mp
 
 
 def sync(device: str) -> None:
@@ -89,7 +110,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--gpu-batch-size", type=int, default=32)
     a = ap.parse_args()
-    rows = [measure(p, a.steps, a.batch_size, "cpu") for p in a.presets.split(",")]
+    rows = [measure(p, a.steps, a.batch_size, "cpu", mixed_precision="no") for p in a.presets.split(",")]
     if torch.cuda.is_available():
         rows.append(measure("paper", a.steps, a.gpu_batch_size, "cuda"))
     print(f"{'preset':8} {'device':6} {'batch':>5} {'params(M)':>9} {'tokens':>6} {'samples/s':>10} {'data share':>10} {'MFU':>6}")

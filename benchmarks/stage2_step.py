@@ -25,37 +25,58 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def worker(steps: int, batch_size: int, out: str) -> None:
-    """Train the tiny preset's stage 2 for ``steps`` steps on synthetic data; write timings as JSON."""
+def _synthetic_data(latent: tuple[int, int, int], text: tuple[int, int], frames: int = 4000, episode: int = 100):
+    """Pre-encoded random data (EncodedData of 100-frame episodes, corner + gripperPOV latents) and its Normalizer."""
     import numpy as np
     import torch
 
-    from vidman.config import WindowConfig
     from vidman.data.normalize import Normalizer
+    from vidman.training.data import EncodedData
+
+    ends = np.cumsum(np.full(frames // episode, episode))
+    ep = np.repeat(np.arange(frames // episode), episode)
+    g = torch.Generator().manual_seed(0)
+    data = EncodedData(latents={c: torch.randn(frames, *latent, generator=g) for c in ("corner", "gripperPOV")},
+                       state=torch.randn(frames, 4, generator=g), action=torch.rand(frames, 4, generator=g) * 2 - 1,
+                       task=torch.zeros(frames, dtype=torch.long), episode=ep, ep_from=(ends - episode)[ep], ep_to=ends[ep],
+                       tasks=["t"], text=torch.randn(1, *text, generator=g), text_mask=torch.ones(1, text[0], dtype=torch.bool),
+                       fps=20.0)
+    stats = {"action": {"min": -np.ones(4), "max": np.ones(4)}, "observation.state": {"mean": np.zeros(4), "std": np.ones(4)}}
+    return data, Normalizer(stats, {"action": "min_max", "observation.state": "mean_std"})
+
+
+def synthetic_stage2(preset: str, window):
+    """(PolicyConfig as ``finetune`` builds it for ``preset``, synthetic EncodedData, Normalizer): an 8x
+    VAE's latents at the preset's image size, the preset's caption shape (T5 120 x 4096 or pooled MiniLM)."""
+    from vidman.training import stages
+    from vidman.training.presets import run_preset
+
+    p = run_preset(preset)
+    latent = (4, p.image_size // 8, p.image_size // 8)
+    text = (120, 4096) if p.text_encoder == "t5" else (1, 384)
+    wcfg = stages.world_config_for(window, p, latent, text)
+    data, normalizer = _synthetic_data(latent, text, frames=4000 if preset != "paper" else 400)
+    return stages.stage2_policy_config(p, wcfg, 4, 4, p.image_size), data, normalizer
+
+
+def worker(steps: int, batch_size: int, out: str) -> None:
+    """Train the tiny preset's stage 2 for ``steps`` steps on synthetic data; write timings as JSON."""
+    import torch
+
+    from vidman.config import WindowConfig
     from vidman.models.vidman import VidManNet
     from vidman.training import stages
-    from vidman.training.data import EncodedData, WindowSource
+    from vidman.training.data import WindowSource
     from vidman.training.presets import run_preset
     from vidman.training.trainer import TrainConfig, train
 
     p = run_preset("tiny")
     window = WindowConfig(cameras=("corner",), wrist_cameras=("gripperPOV",))
-    frames, episode = 4000, 100
-    ends = np.cumsum(np.full(frames // episode, episode))
-    ep = np.repeat(np.arange(frames // episode), episode)
-    g = torch.Generator().manual_seed(0)
-    data = EncodedData(latents={c: torch.randn(frames, 4, 8, 8, generator=g) for c in ("corner", "gripperPOV")},
-                       state=torch.randn(frames, 4, generator=g), action=torch.rand(frames, 4, generator=g) * 2 - 1,
-                       task=torch.zeros(frames, dtype=torch.long), episode=ep, ep_from=(ends - episode)[ep], ep_to=ends[ep],
-                       tasks=["t"], text=torch.randn(1, 1, 384, generator=g), text_mask=torch.ones(1, 1, dtype=torch.bool),
-                       fps=20.0)
-    stats = {"action": {"min": -np.ones(4), "max": np.ones(4)}, "observation.state": {"mean": np.zeros(4), "std": np.ones(4)}}
-    normalizer = Normalizer(stats, {"action": "min_max", "observation.state": "mean_std"})
     if hasattr(stages, "stage2_policy_config"):  # this checkout
-        wcfg = stages.world_config_for(window, p, (4, 8, 8), (1, 384))
-        pcfg = stages.stage2_policy_config(p, wcfg, 4, 4, p.image_size)
+        pcfg, data, normalizer = synthetic_stage2("tiny", window)
         schedule = p.stage2_schedule
     else:  # the commits before it: finetune's construction of that time
+        data, normalizer = _synthetic_data((4, 8, 8), (1, 384))
         from vidman.models.action_head import ActionHeadConfig
         from vidman.models.adapter import AdapterConfig
         from vidman.models.stdit import stdit_config

@@ -66,8 +66,13 @@ def test_the_paper_preset_checkpoints_every_block():
 
 
 @pytest.mark.slow
-def test_torch_compile_trains_to_the_same_losses(tmp_path):
-    """TrainConfig.compile: the compiled model's losses equal eager's to 1e-5 (CPU inductor)."""
+def test_torch_compile_trains_to_the_same_losses(tmp_path, monkeypatch):
+    """TrainConfig.compile: the compiled model's losses equal eager's to 1e-5 (CPU inductor). Inductor
+    draws dropout masks from its own RNG; ``fallback_random`` makes it use eager's, so that the
+    comparison is of the same masks (without it the masks, and the losses, differ by a few %)."""
+    import torch._inductor.config
+
+    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)
     losses = {}
     for compiled in (False, True):
         run = tmp_path / str(compiled)
