@@ -147,3 +147,38 @@ def test_stage1_and_stage2_train_in_two_gloo_processes(tmp_path):
         assert (run / "model" / "config.json").exists() and (run / "run.json").exists()
         assert [r["step"] for r in rows(run)] == [2]
         assert any(f"{stage}/model" in w for w in r0["writes"]) and any(f"{stage}/run.json" in w for w in r0["writes"])
+
+
+@pytest.mark.slow
+def test_ctrl_c_under_torchrun_checkpoints_the_step_and_resumes_bit_identically(tmp_path):
+    """Ctrl-C in the terminal (SIGINT to torchrun and both workers; torchrun then SIGTERMs them):
+    both ranks stop at the same step boundary, rank 0 checkpoints it, and the relaunched run's
+    continuation equals an uninterrupted 2-process run to the same step."""
+    import signal
+    import time
+
+    rep = tmp_path / "reports"
+    rep.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           str(ROOT / "tests" / "training" / "dist_worker.py"), "toy", str(tmp_path / "b"), str(rep), "1000000"]
+    p = subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ckpts = tmp_path / "b" / "checkpoints"
+    deadline = time.time() + 180
+    while not (ckpts.is_dir() and any(ckpts.glob("step-*"))) and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(0.5)
+    os.killpg(p.pid, signal.SIGINT)  # what the terminal does on Ctrl-C: the whole foreground group
+    p.communicate(timeout=120)
+    last = latest_checkpoint(tmp_path / "b")
+    state = json.loads((last / "state.json").read_text())
+    stop = state["step"]
+    # the step it stopped at is checkpointed (as "interrupted", unless it was a periodic checkpoint anyway)
+    assert state.get("interrupted") is True or stop % toy_config(1).ckpt_every == 0
+    assert rows(tmp_path / "b")[-1]["step"] == stop and state["processes"] == 2  # no step lost
+    torchrun("toy", tmp_path / "b", rep, stop + 3)  # relaunch: resumes from the interrupted step
+    torchrun("toy", tmp_path / "a", rep, stop + 3)  # the uninterrupted reference
+    ma, mb = (load_file(latest_checkpoint(tmp_path / d) / "model.safetensors") for d in "ab")
+    assert all(torch.equal(ma[k], mb[k]) for k in ma)
+    ra, rb = rows(tmp_path / "a"), rows(tmp_path / "b")
+    assert [r["loss"] for r in rb] == [r["loss"] for r in ra] and len(ra) == stop + 3

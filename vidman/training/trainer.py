@@ -10,8 +10,8 @@ Checkpoints are directories ``checkpoints/step-XXXXXXX`` holding ``model.safeten
 states: tensors, and the JSON structure around them) and ``state.json``. Nothing is ever unpickled,
 so a checkpoint from someone else cannot run code. Checkpoints are written to a temporary directory
 and renamed, so a kill never leaves a half checkpoint; a checkpoint that does not load (truncated,
-corrupt, or an old pickle) is skipped for the newest one that does, saying so. Ctrl-C is deferred to
-the end of the step in progress, which is checkpointed, so an interrupted run resumes bit-identically.
+corrupt, or an old pickle) is skipped for the newest one that does, saying so. Ctrl-C (and SIGTERM,
+as torchrun and SLURM send it) is deferred to the end of the step in progress, which is checkpointed, so an interrupted run resumes bit-identically.
 Resuming with other training settings is refused, except a longer ``steps`` that keeps the learning
 rate of the steps already taken. Only the main process logs and saves. Multi-GPU / multi-node runs
 go through ``accelerate launch`` or ``torchrun`` unchanged.
@@ -542,17 +542,20 @@ def _mean_over_processes(acc, metrics: dict[str, float]) -> dict[str, float]:
 
 
 class _DeferredInterrupt:
-    """SIGINT sets a flag that the loop reads between steps (the step in progress completes and is
-    checkpointed); a second SIGINT stops at once, saving nothing. Only in the main thread."""
+    """SIGINT and SIGTERM set a flag that the loop reads between steps (the step in progress
+    completes and is checkpointed); a second SIGINT stops at once, saving nothing. SIGTERM never
+    stops at once: torchrun sends it to the workers after the Ctrl-C they already got (and waits
+    30 s before SIGKILL), and SLURM sends it before preempting. Only in the main thread."""
 
     def __init__(self) -> None:
         self.flag = False
         self._installed = False
-        self._previous = None
+        self._previous: dict = {}
 
     def __enter__(self) -> "_DeferredInterrupt":
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous = {signal.SIGINT: signal.signal(signal.SIGINT, self._handle),
+                              signal.SIGTERM: signal.signal(signal.SIGTERM, self._handle_term)}
             self._installed = True
         return self
 
@@ -563,6 +566,11 @@ class _DeferredInterrupt:
         print("\ninterrupt: finishing the current step and checkpointing it (Ctrl-C again: stop now, unsaved)",
               file=sys.stderr, flush=True)
 
+    def _handle_term(self, signum, frame) -> None:
+        if not self.flag:
+            print("\nSIGTERM: finishing the current step and checkpointing it", file=sys.stderr, flush=True)
+        self.flag = True
+
     def requested(self, acc) -> bool:
         if acc.num_processes == 1:
             return self.flag
@@ -571,7 +579,9 @@ class _DeferredInterrupt:
 
     def __exit__(self, *exc) -> None:
         if self._installed:
-            signal.signal(signal.SIGINT, self._previous if self._previous is not None else signal.default_int_handler)
+            for sig, previous in self._previous.items():
+                default = signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
+                signal.signal(sig, previous if previous is not None else default)
 
 
 def _to_device(batch, device):
