@@ -11,10 +11,13 @@ states: tensors, and the JSON structure around them) and ``state.json``. Nothing
 so a checkpoint from someone else cannot run code. Checkpoints are written to a temporary directory
 and renamed, so a kill never leaves a half checkpoint; a checkpoint that does not load (truncated,
 corrupt, or an old pickle) is skipped for the newest one that does, saying so. Ctrl-C (and SIGTERM,
-as torchrun and SLURM send it) is deferred to the end of the step in progress, which is checkpointed, so an interrupted run resumes bit-identically.
-Resuming with other training settings is refused, except a longer ``steps`` that keeps the learning
-rate of the steps already taken. Only the main process logs and saves. Multi-GPU / multi-node runs
-go through ``accelerate launch`` or ``torchrun`` unchanged.
+as torchrun and SLURM send it) is deferred to the end of the step in progress, which is
+checkpointed, so an interrupted run resumes bit-identically. Resuming with other training settings
+is refused, except a longer ``steps`` that keeps the learning rate of the steps already taken.
+
+Multi-GPU / multi-node runs go through ``accelerate launch`` or ``torchrun`` unchanged:
+``batch_size`` is the global batch, each process trains on its own shard of it (``step_indices``),
+and only the main process logs and saves (docs/DESIGN.md, "Multi-process training").
 """
 
 from __future__ import annotations
@@ -413,17 +416,16 @@ def train(
     """
     from accelerate import Accelerator
     from accelerate.state import AcceleratorState
+    from accelerate.utils import DistributedDataParallelKwargs, DistributedType
 
     run_dir = Path(run_dir)
     mp = resolve_mixed_precision(cfg.mixed_precision)
-    from accelerate.utils import DistributedDataParallelKwargs, DistributedType
-
-    # find_unused_parameters: a trainable parameter may sit out a forward (STDiT's cross-attention
-    # q_linear with a one-token caption: 2 gloo processes on the tiny preset fail without it)
     # Each train() sets its own precision: accelerate keeps the first Accelerator's in a process-wide
     # singleton and refuses another (a pipeline may run an fp32 stage after a bf16 one). The process
     # group (PartialState) is kept.
     AcceleratorState._reset_state(reset_partial_state=False)
+    # find_unused_parameters: a trainable parameter may sit out a forward (STDiT's cross-attention
+    # q_linear with a one-token caption: 2 gloo processes on the tiny preset fail without it)
     acc = Accelerator(cpu=not torch.cuda.is_available(), mixed_precision=mp,
                       kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
     if acc.distributed_type == DistributedType.FSDP:
@@ -435,7 +437,8 @@ def train(
     if acc.is_main_process:  # only the main process writes under run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
     processes = acc.num_processes
-    step_indices(1, cfg.batch_size, cfg.seed, 0, processes=processes, grad_accum=cfg.grad_accum)  # divisible?
+    # a global batch that does not split into processes x micro-batches is refused before any work
+    step_indices(1, cfg.batch_size, cfg.seed, 0, processes=processes, grad_accum=cfg.grad_accum)
     named = params if params is not None else [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
         raise ValueError("train(): the model has no trainable parameters")
