@@ -25,7 +25,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import random
 import re
 import shutil
@@ -173,29 +172,21 @@ def resolve_mixed_precision(mode: str) -> str:
 
 
 def is_main_process() -> bool:
-    """True in the process that writes files (global rank 0, as torchrun and accelerate launch set
-    ``RANK``), and in a plain 1-process run."""
-    return int(os.environ.get("RANK", "0")) == 0
-
-
-def _distributed() -> bool:
-    return int(os.environ.get("WORLD_SIZE", "1")) > 1
+    """True in the process that writes files (global rank 0 of a torchrun / accelerate launch / MPI
+    run), and in a plain 1-process run."""
+    return _state().is_main_process
 
 
 @contextlib.contextmanager
 def main_process_first():
     """The main process runs the block first (e.g. filling a cache), the others after it."""
-    if not _distributed():
-        yield
-        return
     with _state().main_process_first():
         yield
 
 
 def wait_for_everyone() -> None:
     """A barrier across the processes of a multi-process run; nothing in a 1-process run."""
-    if _distributed():
-        _state().wait_for_everyone()
+    _state().wait_for_everyone()
 
 
 def _state():
