@@ -1,4 +1,4 @@
-"""``vidman ablate``: the paper's ablation table (METHOD.md section 2) at small CPU scale.
+"""``vidman ablate``: the paper's ablation table (docs/METHOD.md section 2) at small CPU scale.
 
 Every variant trains on the same data (few demos of hard target tasks; stage 1 also sees videos of
 many other tasks) with the same profile, and is scored by closed-loop success on held-out
@@ -43,7 +43,7 @@ from vidman.training.stages import finetune, pretrain
 # -- profiles ------------------------------------------------------------------------------------
 
 ABLATE_PROFILES: dict[str, Profile] = {
-    # The default: hard target tasks with reliable scripted experts (METHOD.md section 7), 10 demos
+    # The default: hard target tasks with reliable scripted experts (docs/METHOD.md section 7), 10 demos
     # each (8 train, 2 held out), stage 1 also on videos of every other MT50 task. Several hours on 2 CPU cores.
     "ablate": Profile(tasks=["pick-place-v3", "push-v3", "peg-insert-side-v3", "door-open-v3"], pretrain_tasks=["mt50"],
                       demos_per_task=10, pretrain_episodes_per_task=5, stage1_steps=3000, stage2_steps=2000,
@@ -119,7 +119,7 @@ ALIASES = {"two_stage": "vidman", "action_only": "vidman", "adapter": "vidman", 
 
 CALVIN = "CALVIN avg len"
 BRIDGE = "Bridge MSE / xyz / angle"
-# (axis title, paper metric, [(variant, row label, paper number)]), METHOD.md section 2.
+# (axis title, paper metric, [(variant, row label, paper number)]), docs/METHOD.md section 2.
 AXES: list[tuple[str, str, list[tuple[str, str, str]]]] = [
     ("Training stages", CALVIN, [("vidman", "two-stage (video pretraining + action stage)", "3.42"),
                                  ("stage2_only", "stage 2 only (no video pretraining)", "2.89")]),
@@ -312,7 +312,7 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
 
 
 def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[str] | None = None, seeds: int = 1,
-           workers: int = 2) -> dict:
+           workers: int = 2, first_seed: int = 0) -> dict:
     """Run the ablation variants (None = all) for ``seeds`` seeds on one dataset; write OUT/results.{md,html,json}.
 
     Re-running resumes: finished phases are skipped and training resumes from its checkpoints."""
@@ -331,16 +331,17 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
     targets, tgt, video_data = prepare_data(out, prof, phases, console, workers)
     extra = [t for t in _expand(prof.pretrain_tasks) if t not in targets]
     records: dict[str, dict[int, dict]] = {}
-    for k in range(seeds):
-        seed = prof.seed + k
+    seed_list = [prof.seed + first_seed + k for k in range(seeds)]  # --first-seed: run seeds apart, in parallel
+    for seed in seed_list:
         for name in names:
             records.setdefault(name, {})[seed] = run_variant(VARIANTS[name], prof, seed, out, phases, console, video_data,
                                                              str(tgt), targets, workers)
     summary = summarize(records)
     command = (f"vidman ablate --out {out} --budget {budget} --seeds {seeds} --workers {workers}"
+               + (f" --first-seed {first_seed}" if first_seed else "")
                + (f" --variants {','.join(variants)}" if variants else ""))
     results = {"budget": budget, "profile": asdict(prof), "tasks": targets, "pretrain_tasks": extra,
-               "seeds": [prof.seed + k for k in range(seeds)], "variants": summary, "runs": records,
+               "seeds": seed_list, "variants": summary, "runs": records,
                "command": command, "argv": sys.argv, "machine": machine_info(),
                "seconds": time.time() - t_start,
                # a resumed run's own wall time says little: the sum of every phase's recorded time does
@@ -420,7 +421,7 @@ def render_markdown(results: dict) -> str:
              f"stage 1 also on {len(results['pretrain_tasks'])} other tasks' videos. Seeds: {results['seeds']} "
              "(mean ± std over seeds). Closed-loop success on held-out configurations "
              f"({results['profile']['eval_episodes']} episodes per task); offline metrics on held-out episodes. "
-             "The paper column is the paper's number for the same row (METHOD.md section 2).", "",
+             "The paper column is the paper's number for the same row (docs/METHOD.md section 2).", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows[1:]:
         if "group" in r:
