@@ -85,12 +85,27 @@ def stage_models(checkpointing: bool):
     yield "stage 2", net, trainable, sum(q.numel() for q in net.parameters()), src.batch(np.array([150]))
 
 
+def attention_as_on_cuda() -> None:
+    """vidman computes bf16 attention in fp32 on the CPU (torch's bf16 CPU kernel is slow), which would
+    count fp32 copies a GPU never makes: measure with plain bf16 scaled_dot_product_attention."""
+    import torch.nn.functional as F
+
+    import vidman.models.adapter as adapter
+    import vidman.models.stdit as stdit
+
+    def sdpa(q, k, v, attn_mask=None, dropout_p=0.0):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
+
+    stdit.attention = adapter.attention = sdpa
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", default="1,8,16,24,48")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     torch.manual_seed(0)
+    attention_as_on_cuda()
     batches = [int(b) for b in a.batches.split(",")]
     rows, stored = [], {}
     for ckpt in (False, True):
