@@ -87,7 +87,7 @@ def test_shards_are_disjoint_slices_that_make_the_global_batch():
 @pytest.mark.slow
 def test_two_gloo_processes_match_one_process_and_resume_bit_identically(tmp_path):
     """2 processes x 4 samples = 1 process x 2 micro-batches x 4: the same shards and noise, so the
-    losses agree to float rounding (rtol 1e-5; measured ~1e-7), parameters agree on both ranks,
+    losses agree to float rounding (rtol 1e-5; measured: equal on this fp32 toy), parameters agree on both ranks,
     only rank 0 writes, and a run stopped at step 3 resumes bit-identically."""
     rep = tmp_path / "reports"
     rep.mkdir()
