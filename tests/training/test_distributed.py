@@ -182,3 +182,25 @@ def test_ctrl_c_under_torchrun_checkpoints_the_step_and_resumes_bit_identically(
     assert all(torch.equal(ma[k], mb[k]) for k in ma)
     ra, rb = rows(tmp_path / "a"), rows(tmp_path / "b")
     assert [r["loss"] for r in rb] == [r["loss"] for r in ra] and len(ra) == stop + 3
+
+
+def test_a_weighted_source_shards_its_weighted_draw_the_same_way(tmp_path):
+    """A source with ``sample_weights`` (a weighted mixture): each step's global batch is one weighted
+    draw keyed by (seed, step), cut into the same per-rank, per-micro-batch shards."""
+    w = np.r_[np.zeros(N // 2), np.ones(N // 2)]  # only the second half is ever drawn
+    whole = step_indices(N, 24, 5, 7, weights=w / w.sum())
+    assert (whole >= N // 2).all()
+    shards = [step_indices(N, 24, 5, 7, m, r, 2, 3, w / w.sum()) for m in range(3) for r in range(2)]
+    assert np.array_equal(np.concatenate(shards), whole)
+
+    class Weighted(RecordingSource):
+        sample_weights = torch.from_numpy(w)
+
+    src = Weighted()
+    train(Toy(), src, TrainConfig(steps=3, batch_size=8, grad_accum=2, progress=False), tmp_path / "w")
+    assert all(i >= N // 2 for b in src.seen for i in b)
+    assert sum(src.seen[:2], []) == list(step_indices(N, 8, 0, 0, weights=w / w.sum()))
+    bad = Weighted()
+    bad.sample_weights = np.ones(3)
+    with pytest.raises(ValueError, match="sample_weights"):
+        train(Toy(), bad, TrainConfig(steps=1, batch_size=8, progress=False), tmp_path / "bad")

@@ -100,7 +100,10 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 
 
 class BatchSource(Protocol):
-    """In-memory data: ``len`` sampleable positions and a vectorised gather."""
+    """In-memory data: ``len`` sampleable positions and a vectorised gather.
+
+    A source may also have ``sample_weights``: (len,) relative sampling weights of its positions
+    (a weighted mixture, e.g. ``MixtureDataset.item_weights()``); without it positions are uniform."""
 
     def __len__(self) -> int: ...
 
@@ -108,7 +111,7 @@ class BatchSource(Protocol):
 
 
 def step_indices(n: int, batch_size: int, seed: int, step: int, micro: int = 0, rank: int = 0,
-                 processes: int = 1, grad_accum: int = 1) -> np.ndarray:
+                 processes: int = 1, grad_accum: int = 1, weights: np.ndarray | None = None) -> np.ndarray:
     """Sample positions of one process's micro-batch, a pure function of the arguments.
 
     A step's global batch (``batch_size`` positions in [0, n), drawn with replacement) is one draw
@@ -116,12 +119,14 @@ def step_indices(n: int, batch_size: int, seed: int, step: int, micro: int = 0, 
     ``processes * grad_accum`` equal shards; micro-batch ``micro`` of process ``rank`` is shard
     ``micro * processes + rank`` (``shard_of``). So the shards of a step are disjoint slices that
     together are the global batch, and 2 processes see exactly the samples that 1 process with twice
-    the micro-batches sees (and, with ``_step_seed`` keyed by the shard, the same noise)."""
+    the micro-batches sees (and, with ``_step_seed`` keyed by the shard, the same noise).
+    ``weights`` (n,) probabilities: the global batch is a weighted draw, cut into the same shards."""
     shards = processes * grad_accum
     if batch_size % shards:
         raise ValueError(f"batch_size {batch_size} (the global batch) does not split into {processes} processes x "
                          f"{grad_accum} micro-batches; pick a multiple of {shards}")
-    everything = np.random.default_rng([seed, step, 0, 0]).integers(0, n, size=batch_size)
+    rng = np.random.default_rng([seed, step, 0, 0])
+    everything = rng.integers(0, n, size=batch_size) if weights is None else rng.choice(n, size=batch_size, p=weights)
     size, k = batch_size // shards, shard_of(micro, rank, processes)
     return everything[k * size:(k + 1) * size]
 
@@ -430,6 +435,7 @@ def train(
     processes = acc.num_processes
     # a global batch that does not split into processes x micro-batches is refused before any work
     step_indices(1, cfg.batch_size, cfg.seed, 0, processes=processes, grad_accum=cfg.grad_accum)
+    weights = _sample_weights(data)
     named = params if params is not None else [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
         raise ValueError("train(): the model has no trainable parameters")
@@ -483,7 +489,7 @@ def train(
                     shard = shard_of(micro, acc.process_index, processes)
                     torch.manual_seed(_step_seed(cfg.seed, step, shard))
                     idx = step_indices(len(data), cfg.batch_size, cfg.seed, step, micro, acc.process_index,
-                                       processes, cfg.grad_accum)
+                                       processes, cfg.grad_accum, weights)
                     batch = _to_device(data.batch(idx), acc.device)
                     # gradients are all-reduced once per step, on its last micro-batch
                     with acc.no_sync(model) if micro < cfg.grad_accum - 1 else contextlib.nullcontext():
@@ -525,6 +531,18 @@ def train(
             log.close()
     tail = window[-max(cfg.log_every, 1):]
     return {"step": cfg.steps, "loss": float(np.mean(tail)) if tail else float("nan"), "seconds": time.time() - t0}
+
+
+def _sample_weights(data) -> np.ndarray | None:
+    """``data.sample_weights`` as probabilities over its positions, or None (uniform)."""
+    w = getattr(data, "sample_weights", None)
+    if w is None:
+        return None
+    w = np.asarray(w.detach().cpu().numpy() if torch.is_tensor(w) else w, dtype=np.float64)
+    if w.shape != (len(data),) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+        raise ValueError(f"sample_weights must be {len(data)} finite non-negative weights, not all zero "
+                         f"(got shape {w.shape})")
+    return w / w.sum()
 
 
 def _mean_over_processes(acc, metrics: dict[str, float]) -> dict[str, float]:
