@@ -172,15 +172,16 @@ def test_a_v21_dataset_trains_on_the_same_latents_as_its_v30_conversion(tok):
 
 def test_weighted_mixture_draws_datasets_by_weight_deterministically(tok, tmp_path):
     from tests.data.lerobot_fixtures import write_tiny_dataset
-    from vidman.training.trainer import step_indices
+    from vidman.training.trainer import _sample_weights, step_indices
 
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43))  # 120 frames
     small = write_tiny_dataset(tmp_path / "small", lengths=(6, 5))  # 11 frames
     data = encode_datasets([str(big), str(small)], ("corner",), tok, FakeText(), 16, with_actions=False)
     w = WindowConfig(cameras=("corner",))
 
-    def drawn(src, steps=200):
-        pos = np.concatenate([src.frames[src.positions(step_indices(len(src), 32, 0, s))] for s in range(steps)])
+    def drawn(src, steps=200):  # the positions the trainer draws, as train() does
+        p = _sample_weights(src)
+        pos = np.concatenate([src.frames[step_indices(len(src), 32, 0, s, weights=p)] for s in range(steps)])
         return data.dataset[pos], pos
 
     uniform, _ = drawn(WindowSource(data, w, with_actions=False))

@@ -414,18 +414,14 @@ def normalize_by_dataset(normalizer: Normalizer, key: str, x: torch.Tensor, owne
     return out
 
 
-MIX_SPAN = 1 << 40  # positions of a weighted source: the trainer draws uniformly in [0, MIX_SPAN)
-
-
 class WindowSource:
     """Training windows over pre-encoded data: ``batch(idx)`` is one gather (see trainer.BatchSource).
 
     ``weights`` (one per dataset of ``data``): each sample comes from dataset k with probability
-    ``weights[k] / sum(weights)``, whatever the datasets' sizes, and from a uniform frame within it.
-    The source then has ``MIX_SPAN`` positions, split among the datasets in proportion to their
-    weights and each spread evenly over that dataset's frames, so the trainer's uniform, seeded
-    positions (a pure function of seed and step) give the weighted draw deterministically and
-    resumably. Without weights every frame is equally likely (the datasets' sizes weigh them)."""
+    ``weights[k] / sum(weights)``, whatever the datasets' sizes, and from a uniform frame within it:
+    ``sample_weights`` gives each position ``weights[k] / frames of k``, and the trainer draws a step's
+    batch from them as a pure function of seed and step (deterministic, resumable). Without weights
+    every frame is equally likely (the datasets' sizes weigh them)."""
 
     def __init__(self, data: EncodedData, window: WindowConfig, frames: np.ndarray | None = None,
                  normalizer: Normalizer | None = None, with_actions: bool = True, wrist_history: bool = False,
@@ -438,38 +434,25 @@ class WindowSource:
         missing = [c for c in (*window.cameras, *window.wrist_cameras) if c not in data.latents]
         if missing:
             raise KeyError(f"cameras {missing} were not encoded; encoded: {sorted(data.latents)}")
-        self.groups = self.bounds = None
+        self.sample_weights = None  # (len,) relative weights of the positions, read by the trainer
         if weights is not None:
             w = np.asarray(weights, dtype=np.float64)
             if len(w) != len(data.roots) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
                 raise ValueError(f"weights {list(weights)} must be {len(data.roots)} non-negative numbers, one per "
                                  f"dataset ({data.roots}), not all zero")
             owner = data.dataset[self.frames]
-            self.groups = [np.flatnonzero(owner == k) for k in range(len(w))]  # positions in self.frames
-            empty = [data.roots[k] for k in range(len(w)) if w[k] > 0 and not len(self.groups[k])]
+            count = np.bincount(owner, minlength=len(w))
+            empty = [data.roots[k] for k in range(len(w)) if w[k] > 0 and not count[k]]
             if empty:
                 raise ValueError(f"datasets {empty} have weight but no training frames")
-            self.bounds = np.round(np.r_[0, np.cumsum(w / w.sum())] * MIX_SPAN).astype(np.int64)
+            self.sample_weights = w[owner] / count[owner]
 
     def __len__(self) -> int:
-        return MIX_SPAN if self.groups is not None else len(self.frames)
-
-    def positions(self, idx: np.ndarray) -> np.ndarray:
-        """Source positions -> indices into ``frames`` (the identity without weights)."""
-        idx = np.asarray(idx, dtype=np.int64)
-        if self.groups is None:
-            return idx
-        k = np.searchsorted(self.bounds, idx, side="right") - 1  # dataset of each position
-        out = np.empty_like(idx)
-        for j in np.unique(k):
-            m = k == j
-            span = self.bounds[j + 1] - self.bounds[j]
-            out[m] = self.groups[j][(idx[m] - self.bounds[j]) * len(self.groups[j]) // span]
-        return out
+        return len(self.frames)
 
     def batch(self, idx: np.ndarray) -> dict:
         d, w = self.data, self.window
-        cur = self.frames[self.positions(idx)]
+        cur = self.frames[np.asarray(idx)]
         fidx, fpad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.frame_offsets)  # (B, m+n)
         fidx_t = torch.as_tensor(fidx)
         video = torch.cat([d.latents[c][fidx_t].float() for c in w.cameras], dim=1)  # (B, cams*(m+n), C, h, w)

@@ -23,7 +23,8 @@ from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
 from vidman.training.data import WindowSource, action_stats, encode_datasets, per_dataset_stats, split_episodes
 from vidman.training.presets import run_preset
-from vidman.training.trainer import TrainConfig, latest_checkpoint, positive_or, refuse_other_settings, train
+from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first, positive_or,
+                                     refuse_other_settings, train, wait_for_everyone)
 
 WORLD_FORMAT = "vidman-world-model/1"
 NORMALIZATION = {"action": "min_max", "observation.state": "mean_std"}  # head diffuses in [-1, 1]
@@ -41,12 +42,13 @@ def code_version() -> str:
 
 def write_run_json(out: Path, stage: str, config: dict, data, init=None, **extra) -> None:
     """RUN_DIR/run.json; refused (naming each differing field) over a run made with other settings."""
-    out.mkdir(parents=True, exist_ok=True)
     record = {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
               "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
               "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra}
-    refuse_other_settings(out, record)
-    save_json(out / "run.json", record)
+    refuse_other_settings(out, record)  # every process refuses alike; only the main one writes
+    if is_main_process():
+        out.mkdir(parents=True, exist_ok=True)
+        save_json(out / "run.json", record)
 
 
 def _text_encoder(name: str, path: str | None):
@@ -112,7 +114,8 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
              loss_frames: str = "future", text_path: str | None = None, val_every: int = 5,
              ckpt_every: int = 500, progress: bool = True, prediction_type: str | None = None,
              residual: bool | None = None, weights: list[float] | None = None,
-             camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32") -> Path:
+             camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32",
+             grad_accum: int | None = None, compile: bool = False) -> Path:
     """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
 
     ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
@@ -120,7 +123,9 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     (``WorldModelConfig``); None takes the preset's. ``weights``: per-dataset sampling weights
     (``WindowSource``); None samples frames uniformly across the datasets. ``camera_maps``: each
     dataset's camera for each camera role (``encode_datasets``), from a mixture file.
-    ``latent_dtype`` "float16" halves the on-disk latent cache."""
+    ``latent_dtype`` "float16" halves the on-disk latent cache. ``grad_accum`` micro-batches per step
+    (default: the preset's) reach a global ``batch_size`` on fewer GPUs; ``compile`` runs the model
+    under torch.compile."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
@@ -129,8 +134,9 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     window = window or WindowConfig()
     tokenizer = FrameTokenizer.from_pretrained(vae)
     text, text_cfg = _text_encoder(p.text_encoder, text_path)
-    encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False,
-                              camera_maps=camera_maps, latent_dtype=latent_dtype)
+    with main_process_first():  # the main process fills the latent cache, the others read it
+        encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False,
+                                  camera_maps=camera_maps, latent_dtype=latent_dtype)
     train_eps, val_eps = split_episodes(encoded, val_every)
     prediction_type = p.prediction_type if prediction_type is None else prediction_type
     residual = p.residual if residual is None else residual
@@ -139,7 +145,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     if residual:
         wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, seed))
     tcfg = TrainConfig(steps=steps or p.stage1_steps, batch_size=batch_size or p.batch_size, lr=p.stage1_lr,
-                       seed=seed, ckpt_every=ckpt_every, grad_accum=p.grad_accum, ema_decay=p.ema_decay,
+                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, ema_decay=p.ema_decay,
                        progress=progress)
     write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg), "image_size": p.image_size}, data,
@@ -148,8 +154,10 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     model = VideoWorldModel(wcfg)
     result = train(model, source, tcfg, out, desc="stage 1: video pretraining")
     _ema_into(model, out)
-    save_world_model(model, out / "model", tokenizer, text_cfg, p.image_size)
-    save_json(out / "train_result.json", result)
+    if is_main_process():
+        save_world_model(model, out / "model", tokenizer, text_cfg, p.image_size)
+        save_json(out / "train_result.json", result)
+    wait_for_everyone()  # the export is complete before any process returns it
     return out
 
 
@@ -228,16 +236,18 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
              schedule: str | None = None, head_state: bool = True, keep_checkpoints: int = 2,
              wrist_history: bool = False, weights: list[float] | None = None,
              camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32",
-             grippers: list[dict | None] | None = None) -> Path:
+             grippers: list[dict | None] | None = None, grad_accum: int | None = None,
+             compile: bool = False) -> Path:
     """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
 
     ``gate_init`` and ``schedule`` (the LR after warm-up) default to the preset's; ``head_state``
     also feeds the proprioception to the action head as a token (the released code's design);
-    ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves. ``weights``:
-    per-dataset sampling weights (``WindowSource``; None samples frames uniformly), and then each
-    dataset is normalised with its own statistics; ``camera_maps``: each dataset's camera for each
-    camera role, from a mixture file; ``latent_dtype`` "float16" halves the on-disk latent cache;
-    ``grippers``: each dataset's gripper convention in a mixture (``per_dataset_stats``)."""
+    ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves; ``grad_accum`` and
+    ``compile`` as for ``pretrain``. ``weights``: per-dataset sampling weights (``WindowSource``;
+    None samples frames uniformly), and then each dataset is normalised with its own statistics;
+    ``camera_maps``: each dataset's camera for each camera role, from a mixture file;
+    ``latent_dtype`` "float16" halves the on-disk latent cache; ``grippers``: each dataset's gripper
+    convention in a mixture (``per_dataset_stats``)."""
     from vidman.models.vae import FrameTokenizer
     from vidman.models.vidman import VidManNet, VidManPolicy
 
@@ -268,8 +278,9 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
         image_size = p.image_size
         wcfg = _world_config(window, p, tokenizer, text, "future")
         world = None
-    encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
-                              camera_maps=camera_maps, latent_dtype=latent_dtype)
+    with main_process_first():  # the main process fills the latent cache, the others read it
+        encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
+                                  camera_maps=camera_maps, latent_dtype=latent_dtype)
     train_eps, val_eps = split_episodes(encoded, val_every)
     train_frames = encoded.frames_of(train_eps)
     modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}  # no state: actions only
@@ -286,7 +297,7 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     tcfg = TrainConfig(steps=steps or p.stage2_steps, batch_size=batch_size or p.batch_size, lr=p.stage2_lr,
                        schedule=schedule or p.stage2_schedule,
                        warmup_steps=min(p.warmup_steps, max((steps or p.stage2_steps) // 10, 1)),
-                       seed=seed, ckpt_every=ckpt_every, grad_accum=p.grad_accum, ema_decay=p.ema_decay,
+                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, ema_decay=p.ema_decay,
                        progress=progress, keep_checkpoints=keep_checkpoints)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist(),
@@ -303,6 +314,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     policy = VidManPolicy(net, tokenizer, normalizer, text_cache, text_cfg, seed=seed)
     policy.fps = encoded.fps
     policy.input_image_size = _input_image_size(encoded.frame_sizes, (*window.cameras, *window.wrist_cameras))
-    policy.save_pretrained(out / "model", extra={"val_episodes": val_eps.tolist(), "data": [str(Path(d).resolve()) for d in data]})
-    save_json(out / "train_result.json", result)
+    if is_main_process():
+        policy.save_pretrained(out / "model", extra={"val_episodes": val_eps.tolist(), "data": [str(Path(d).resolve()) for d in data]})
+        save_json(out / "train_result.json", result)
+    wait_for_everyone()  # the export is complete before any process returns it
     return out
