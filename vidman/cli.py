@@ -269,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--every", type=int, default=1, help="score every N-th kept checkpoint (the last always)")
+    p.add_argument("--points", type=int, default=None, help="at most N evenly spaced checkpoints per run (the last included)")
     p.add_argument("--closed-loop-points", type=int, default=None,
                    help="closed loop only at the last checkpoint and K evenly spaced others (default: all)")
 
@@ -371,7 +372,7 @@ def _run(a) -> int:
                 raise ValueError(f"curves: {r!r} is not LABEL=RUN_DIR")
             runs.append(tuple(r.split("=", 1)))
         res = learning_curves(runs, a.out, a.closed_loop, a.episodes_per_task, a.workers, a.max_steps, a.every,
-                              a.closed_loop_points)
+                              a.closed_loop_points, a.points)
         print(json.dumps(res["curves"], indent=2))
         print(f"figure: {Path(a.out) / 'curves.png'}")
     elif a.cmd == "report":

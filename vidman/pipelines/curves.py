@@ -83,11 +83,13 @@ def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: 
 
 
 def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: bool = True, episodes: int = 10,
-                    workers: int = 2, max_steps: int = 300, every: int = 1, closed_loop_points: int | None = None) -> dict:
+                    workers: int = 2, max_steps: int = 300, every: int = 1, closed_loop_points: int | None = None,
+                    points: int | None = None) -> dict:
     """Score every ``every``-th kept checkpoint (and the last) of each (label, run_dir); write
     OUT/curves.{json,png}. The evaluation seed is each run's training seed. ``closed_loop_points``
     K limits closed-loop evaluation (the costly part) to the last checkpoint and K evenly spaced
-    others; offline metrics are scored at every point."""
+    others; offline metrics are scored at every point. ``points`` N keeps at most N evenly spaced
+    checkpoints per run (the last included): runs of very different lengths get comparable curves."""
     from vidman.evaluation.plots import plot_learning_curves
 
     out = Path(out)
@@ -98,6 +100,8 @@ def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: b
         if not steps:
             raise FileNotFoundError(f"{run_dir}: no kept checkpoints to draw a curve from")
         steps = sorted(set(steps[every - 1 :: every]) | {steps[-1]})
+        if points is not None and len(steps) > points:
+            steps = sorted(closed_loop_steps(steps, points - 1))  # the last and N-1 evenly spaced others
         with_loop = closed_loop_steps(steps, closed_loop_points)
         seed = int(json.loads((run_dir / "run.json").read_text())["config"]["train"]["seed"])
         clock = wallclock(run_dir)
