@@ -48,7 +48,9 @@ def test_the_cli_passes_grad_accum_and_compile_to_the_stage(monkeypatch, tmp_pat
     vae = tmp_path / "vae"
     vae.mkdir()
     (vae / "config.json").write_text("{}")
-    assert cli.main(["pretrain", "--config", "paper/stage1", "--data", "d", "--out", str(tmp_path / "o"),
+    data = tmp_path / "d"  # --data is resolved (a local directory or a hub id) before the stage runs
+    data.mkdir()
+    assert cli.main(["pretrain", "--config", "paper/stage1", "--data", str(data), "--out", str(tmp_path / "o"),
                      "--vae", str(vae), "--grad-accum", "8", "--compile"]) in (0, None)
     assert seen["grad_accum"] == 8 and seen["compile"] is True and seen["args"][3:6] == ("paper", 100_000, 384)
 
