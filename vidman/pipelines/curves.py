@@ -106,17 +106,20 @@ def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: b
         seed = int(json.loads((run_dir / "run.json").read_text())["config"]["train"]["seed"])
         clock = wallclock(run_dir)
         logged = np.array(sorted(clock))
-        for step in steps:
+        for i, step in enumerate(steps):
             # checkpoints of the CLI's runs fall on logged steps; others are interpolated between them
             seconds = clock.get(step, float(np.interp(step, logged, [clock[s] for s in logged])))
             rec = {"run": str(run_dir), "step": step, "seconds": seconds,
                    **_score(run_dir, step, closed_loop and step in with_loop, episodes, workers, seed, max_steps)}
-            per_label.setdefault(label, {}).setdefault(step, []).append(rec)
+            # runs of one label are averaged point by point: the i-th scored checkpoint of each (BC runs
+            # of different seeds have different step budgets, so their steps differ a little)
+            per_label.setdefault(label, {}).setdefault(i, []).append(rec)
     curves = {}
-    for label, by_step in per_label.items():
+    for label, by_point in per_label.items():
         pts = []
-        for step, recs in sorted(by_step.items()):
-            pt = {"step": step, "seeds": len(recs), "seconds": float(np.mean([r["seconds"] for r in recs]))}
+        for _, recs in sorted(by_point.items()):
+            pt = {"step": int(round(np.mean([r["step"] for r in recs]))), "seeds": len(recs),
+                  "seconds": float(np.mean([r["seconds"] for r in recs]))}
             for key in ("success", "xyz_accuracy", "mse"):
                 vals = [r[key] for r in recs if r[key] is not None]
                 pt[key] = float(np.mean(vals)) if vals else None
