@@ -462,7 +462,7 @@ def build_report(
         _config_section(run_json, run_dir),
     ]
     compared = f" &middot; compared with {_e(', '.join(list(runs)[1:]))}" if len(runs) > 1 else ""
-    nav = "".join(f'<a href="#{a}">{t}</a>' for a, t in [("curves", "Training"), ("eval", "Closed loop"),
+    nav = "".join(f'<a href="#{a}">{t}</a>' for a, t in [("curves", "Training"), *([("learning", "Learning curves")] if curves else []), ("eval", "Closed loop"),
                   ("offline", "Offline actions"), ("video", "Video prediction"), ("paper", "Paper"), ("config", "Config")])
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>vidman report: {_e(run_dir.name)}</title>
