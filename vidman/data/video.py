@@ -224,24 +224,7 @@ def iter_decode(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, t
 
 def decode_all(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, threads: int = 2) -> np.ndarray:
     """Every frame with start_s <= t < end_s, decoded sequentially: uint8 (N, H, W, 3)."""
-    out = []
-    with _open(path) as c:
-        s = c.streams.video[0]
-        s.thread_type = "AUTO"
-        s.thread_count = threads
-        eps = 0.25 / float(s.average_rate or 30)
-        if start_s > 0:
-            c.seek(int(start_s / s.time_base), stream=s, backward=True, any_frame=False)
-        try:
-            for frame in c.decode(s):
-                t = float(frame.pts * s.time_base)
-                if t < start_s - eps:
-                    continue
-                if t >= end_s - eps:
-                    break
-                out.append(frame.to_ndarray(format="rgb24", threads=1))
-        except av.error.FFmpegError as e:
-            raise VideoError(f"cannot decode {path}: {e}") from e
+    out = list(iter_decode(path, start_s, end_s, threads))
     if not out:
         raise VideoError(f"video {path} has no frames in [{start_s}, {end_s}) s")
     return np.stack(out)
