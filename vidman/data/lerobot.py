@@ -453,15 +453,8 @@ def decode_video(meta: LeRobotMeta, key: str, episodes: list[int] | None = None)
     if meta.features[key]["dtype"] != "video":
         raise DatasetError(f"decode_video needs a video feature; {key!r} is {meta.features[key]['dtype']!r}")
     eps = list(range(meta.total_episodes)) if episodes is None else list(episodes)
-    runs: list[list[int]] = []  # consecutive episodes of one file decode in a single forward pass
-    for e in eps:
-        prev = runs[-1][-1] if runs else None
-        if prev is not None and e == prev + 1 and meta.video_file(e, key) == meta.video_file(prev, key):
-            runs[-1].append(e)
-        else:
-            runs.append([e])
     out = []
-    for run in runs:
+    for run in _video_runs(meta, key, eps):
         path = meta.video_file(run[0], key)
         first, last = meta.episodes[run[0]], meta.episodes[run[-1]]
         try:
