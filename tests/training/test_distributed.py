@@ -13,40 +13,12 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
-from torch import nn
 
 from vidman.training.trainer import TrainConfig, latest_checkpoint, lr_at, shard_of, step_indices, train
 
+from tests.helpers.toy import N, RecordingSource, Toy  # noqa: F401  (dist_worker imports them from here)
+
 ROOT = Path(__file__).resolve().parents[2]
-N = 64  # samples in the toy data set
-
-
-class RecordingSource:
-    """Toy regression data that records the indices of every batch it gathers."""
-
-    def __init__(self, n=N):
-        g = torch.Generator().manual_seed(0)
-        self.x = torch.randn(n, 8, generator=g)
-        self.y = self.x @ torch.randn(8, 2, generator=g)
-        self.seen: list[list[int]] = []
-
-    def __len__(self):
-        return len(self.x)
-
-    def batch(self, idx):
-        self.seen.append([int(i) for i in idx])
-        return {"x": self.x[idx], "y": self.y[idx]}
-
-
-class Toy(nn.Module):
-    def __init__(self):
-        super().__init__()
-        torch.manual_seed(0)
-        self.net = nn.Sequential(nn.Linear(8, 16), nn.Dropout(0.1), nn.Linear(16, 2))
-
-    def forward(self, batch):
-        loss = ((self.net(batch["x"]) - batch["y"]) ** 2).mean()
-        return loss, {"noise": torch.randn(()).item()}  # the per-shard RNG
 
 
 def toy_config(steps, grad_accum=1):

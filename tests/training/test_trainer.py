@@ -2,33 +2,10 @@ import json
 
 import pytest
 import torch
-from torch import nn
 
 from vidman.training.trainer import TrainConfig, latest_checkpoint, lr_at, train
 
-
-class ToySource:
-    def __init__(self, n=64):
-        g = torch.Generator().manual_seed(0)
-        self.x = torch.randn(n, 8, generator=g)
-        self.y = self.x @ torch.randn(8, 2, generator=g)
-
-    def __len__(self):
-        return len(self.x)
-
-    def batch(self, idx):
-        return {"x": self.x[idx], "y": self.y[idx]}
-
-
-class Toy(nn.Module):
-    def __init__(self):
-        super().__init__()
-        torch.manual_seed(0)
-        self.net = nn.Sequential(nn.Linear(8, 16), nn.Dropout(0.1), nn.Linear(16, 2))
-
-    def forward(self, batch):
-        loss = ((self.net(batch["x"]) - batch["y"]) ** 2).mean()
-        return loss, {"noise": torch.randn(()).item()}  # exercises the per-step RNG
+from tests.helpers.toy import RecordingSource as ToySource, Toy
 
 
 def _cfg(steps, **kw):
