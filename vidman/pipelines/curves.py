@@ -3,7 +3,7 @@
 Each run's checkpoints (``--keep-checkpoints``) are turned into runs of their own
 (``steps.checkpoint_run``) and scored like a final model: Octo's offline metrics on the held-out
 demos and, optionally, closed-loop success on held-out configurations. Runs that share a label
-(``VidMan=A/seed0 VidMan=A/seed1``) are averaged per step. The x axes are optimizer steps and
+(``VidMan=A/seed0 VidMan=A/seed1``) are averaged point by point (the i-th scored checkpoint of each). The x axes are optimizer steps and
 training wall-clock; a two-stage run's clock starts with its stage-1 training time, and BC's
 includes its timing probe. Results are cached in each checkpoint's run, so a re-run resumes.
 """
@@ -50,8 +50,7 @@ def closed_loop_steps(steps: list[int], k: int | None) -> set[int]:
     inner = steps[:-1]
     if k >= len(inner):
         return set(steps)
-    n = len(inner)
-    return {steps[-1]} | {inner[round((i + 1) * n / (k + 1)) - 1] for i in range(k)}
+    return {steps[-1]} | {inner[round((i + 1) * len(inner) / (k + 1)) - 1] for i in range(k)}
 
 
 def _final_step(run_dir: Path) -> int | None:
@@ -62,7 +61,8 @@ def _final_step(run_dir: Path) -> int | None:
 def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: int, seed: int, max_steps: int) -> dict:
     from vidman.pipelines.ablate import eval_closed_loop_bc, eval_offline_bc
 
-    bc = json.loads((run_dir / "run.json").read_text())["stage"] == "bc"
+    info = json.loads((run_dir / "run.json").read_text())
+    bc = info["stage"] == "bc"
     # the last checkpoint's EMA weights are the final export: reuse the run's own scores when it has them
     run = run_dir if step == _final_step(run_dir) else checkpoint_run(run_dir, step)
     off_file = run / "offline.json"
@@ -73,8 +73,7 @@ def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: 
         if ev_file.exists():
             ev = json.loads(ev_file.read_text())
         else:
-            collection = json.loads((Path(json.loads((run / "run.json").read_text())["data"][0]) / "meta" /
-                                     "vidman_collection.json").read_text())
+            collection = json.loads((Path(info["data"][0]) / "meta" / "vidman_collection.json").read_text())
             tasks = collection["tasks"]
             ev = (eval_closed_loop_bc(str(run), tasks, episodes, seed, workers, max_steps) if bc else
                   eval_metaworld(str(run), ",".join(tasks), episodes, seed, workers, max_steps))
