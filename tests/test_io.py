@@ -41,3 +41,30 @@ def test_file_readers_name_the_file(tmp_path):
     (tmp_path / "s.json").write_text("{")
     with pytest.raises(ValueError, match="s.json: cannot read JSON"):
         read_json(tmp_path / "s.json")
+
+
+def test_concurrent_save_json_writers_never_lose_the_file(tmp_path):
+    """Threads writing one JSON file each rename their own complete temporary file (they shared one
+    temporary name before, and a writer could find it renamed away by another)."""
+    import json
+    import threading
+
+    from vidman.io import save_json
+
+    path = tmp_path / "memo.json"
+    errors = []
+
+    def write(i):
+        try:
+            for k in range(50):
+                save_json(path, {"writer": i, "k": k})
+        except Exception as e:  # noqa: BLE001 - the test reports any failure
+            errors.append(e)
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and json.loads(path.read_text())["k"] == 49
+    assert not list(tmp_path.glob("*.tmp"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -35,9 +36,10 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
 
 
 def save_json(path: str | Path, obj) -> None:
-    """Atomic JSON write (temporary file + rename)."""
+    """Atomic JSON write (temporary file + rename). The temporary name is the writer's own (process
+    and thread), so concurrent writers of one file each rename a complete file: the last one wins."""
     path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     tmp.write_text(json.dumps(obj, indent=2, default=str))
     os.replace(tmp, path)
 

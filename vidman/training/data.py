@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from vidman.config import WindowConfig
+from vidman.io import save_json
 from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, iter_frames, read_columns
 from vidman.data.normalize import Normalizer
 from vidman.data.windows import episode_bounds, window_indices
@@ -69,9 +70,7 @@ def file_identities(paths: list[Path], memo_path: Path) -> list[str]:
         out.append(rec[1])
     if changed:
         memo_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = memo_path.with_name(f"{memo_path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(memo))
-        os.replace(tmp, memo_path)
+        save_json(memo_path, memo)  # several runs or threads may key the same files at once
     return out
 
 
