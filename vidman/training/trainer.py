@@ -443,7 +443,9 @@ def train(
     no_decay = [p for n, p in named if not (p.ndim >= 2 and "embedding" not in n and "gate" not in n)]
     optimizer = torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr, betas=cfg.betas, foreach=True,  # fused per-group updates (on CPU the default is a Python loop per tensor)
+        # one fused kernel per parameter (CPU and CUDA): ~5% of a tiny stage-2 step against foreach=True
+        # (benchmarks/stage2_step.py); on CPU the default is a Python loop per tensor
+        lr=cfg.lr, betas=cfg.betas, fused=True,
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(s, cfg) / cfg.lr)
     start = 0
