@@ -68,3 +68,46 @@ def test_concurrent_save_json_writers_never_lose_the_file(tmp_path):
         t.join()
     assert errors == [] and json.loads(path.read_text())["k"] == 49
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_atomic_write_keeps_the_old_file_when_the_writer_crashes_mid_write(tmp_path):
+    from vidman.io import atomic_file, atomic_write_text
+
+    path = tmp_path / "eval.json"
+    atomic_write_text(path, "old")
+
+    def crashing_writer(tmp):
+        tmp.write_text("half of the ne")  # part of the new file is on disk when the writer dies
+        raise RuntimeError("killed mid-write")
+
+    with pytest.raises(RuntimeError, match="killed mid-write"):
+        with atomic_file(path) as tmp:
+            crashing_writer(tmp)
+    assert path.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json"]  # the partial file is removed
+    atomic_write_text(path, "new", fsync=True)
+    assert path.read_text() == "new"
+
+
+def test_atomic_file_names_a_temporary_file_per_process_and_thread(tmp_path):
+    """Two threads writing one file at once write to two temporary files, and the last rename wins."""
+    import threading
+
+    from vidman.io import atomic_file
+
+    names, both_inside = [], threading.Barrier(2)
+
+    def write(i):
+        with atomic_file(tmp_path / "x.bin") as tmp:
+            tmp.write_bytes(str(i).encode())
+            names.append(tmp.name)
+            both_inside.wait(timeout=10)  # neither has renamed yet: their temporary files coexist
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(set(names)) == 2 and all(n.startswith(f"x.bin.{os.getpid()}.") for n in names)
+    assert (tmp_path / "x.bin").read_bytes() in (b"0", b"1")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.bin"]

@@ -35,13 +35,50 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def save_json(path: str | Path, obj) -> None:
-    """Atomic JSON write (temporary file + rename). The temporary name is the writer's own (process
-    and thread), so concurrent writers of one file each rename a complete file: the last one wins."""
+def _private_tmp(path: Path) -> Path:
+    """A temporary name beside ``path`` that is this writer's own (process and thread), so concurrent
+    writers of one file never write into or rename away each other's temporary file."""
+    return path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+
+
+@contextmanager
+def atomic_file(path: str | Path, fsync: bool = False) -> Iterator[Path]:
+    """Write a file through a temporary path and rename it into place only when the block succeeds.
+
+    ``with atomic_file(out) as tmp: writer(tmp)``: a crash or an exception mid-write leaves the old
+    ``path`` (or none) untouched, never a half-written one; the temporary file is removed on an
+    exception. ``fsync`` flushes the data to disk before the rename (files other programs read)."""
     path = Path(path)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _private_tmp(path)
+    try:
+        yield tmp
+        if fsync:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)  # only left when the block failed
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, fsync: bool = False) -> None:
+    """``data`` written to ``path`` atomically (see ``atomic_file``)."""
+    with atomic_file(path, fsync) as tmp:
+        tmp.write_bytes(data)
+
+
+def atomic_write_text(path: str | Path, text: str, fsync: bool = False) -> None:
+    """``text`` written to ``path`` atomically (see ``atomic_file``)."""
+    atomic_write_bytes(path, text.encode(), fsync)
+
+
+def save_json(path: str | Path, obj) -> None:
+    """Atomic JSON write (``atomic_write_text``). The temporary name is the writer's own (process
+    and thread), so concurrent writers of one file each rename a complete file: the last one wins."""
+    atomic_write_text(path, json.dumps(obj, indent=2, default=str))
 
 
 def read_model_config(directory: str | Path, fmt: str, what: str) -> dict:

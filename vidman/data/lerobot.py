@@ -34,6 +34,7 @@ import pyarrow.parquet as pq
 import torch
 
 from vidman.data import video as _video
+from vidman.io import atomic_file, atomic_write_text
 from vidman.data.windows import episode_bounds, window_indices
 
 CODEBASE_VERSION = "v3.0"
@@ -74,25 +75,13 @@ class DatasetError(ValueError):
 # small file helpers
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _atomic_write_json(path: Path, obj: Any) -> None:
-    _atomic_write_bytes(path, json.dumps(obj, indent=4, ensure_ascii=False).encode())
+    atomic_write_text(path, json.dumps(obj, indent=4, ensure_ascii=False), fsync=True)
 
 
 def _atomic_write_parquet(path: Path, table: pa.Table) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    pq.write_table(table, tmp, compression="snappy")
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        pq.write_table(table, tmp, compression="snappy")
 
 
 def _read_json(path: Path) -> Any:

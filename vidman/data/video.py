@@ -21,6 +21,8 @@ os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration 
 
 import av  # noqa: E402
 
+from vidman.io import atomic_file  # noqa: E402
+
 # Encoder names for the codecs the writer accepts (lerobot's VALID_VIDEO_CODECS minus hevc).
 ENCODERS = {"h264": "libx264", "libx264": "libx264", "av1": "libsvtav1", "libsvtav1": "libsvtav1"}
 
@@ -65,8 +67,7 @@ def concat_videos(segments: list[str | Path], out_path: str | Path, fps: int) ->
     segment of T frames spans exactly T / fps seconds.
     """
     spans: list[tuple[float, float]] = []
-    tmp = Path(str(out_path) + ".tmp")
-    with av.open(str(tmp), "w", format="mp4") as out:
+    with atomic_file(out_path) as tmp, av.open(str(tmp), "w", format="mp4") as out:
         ostream = None
         offset_frames = 0
         for seg in segments:
@@ -88,7 +89,6 @@ def concat_videos(segments: list[str | Path], out_path: str | Path, fps: int) ->
                 frames = istream.frames or n
             spans.append((offset_frames / fps, (offset_frames + frames) / fps))
             offset_frames += frames
-    os.replace(tmp, out_path)
     return spans
 
 

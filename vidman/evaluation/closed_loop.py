@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from vidman.io import atomic_write_text
 from vidman.sim.metaworld import DIFFICULTY, MT50, resolve_tasks, split_configs
 from vidman.sim.rollout import EpisodeResult, run_episodes
 
@@ -116,8 +117,5 @@ def evaluate_metaworld(
     report["settings"] = {"episodes_per_task": episodes_per_task, "max_steps": max_steps, "seed": seed,
                           "cameras": list(cameras), "size": size,
                           "configs": "collection" if collection_meta is not None else "split_configs"}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / "eval.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1))
-    os.replace(tmp, out_dir / "eval.json")
+    atomic_write_text(out_dir / "eval.json", json.dumps(report, indent=1))
     return report

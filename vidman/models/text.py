@@ -22,6 +22,8 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
+from vidman.io import atomic_file, atomic_write_text
+
 ENCODERS = ("minilm", "clip", "t5")
 _DEFAULT_MAX_LENGTH = {"minilm": 32, "clip": 77, "t5": 120}
 _DEFAULT_PATH = {"clip": "openai/clip-vit-base-patch32", "t5": "DeepFloyd/t5-v1_1-xxl"}
@@ -228,13 +230,11 @@ class TextEmbeddingCache:
         if not self._emb:
             raise ValueError(f"refusing to save an empty text-embedding cache to {path}")
         texts = self.instructions
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        save_file({"emb": torch.stack([self._emb[t] for t in texts]).contiguous(),
-                   "mask": torch.stack([self._mask[t] for t in texts]).to(torch.uint8).contiguous()}, str(tmp))
-        meta = {"identity": self.identity, "instructions": texts}
-        path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
-        tmp.replace(path)
+        with atomic_file(path) as tmp:
+            save_file({"emb": torch.stack([self._emb[t] for t in texts]).contiguous(),
+                       "mask": torch.stack([self._mask[t] for t in texts]).to(torch.uint8).contiguous()}, str(tmp))
+            meta = {"identity": self.identity, "instructions": texts}
+            atomic_write_text(path.with_suffix(".json"), json.dumps(meta, indent=2))
         return path
 
     @classmethod

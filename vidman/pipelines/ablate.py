@@ -473,11 +473,9 @@ def machine_info() -> dict:
 
 
 def write_results(out: Path, results: dict) -> None:
-    from vidman.io import save_json
+    from vidman.io import atomic_write_text, save_json
 
     out = Path(out)
     save_json(out / "results.json", results)
     for name, text in (("results.md", render_markdown(results)), ("results.html", render_html(results))):
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+        atomic_write_text(out / name, text)

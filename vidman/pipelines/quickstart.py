@@ -19,6 +19,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from vidman.io import atomic_write_text
+
 
 @dataclass
 class Profile:
@@ -87,9 +89,7 @@ class Phases:
         t0 = time.time()
         result = fn()
         self.done[name] = {"seconds": time.time() - t0, "result": result}
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.done, indent=2, default=str))
-        tmp.replace(self.path)
+        atomic_write_text(self.path, json.dumps(self.done, indent=2, default=str))
         console.print(f"[green]✓ {name}[/green] in {self.done[name]['seconds']:.0f} s")
         return result
 

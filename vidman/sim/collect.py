@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from vidman.io import atomic_write_text
 from vidman.sim.metaworld import INSTRUCTIONS, MetaWorldEnv, cached_env, close_cached_env, resolve_tasks, split_configs
 
 COLLECTION_FILE = "meta/vidman_collection.json"
@@ -74,10 +74,7 @@ def features(cameras: tuple[str, ...], size: int) -> dict:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1))
 
 
 def read_collection(root: str | Path) -> dict:

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from vidman.config import WindowConfig
-from vidman.io import save_json
+from vidman.io import atomic_write_text, save_json
 from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, iter_frames, read_columns
 from vidman.data.normalize import Normalizer
 from vidman.data.windows import episode_bounds, window_indices
@@ -162,9 +162,7 @@ def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk:
         out[done : done + len(z)] = z
         out.flush()
         done += len(z)
-        tmp = progress.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"frames": done, "chunk": chunk}))
-        os.replace(tmp, progress)  # recorded only once its latents are on disk
+        atomic_write_text(progress, json.dumps({"frames": done, "chunk": chunk}))  # recorded only once its latents are on disk
 
     pending, held = [], 0
     with torch.inference_mode():

@@ -12,15 +12,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from vidman.io import atomic_dir
 from vidman.models.vae import FrameTokenizer, VAEConfig, build_vae
 
 
@@ -112,18 +111,9 @@ def train_vae(
         }
     vae.config.scaling_factor = scaling  # diffusers config agrees with ours
 
-    out_dir = Path(out_dir)
-    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tok.save_pretrained(tmp, extra={"train": metrics})
-    (tmp / "train_vae.json").write_text(json.dumps(metrics, indent=2))
-    if out_dir.exists():
-        old = out_dir.with_name(f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}")
-        out_dir.rename(old)
-        tmp.rename(out_dir)
-        shutil.rmtree(old)
-    else:
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-        tmp.rename(out_dir)
+    with atomic_dir(out_dir) as tmp:
+        tok.save_pretrained(tmp, extra={"train": metrics})
+        (tmp / "train_vae.json").write_text(json.dumps(metrics, indent=2))
     metrics["identity"] = tok.identity
     return metrics
 
