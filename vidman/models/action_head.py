@@ -27,6 +27,8 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
+from vidman.models.init import init_linears_
+
 PREDICTION_TYPES = ("epsilon", "sample")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
@@ -116,10 +118,7 @@ class ActionDenoiser(nn.Module):
 
     def initialize_weights(self) -> None:
         # Linear layers: Xavier-uniform weights, zero biases (DiT's basic init).
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
+        init_linears_(self)
         # Step positions: small random values so identical tokens at different steps differ.
         nn.init.normal_(self.pos_embed, std=0.02)
         # Noisy-action embedding: zero (released code), so at init the head reads only V_action and

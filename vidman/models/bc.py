@@ -24,6 +24,8 @@ import torch
 from einops import rearrange
 from torch import nn
 
+from vidman.models.init import init_linears_
+
 
 @dataclass
 class BCConfig:
@@ -93,10 +95,7 @@ class BCPolicyNet(nn.Module):
     def initialize_weights(self) -> None:
         # Convs: PyTorch's default Kaiming-uniform suits SiLU; keep it.
         # Linear layers: Xavier-uniform weights, zero biases.
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
+        init_linears_(self)
         # Output layer: small, so the first chunk predicted is ~0 = the mean normalised action.
         nn.init.normal_(self.mlp[-1].weight, std=1e-3)
 

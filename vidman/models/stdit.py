@@ -33,6 +33,8 @@ import torch.utils.checkpoint
 from einops import rearrange
 from torch import nn
 
+from vidman.models.init import init_linears_
+
 # ---------------------------------------------------------------------------------------------
 # Configuration
 # ---------------------------------------------------------------------------------------------
@@ -419,10 +421,7 @@ class STDiT(nn.Module):
     def initialize_weights(self) -> None:
         """DiT / Open-Sora initialisation; a fresh model outputs exactly zero."""
         # every linear: xavier-uniform weights, zero bias (DiT's _basic_init)
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
+        init_linears_(self)
         # patch embedder like a linear layer over the flattened patch (not conv fan-in init)
         w = self.x_embedder.proj.weight.data
         nn.init.xavier_uniform_(w.view(w.shape[0], -1))
