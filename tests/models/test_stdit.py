@@ -132,27 +132,17 @@ def test_overfits_one_batch():
     assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
 
 
-def test_prepare_block_final_equals_forward_and_extra_tokens_do_not_leak():
+def test_prepare_block_final_equals_forward():
     cfg = stdit_config("tiny", depth=3)
     model = _randomize_zero_init(STDiT(cfg)).eval()
     x, t, y = _inputs(cfg)
     ref = model(x, t, y)
     state = model.prepare(x, t, y)
     tokens = state.tokens
-    extra = torch.randn(2, 5, cfg.hidden_size)
-    tok_plain = state.tokens
     for i in range(cfg.depth):
-        tokens, extra_out = model.block(i, tokens, state, extra=extra)
-        tok_plain, none = model.block(i, tok_plain, state)
-        assert none is None
-        torch.testing.assert_close(tokens, tok_plain, rtol=0, atol=1e-6)  # observation stream unaffected
-        assert extra_out.shape == extra.shape and not torch.allclose(extra_out, extra)
-        extra = extra_out
-    torch.testing.assert_close(model.final(tokens, state), ref, rtol=0, atol=1e-6)
-    # extra tokens read the observation tokens: a different video changes them
-    state2 = model.prepare(x + 1.0, t, y)
-    e0 = torch.zeros(2, 5, cfg.hidden_size)
-    assert not torch.allclose(model.block(0, state.tokens, state, e0)[1], model.block(0, state2.tokens, state2, e0)[1])
+        tokens = model.block(i, tokens, state)
+        assert tokens.shape == state.tokens.shape
+    assert torch.equal(model.final(tokens, state), ref)
 
 
 def test_caption_drop_uses_null_embedding():

@@ -2,10 +2,12 @@ import copy
 
 import pytest
 import torch
+from einops import rearrange
 
 from vidman.models.action_head import ActionHeadConfig
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
-from vidman.models.vidman import PolicyConfig, VidManNet
+from vidman.models.stdit import modulate
+from vidman.models.vidman import PolicyConfig, VidManNet, block_with_extra_tokens
 from vidman.training.trainer import TrainConfig, train
 
 from tests.helpers.tiny import tiny_world
@@ -54,7 +56,7 @@ def test_closed_gates_leave_tokens_and_backbone_untouched():
     nodrop = torch.zeros(4, dtype=torch.bool)
     # record the block outputs inside the policy's pass
     seen = []
-    hooks = [blk.register_forward_hook(lambda m, i, o: seen.append(o[0].detach().clone())) for blk in net.world.net.blocks]
+    hooks = [blk.register_forward_hook(lambda m, i, o: seen.append(o.detach().clone())) for blk in net.world.net.blocks]
     torch.manual_seed(5)
     net.action_tokens(b, torch.Generator().manual_seed(0))
     for h in hooks:
@@ -62,7 +64,7 @@ def test_closed_gates_leave_tokens_and_backbone_untouched():
     st = stage1.prepare(x, k, b["text"], b["text_mask"], nodrop)
     tok = st.tokens
     for i, out in enumerate(seen):
-        tok, _ = stage1.block(i, tok, st)
+        tok = stage1.block(i, tok, st)
         assert torch.equal(tok, out), f"block {i} differs from stage 1"
 
 
@@ -110,6 +112,71 @@ def test_every_variant_trains_a_step(kw):
     with torch.no_grad():
         act = net.eval().sample_actions(make_batch(b=2), generator=torch.Generator().manual_seed(0))
     assert act.shape == (2, 4, 3)
+
+
+def _block_forward_before_the_move(blk, x, y, t_mod, y_mask, T, S, tpe=None, extra=None):
+    """``STDiTBlock.forward`` as it was when the "no_adapter" extra tokens ran inside the backbone:
+    the reference both the plain block and ``block_with_extra_tokens`` must reproduce bit for bit."""
+    B, N, C = x.shape
+    shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = (blk.scale_shift_table[None] + t_mod.reshape(B, 6, C)).chunk(6, dim=1)
+    x_m = modulate(blk.norm1(x), shift_msa, scale_msa)
+    q, k, v = blk.attn.qkv_heads(rearrange(x_m, "b (t s) c -> (b t) s c", t=T, s=S))
+    x_s = rearrange(blk.attn.attend(q, k, v), "(b t) s c -> b (t s) c", t=T)
+    if extra is not None:
+        qe, ke, ve = blk.attn.qkv_heads(modulate(blk.norm1(extra), shift_msa, scale_msa))
+        k_all = torch.cat([ke, rearrange(k, "(b t) h s d -> b h (t s) d", t=T)], dim=2)
+        v_all = torch.cat([ve, rearrange(v, "(b t) h s d -> b h (t s) d", t=T)], dim=2)
+        extra = extra + gate_msa * blk.attn.attend(qe, k_all, v_all)
+    x = x + gate_msa * x_s
+    x_t = rearrange(x, "b (t s) c -> (b s) t c", t=T, s=S)
+    if tpe is not None:
+        x_t = x_t + tpe[None]
+    x = x + gate_msa * rearrange(blk.attn_temp(x_t), "(b s) t c -> b (t s) c", s=S)
+    n_obs = x.shape[1]
+    if extra is not None:
+        x = torch.cat([x, extra], dim=1)
+    x = x + blk.cross_attn(x, y, y_mask)
+    x = x + gate_mlp * blk.mlp(modulate(blk.norm2(x), shift_mlp, scale_mlp))
+    return (x[:, :n_obs], x[:, n_obs:]) if extra is not None else (x, None)
+
+
+@pytest.mark.parametrize("variant", ["adapter", "no_adapter"])
+def test_action_tokens_are_bit_identical_to_the_backbone_with_extra_tokens_inside(variant):
+    """The no_adapter ablation left STDiTBlock for ``block_with_extra_tokens``: both variants give the
+    action tokens of the old block forward exactly, and the observation stream is the plain block's."""
+    torch.manual_seed(0)
+    net = VidManNet(policy_cfg(variant=variant, gate_init=1.0)).eval()
+    with torch.no_grad():
+        for p in net.parameters():  # non-zero everywhere, so every path shows
+            p.add_(torch.randn_like(p) * 0.05)
+    b, world = make_batch(), net.world.net
+    with torch.no_grad():
+        got = net.action_tokens(b, torch.Generator().manual_seed(1))
+        k = torch.full((4,), net.cfg.k)
+        st = world.prepare(net.backbone_input(b["video"], torch.Generator().manual_seed(1)), k, b["text"], b["text_mask"],
+                           drop_caption=torch.zeros(4, dtype=torch.bool))
+        q, ctx, tok = net.action_queries.expand(4, -1, -1), net.context_tokens(b), st.tokens
+        extra = torch.cat([q, ctx], dim=1)
+        for i, blk in enumerate(world.blocks):
+            inputs = world.block_inputs(i, st)
+            plain = world.block(i, tok, st)
+            ref_tok, _ = _block_forward_before_the_move(blk, tok, *inputs)
+            assert torch.equal(plain, ref_tok)
+            if variant == "no_adapter":
+                new_tok, new_extra = block_with_extra_tokens(blk, tok, extra, *inputs)
+                ref_tok, extra_ref = _block_forward_before_the_move(blk, tok, *inputs, extra=extra)
+                assert torch.equal(new_tok, ref_tok) and torch.equal(new_extra, extra_ref)
+                torch.testing.assert_close(new_tok, plain, rtol=0, atol=1e-6)  # the stream never sees them
+                tok, extra = new_tok, new_extra
+            else:
+                q = net.adapters[i](q, torch.cat([plain, ctx], dim=1))
+                tok = plain
+        want = extra[:, : q.shape[1]] if variant == "no_adapter" else q
+    assert torch.equal(got, want)
+    if variant == "no_adapter":  # the extra tokens read the observation: another video changes them
+        with torch.no_grad():
+            other = net.action_tokens({**b, "video": b["video"] + 1.0}, torch.Generator().manual_seed(1))
+        assert not torch.allclose(other, got)
 
 
 def test_bad_config_values_raise():

@@ -12,7 +12,7 @@ References:
 - PixArt-alpha (adaLN-single, caption embedder, T2I final layer), DiT (initialisation).
 
 Shapes: B batch, T latent frames, S = H'W' spatial tokens per frame, C hidden size,
-L caption tokens, D caption channels, E extra tokens (stage-2 "no adapter" ablation).
+L caption tokens, D caption channels.
 
 The learned null caption ``y_embedder.y_embedding`` (L x D) replaces the caption of samples in
 ``drop_caption``; this is both caption dropout in training (``class_dropout_prob``, 0.1) and the
@@ -319,6 +319,24 @@ class STDiTBlock(nn.Module):
         self.scale_shift_table = nn.Parameter(torch.randn(6, hidden_size) / hidden_size**0.5)
         self.attn_temp = Attention(hidden_size, num_heads, attn_drop=dropout)
 
+    def modulation(self, t_mod: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """adaLN-single: (B, 6C) -> shift, scale, gate of attention, then of the MLP, (B, 1, C) each."""
+        B, C = t_mod.shape[0], self.scale_shift_table.shape[1]
+        return (self.scale_shift_table[None] + t_mod.reshape(B, 6, C)).chunk(6, dim=1)
+
+    def temporal(self, x: torch.Tensor, T: int, S: int, tpe: torch.Tensor | None) -> torch.Tensor:
+        """Temporal self-attention across frames at each spatial position (un-normalised, as Open-Sora)."""
+        x_t = rearrange(x, "b (t s) c -> (b s) t c", t=T, s=S)
+        if tpe is not None:
+            x_t = x_t + tpe[None]
+        return rearrange(self.attn_temp(x_t), "(b s) t c -> b (t s) c", s=S)  # (B, T*S, C)
+
+    def per_token(self, x: torch.Tensor, y: torch.Tensor, y_mask: torch.Tensor | None, shift_mlp: torch.Tensor,
+                  scale_mlp: torch.Tensor, gate_mlp: torch.Tensor) -> torch.Tensor:
+        """Cross-attention to the caption, then the modulated MLP: both act on each token alone."""
+        x = x + self.cross_attn(x, y, y_mask)
+        return x + gate_mlp * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
+
     def forward(
         self,
         x: torch.Tensor,  # (B, T*S, C)
@@ -328,40 +346,12 @@ class STDiTBlock(nn.Module):
         T: int,
         S: int,
         tpe: torch.Tensor | None = None,  # (T, C) temporal pos embed, block 0 only
-        extra: torch.Tensor | None = None,  # (B, E, C)
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        B, N, C = x.shape
-        mods = (self.scale_shift_table[None] + t_mod.reshape(B, 6, C)).chunk(6, dim=1)
-        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mods  # (B, 1, C) each
-
-        # spatial self-attention within each frame
-        x_m = modulate(self.norm1(x), shift_msa, scale_msa)  # (B, T*S, C)
-        q, k, v = self.attn.qkv_heads(rearrange(x_m, "b (t s) c -> (b t) s c", t=T, s=S))  # ((B T), h, S, d)
-        x_s = rearrange(self.attn.attend(q, k, v), "(b t) s c -> b (t s) c", t=T)
-        if extra is not None:
-            # extra tokens query [extra; every observation token]; observation tokens never see them
-            qe, ke, ve = self.attn.qkv_heads(modulate(self.norm1(extra), shift_msa, scale_msa))  # (B, h, E, d)
-            k_all = torch.cat([ke, rearrange(k, "(b t) h s d -> b h (t s) d", t=T)], dim=2)  # (B, h, E+T*S, d)
-            v_all = torch.cat([ve, rearrange(v, "(b t) h s d -> b h (t s) d", t=T)], dim=2)
-            extra = extra + gate_msa * self.attn.attend(qe, k_all, v_all)  # (B, E, C)
-        x = x + gate_msa * x_s
-
-        # temporal self-attention across frames at each spatial position (un-normalised, as Open-Sora)
-        x_t = rearrange(x, "b (t s) c -> (b s) t c", t=T, s=S)
-        if tpe is not None:
-            x_t = x_t + tpe[None]
-        x_t = rearrange(self.attn_temp(x_t), "(b s) t c -> b (t s) c", s=S)
-        x = x + gate_msa * x_t  # (B, T*S, C)
-
-        # cross-attention and MLP are per token: run extra tokens through them with the stream
-        n_obs = x.shape[1]
-        if extra is not None:
-            x = torch.cat([x, extra], dim=1)  # (B, T*S+E, C)
-        x = x + self.cross_attn(x, y, y_mask)
-        x = x + gate_mlp * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
-        if extra is not None:
-            return x[:, :n_obs], x[:, n_obs:]
-        return x, None
+    ) -> torch.Tensor:
+        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = self.modulation(t_mod)  # (B, 1, C) each
+        x_m = rearrange(modulate(self.norm1(x), shift_msa, scale_msa), "b (t s) c -> (b t) s c", t=T, s=S)
+        x = x + gate_msa * rearrange(self.attn(x_m), "(b t) s c -> b (t s) c", t=T)  # spatial, within each frame
+        x = x + gate_msa * self.temporal(x, T, S, tpe)  # (B, T*S, C)
+        return self.per_token(x, y, y_mask, shift_mlp, scale_mlp, gate_mlp)  # (B, T*S, C)
 
 
 class T2IFinalLayer(nn.Module):
@@ -506,15 +496,20 @@ class STDiT(nn.Module):
             grid=(gt, gh, gw),
         )
 
-    def block(
-        self, i: int, tokens: torch.Tensor, state: STDiTState, extra: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Run block i on (B, T*S, C) tokens (+ optional (B, E, C) extra tokens)."""
+    def block_inputs(self, i: int, state: STDiTState) -> tuple:
+        """What block i takes besides its tokens: (y, t_mod, y_mask, T, S, temporal pos embed or None)."""
         tpe = self._pos_embeds(*state.grid)[1] if i == 0 else None
-        args = (tokens, state.y, state.t_mod, state.y_mask, state.T, state.S, tpe, extra)
+        return (state.y, state.t_mod, state.y_mask, state.T, state.S, tpe)
+
+    def checkpointed(self, fn, *args):
+        """``fn(*args)``, under activation checkpointing when the config asks for it in training."""
         if self.config.grad_checkpointing and self.training and torch.is_grad_enabled():
-            return torch.utils.checkpoint.checkpoint(self.blocks[i], *args, use_reentrant=False)
-        return self.blocks[i](*args)
+            return torch.utils.checkpoint.checkpoint(fn, *args, use_reentrant=False)
+        return fn(*args)
+
+    def block(self, i: int, tokens: torch.Tensor, state: STDiTState) -> torch.Tensor:
+        """Run block i on (B, T*S, C) tokens."""
+        return self.checkpointed(self.blocks[i], tokens, *self.block_inputs(i, state))
 
     def final(self, tokens: torch.Tensor, state: STDiTState) -> torch.Tensor:
         """(B, T*S, C) -> (B, out_C, T, H, W)."""
@@ -538,7 +533,7 @@ class STDiT(nn.Module):
         state = self.prepare(x, t, y, y_mask, drop_caption)
         tokens = state.tokens
         for i in range(len(self.blocks)):
-            tokens, _ = self.block(i, tokens, state)
+            tokens = self.block(i, tokens, state)
         return self.final(tokens, state)  # (B, out_C, T, H, W)
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from einops import rearrange
 from safetensors.torch import save_file
 from torch import nn
 
@@ -33,7 +34,7 @@ from vidman.io import atomic_dir, load_safetensors, read_model_config
 from vidman.data.normalize import Normalizer, require_finite
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
-from vidman.models.stdit import spatial_pos_embed
+from vidman.models.stdit import STDiTBlock, modulate, spatial_pos_embed
 from vidman.models.text import InstructionCache
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_condition
 
@@ -92,6 +93,30 @@ class PolicyConfig:
     @property
     def executed_steps(self) -> int:
         return self.n_action_steps or min(self.world.window.interval, self.world.window.chunk)
+
+
+def block_with_extra_tokens(block: STDiTBlock, x: torch.Tensor, extra: torch.Tensor, y: torch.Tensor,
+                            t_mod: torch.Tensor, y_mask: torch.Tensor | None, T: int, S: int,
+                            tpe: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """One STDiT block that also carries E extra tokens (B, E, C), the "no_adapter" ablation.
+
+    The extra tokens (action queries + context) query [extra; every observation token] in the
+    spatial attention, while the observation tokens never see them, so ``x`` comes out exactly as
+    the plain block makes it; they skip the temporal attention and share the per-token
+    cross-attention and MLP with the stream. Returns (x (B, T*S, C), extra (B, E, C))."""
+    shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = block.modulation(t_mod)  # (B, 1, C) each
+    x_m = modulate(block.norm1(x), shift_msa, scale_msa)  # (B, T*S, C)
+    q, k, v = block.attn.qkv_heads(rearrange(x_m, "b (t s) c -> (b t) s c", t=T, s=S))  # ((B T), h, S, d)
+    x_s = rearrange(block.attn.attend(q, k, v), "(b t) s c -> b (t s) c", t=T)
+    qe, ke, ve = block.attn.qkv_heads(modulate(block.norm1(extra), shift_msa, scale_msa))  # (B, h, E, d)
+    k_all = torch.cat([ke, rearrange(k, "(b t) h s d -> b h (t s) d", t=T)], dim=2)  # (B, h, E+T*S, d)
+    v_all = torch.cat([ve, rearrange(v, "(b t) h s d -> b h (t s) d", t=T)], dim=2)
+    extra = extra + gate_msa * block.attn.attend(qe, k_all, v_all)  # (B, E, C)
+    x = x + gate_msa * x_s
+    x = x + gate_msa * block.temporal(x, T, S, tpe)  # (B, T*S, C)
+    n_obs = x.shape[1]
+    x = block.per_token(torch.cat([x, extra], dim=1), y, y_mask, shift_mlp, scale_mlp, gate_mlp)  # (B, T*S+E, C)
+    return x[:, :n_obs], x[:, n_obs:]
 
 
 class VidManNet(nn.Module):
@@ -160,12 +185,12 @@ class VidManNet(nn.Module):
         ctx = self.context_tokens(batch)  # (B, E, C)
         q = self.action_queries.expand(b, -1, -1)  # (B, h, C)
         if self.cfg.variant == "no_adapter":
-            extra = torch.cat([q, ctx], dim=1)
-            for i in range(len(net.blocks)):
-                tokens, extra = net.block(i, tokens, state, extra)
+            extra = torch.cat([q, ctx], dim=1)  # (B, h+E, C)
+            for i, blk in enumerate(net.blocks):
+                tokens, extra = net.checkpointed(block_with_extra_tokens, blk, tokens, extra, *net.block_inputs(i, state))
             return extra[:, : q.shape[1]]
         for i, adapter in enumerate(self.adapters):
-            tokens, _ = net.block(i, tokens, state)
+            tokens = net.block(i, tokens, state)
             q = adapter(q, torch.cat([tokens, ctx], dim=1))
         return q
 
