@@ -85,16 +85,42 @@ def test_kwargs_bind_to_the_real_stage_functions(name):
     inspect.signature(finetune).bind(["d"], "out", **fk)
 
 
-def test_every_axis_row_names_a_variant_and_paper_numbers_are_the_papers():
+# each ablation variant's row in the report's CALVIN table (evaluation.report.CALVIN_ABLATIONS):
+# (ablation, variant label, position in a "a / b / c" list or None)
+_REPORT_ROW = {"stage2_only": ("pretraining", "none", None), "cotrain": ("stage-2 loss", "co-train (video + action)", None),
+               "no_adapter": ("adapter", "none (tokens before blocks)", None), "frozen": ("adapter", "frozen VDT", None),
+               "interval1": ("frame interval", "1 / 2 / 3 / 4", 0), "interval2": ("frame interval", "1 / 2 / 3 / 4", 1),
+               "interval4": ("frame interval", "1 / 2 / 3 / 4", 3), "mn11": ("(m, n)", "(1,1) / (2,1) / (2,2)", 0),
+               "mn21": ("(m, n)", "(1,1) / (2,1) / (2,2)", 1)}
+
+
+def test_every_axis_row_names_a_variant_and_its_paper_number_agrees_with_the_report_and_method_page():
+    """The ablation table's paper numbers are written in ablate.AXES, in the report's CALVIN table and in
+    docs/METHOD.md: editing one copy without the others fails here."""
+    from pathlib import Path
+
+    from vidman.evaluation.report import CALVIN_ABLATIONS
+
     for _, _, rows in ab.AXES:
         for name, _, _ in rows:
             assert name in ab.VARIANTS
-    paper = {(axis, name): num for axis, _, rows in ab.AXES for name, _, num in rows}
-    assert paper[("Stage-2 objective", "cotrain")] == "2.70"
-    assert paper[("Adapter", "no_adapter")] == "1.54" and paper[("Adapter", "frozen")] == "2.98"
-    assert paper[("Frame interval s", "interval4")] == "3.03"
-    assert paper[("History / future frames (m, n)", "mn11")] == "2.09"
-    assert paper[("Stage-2 future input", "zeros")] == "12.1 / 2.3 / 6.5"
+    report = {(a, v): str(n) for a, v, n in CALVIN_ABLATIONS}
+    method = (Path(__file__).resolve().parents[2] / "docs" / "METHOD.md").read_text()
+    method = " ".join(method.split())  # the page wraps its lines
+    checked = set()
+    for _, metric, rows in ab.AXES:
+        for name, _, num in rows:
+            if num == "-":
+                continue
+            assert num in method, f"{name}: {num} is not in docs/METHOD.md"
+            if metric == ab.CALVIN and name in _REPORT_ROW:
+                ablation, label, pos = _REPORT_ROW[name]
+                cell = report[(ablation, label)]
+                assert float(num) == float(cell if pos is None else cell.split(" / ")[pos]), (name, num, cell)
+                checked.add(name)
+            elif metric == ab.CALVIN:
+                assert float(num) == 3.42, name  # the reference configuration (VidMan's CALVIN avg len)
+    assert checked == set(_REPORT_ROW)  # every CALVIN ablation was compared
 
 
 def test_resolve_variants():
@@ -328,9 +354,16 @@ def test_budget_steps():
         bcmod.train_bc(["d"], "o", steps=10, seconds=5.0)
 
 
-def test_ablate_cpu_pins_the_papers_stage1_parametrisation():
-    """The recorded ablate-cpu run used epsilon-prediction without residual: the profile says so
-    explicitly, so re-running its command reproduces it whatever the preset defaults become."""
+def test_ablate_cpu_reproduces_the_recorded_runs_profile_and_stage1_parametrisation():
+    """The ablate-cpu profile is the one the recorded run (docs/results/ablate-cpu/results.json) ran,
+    its stage-1 parametrisation included, so re-running its command reproduces it whatever the preset
+    defaults become."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    recorded = json.loads((Path(__file__).resolve().parents[2] / "docs/results/ablate-cpu/results.json").read_text())
     prof = ab.ablate_profile("ablate-cpu")
+    assert json.loads(json.dumps(asdict(prof))) == recorded["profile"]  # tuples read back as lists
     kw = ab.pretrain_kwargs(ab.VARIANTS["vidman"], prof, 0)
-    assert kw["prediction_type"] == "epsilon" and kw["residual"] is False
+    assert kw["prediction_type"] == recorded["profile"]["stage1_prediction_type"]
+    assert kw["residual"] is recorded["profile"]["stage1_residual"]

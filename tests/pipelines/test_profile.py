@@ -11,9 +11,10 @@ def test_resume_with_the_same_settings_is_allowed_and_other_settings_are_refused
     prof = profile("quick")
     write_profile(tmp_path, "quick", prof)
     write_profile(tmp_path, "quick", prof)  # the same settings again: resuming is fine
-    assert json.loads((tmp_path / "profile.json").read_text())["vae_steps"] == prof.vae_steps
-    with pytest.raises(ValueError, match=r"vae_steps=2000 there, 800 now; use a new --out"):
-        write_profile(tmp_path, "quick", dataclasses.replace(prof, vae_steps=800))
+    assert json.loads((tmp_path / "profile.json").read_text()) == json.loads(json.dumps({"budget": "quick", **dataclasses.asdict(prof)}))
+    other = prof.vae_steps + 1
+    with pytest.raises(ValueError, match=rf"vae_steps={prof.vae_steps} there, {other} now; use a new --out"):
+        write_profile(tmp_path, "quick", dataclasses.replace(prof, vae_steps=other))
     with pytest.raises(ValueError, match=r"budget='quick' there, 'smoke' now"):
         write_profile(tmp_path, "smoke", profile("smoke"))
-    assert json.loads((tmp_path / "profile.json").read_text())["vae_steps"] == 2000  # left as it was
+    assert json.loads((tmp_path / "profile.json").read_text())["vae_steps"] == prof.vae_steps  # left as it was

@@ -2,6 +2,7 @@
 import json
 
 import pytest
+import torch
 from safetensors.torch import load_file
 
 from vidman.models.vidman import VidManPolicy
@@ -16,7 +17,8 @@ def data(tmp_path_factory):
     root = write_tiny_dataset(tmp_path_factory.mktemp("ds") / "tiny")
     vae = tmp_path_factory.mktemp("vae") / "vae"
     res = train_vae_on_dataset(str(root), str(vae), None, 64, steps=3, batch_size=4, progress=False)
-    assert res["psnr_val"] > 0 and (vae / "vidman_vae.json").exists() or (vae / "config.json").exists()
+    assert res["psnr_val"] > 0
+    assert (vae / "vidman_vae.json").exists() and (vae / "config.json").exists()  # ours and diffusers' config
     return root, vae
 
 
@@ -38,17 +40,33 @@ def test_pretrain_resume_is_bit_identical_to_an_uninterrupted_run(data, tmp_path
     assert run["stage"] == "stage1" and run["config"]["world"]["stdit"]["depth"] == 4
 
 
-def test_finetune_from_stage1_and_from_scratch_then_evaluate(data, tmp_path):
+def test_finetune_from_stage1_and_from_scratch_then_evaluate(data, tmp_path, monkeypatch):
+    import vidman.training.stages as stages
+
     root, vae = data
     s1 = pretrain([str(root)], tmp_path / "s1", str(vae), "tiny", steps=2, batch_size=4, progress=False)
     pred = predict_video(str(s1), str(root), samples=2, steps=2)
     assert (s1 / "video_pred" / "grid.png").exists() and pred["psnr_copy_last_frame"] is not None
     assert "not computed" in pred["fid"]
+    started = []  # the stage-2 world model's weights when training begins
+
+    def recording_train(net, *args, **kw):
+        started.append({k: v.detach().clone() for k, v in net.world.state_dict().items()})
+        return real_train(net, *args, **kw)
+
+    real_train = stages.train
+    monkeypatch.setattr(stages, "train", recording_train)
     s2 = finetune([str(root)], tmp_path / "s2", init=str(s1), steps=3, batch_size=4, wrist_cameras=("gripperPOV",),
                   chunk=5, progress=False)
+    monkeypatch.setattr(stages, "train", real_train)
     pol = VidManPolicy.from_pretrained(s2 / "model")
     assert pol.cfg.world.window.chunk == 5 and pol.metadata["image_size"] == 32
-    # stage 2 started from stage 1's backbone weights
+    # stage 2 started from stage 1's backbone weights (its exported EMA weights), every tensor exactly
+    s1_weights = load_file(s1 / "model" / "model.safetensors")
+    assert started[0].keys() == s1_weights.keys()
+    assert all(torch.equal(started[0][k], s1_weights[k]) for k in s1_weights)
+    trained = {k[len("world."):]: v for k, v in load_file(s2 / "model" / "model.safetensors").items() if k.startswith("world.")}
+    assert any(not torch.equal(trained[k], s1_weights[k]) for k in s1_weights)  # and then trained them
     cfg = json.loads((s2 / "run.json").read_text())
     assert cfg["init"] == str(s1.resolve())
     off = eval_offline(str(s2))
@@ -66,7 +84,6 @@ def test_predict_video_scores_dynamics_apart_from_the_vae(data, tmp_path, monkey
     """A world model that predicts "no change" (the last history latent copied forward) scores exactly
     the copy baseline in latent space and under history-anchored decoding; a v-prediction run records
     its parametrisation and residual scale."""
-    import torch
 
     from vidman.models.world_model import VideoWorldModel
 

@@ -112,7 +112,7 @@ def write_profile(out: Path, budget: str, prof: Profile) -> None:
             raise ValueError(f"{out} holds a run with other settings ({path}): "
                              + ", ".join(f"{k}={before.get(k)!r} there, {now.get(k)!r} now" for k in changed)
                              + "; use a new --out directory (or delete that one)")
-    path.write_text(json.dumps(now, indent=2))
+    atomic_write_text(path, json.dumps(now, indent=2))
 
 
 def prepare_data(out: Path, prof: Profile, phases: Phases, console, workers: int = 2):
