@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))  # lerobot_fixtures is importable from every test file here
-from lerobot_fixtures import write_tiny_dataset  # noqa: E402
+from tests.helpers.lerobot_fixtures import write_tiny_dataset
 
 
 @pytest.fixture

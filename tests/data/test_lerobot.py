@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from lerobot_fixtures import TINY_FEATURES, TINY_FPS, TINY_LENGTHS, TINY_TASKS, tiny_episode, write_tiny_dataset
+from tests.helpers.lerobot_fixtures import TINY_FEATURES, TINY_FPS, TINY_LENGTHS, TINY_TASKS, tiny_episode, write_tiny_dataset
 
 from vidman.data.lerobot import (
     INCOMPLETE_MARKER,

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from lerobot_fixtures import TINY_FEATURES, TINY_FPS, tiny_episode, write_tiny_dataset
+from tests.helpers.lerobot_fixtures import TINY_FEATURES, TINY_FPS, tiny_episode, write_tiny_dataset
 
 from vidman.config import WindowConfig
 from vidman.data.lerobot import LeRobotMeta, LeRobotWriter

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from lerobot_fixtures import TINY_LENGTHS, tiny_episode
+from tests.helpers.lerobot_fixtures import TINY_LENGTHS, tiny_episode
 
 from vidman.config import WindowConfig
 from vidman.data.lerobot import DatasetError

@@ -1,4 +1,4 @@
-"""Unit tests of ``vidman ablate`` (variant table, results table, resume) and of the BC training pieces.
+"""Unit tests of ``vidman ablate`` (variant table, results table, resume); BC training is tests/training/test_bc.py.
 
 No real training of VidMan here: the heavy steps are replaced by fakes that write what the real
 ones write (train_result.json) and count their calls.
@@ -10,19 +10,12 @@ import inspect
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 import vidman.pipelines.ablate as ab
 import vidman.training.bc as bcmod
-from vidman.config import WindowConfig
-from vidman.data.normalize import Normalizer
-from vidman.data.windows import episode_bounds
-from vidman.models.bc import BC_PRESETS, BCPolicyNet
-from vidman.training.data import EncodedData, action_stats
 from vidman.training.stages import finetune, pretrain
-from vidman.training.trainer import TrainConfig, train
 
 PROF = ab.ablate_profile("ablate")
 
@@ -279,79 +272,6 @@ def test_bc_needs_its_vidman_budget(tmp_path, monkeypatch):
                        [], "d", ["drawer-close-v3"], 1)
     with pytest.raises(ValueError, match="--seeds must be >= 1"):
         ab.ablate(str(tmp_path), "ablate-smoke", None, seeds=0)
-
-
-# -- BC training pieces (vidman/training/bc.py) ----------------------------------------------------
-
-def _pixel_data(lengths=(7, 5), size=16, cams=("corner", "gripperPOV")) -> EncodedData:
-    g = torch.Generator().manual_seed(0)
-    n = sum(lengths)
-    ep, lo, hi = episode_bounds(np.asarray(lengths))
-    idx = torch.arange(n, dtype=torch.uint8)
-    return EncodedData(
-        latents={c: idx[:, None, None, None].expand(n, 3, size, size).clone() + 100 * j for j, c in enumerate(cams)},
-        state=torch.randn(n, 4, generator=g), action=torch.arange(n, dtype=torch.float32)[:, None].repeat(1, 4),
-        task=torch.as_tensor(ep), episode=ep, ep_from=lo, ep_to=hi, tasks=["a", "b"],
-        text=torch.randn(2, 3, 8, generator=g), text_mask=torch.tensor([[1, 1, 0], [1, 0, 0]], dtype=torch.bool), fps=20.0)
-
-
-def _source(data, history=2, interval=3, chunk=4):
-    w = bcmod.bc_window(WindowConfig(history=history, interval=interval, chunk=chunk, wrist_cameras=("gripperPOV",)))
-    norm = Normalizer(action_stats(data, np.arange(len(data))), bcmod.NORMALIZATION)
-    return bcmod.BCSource(data, w, norm), w, norm
-
-
-def test_bc_source_gathers_history_frames_and_pads_chunks():
-    data = _pixel_data()
-    src, w, norm = _source(data)
-    assert w.cameras == ("corner", "gripperPOV") and w.future == 0 and w.frame_offsets == [-3, 0]
-    b = src.batch(np.array([0, 4, 6, 8]))
-    assert b["frames"]["corner"].shape == (4, 2, 3, 16, 16) and b["frames"]["corner"].dtype == torch.uint8
-    assert b["frames"]["corner"][:, :, 0, 0, 0].tolist() == [[0, 0], [1, 4], [3, 6], [7, 8]]  # clamped at episode starts
-    assert b["frames"]["gripperPOV"][1, 1, 0, 0, 0].item() == 104
-    assert b["action_is_pad"][2].tolist() == [False, True, True, True]  # frame 6 is its episode's last
-    raw = norm.unnormalize("action", b["action"])[:, :, 0]
-    assert raw[1].tolist() == pytest.approx([4, 5, 6, 6])
-    assert torch.allclose(b["text"][0], data.text[0, :2].mean(0)) and torch.allclose(b["text"][3], data.text[1, 0])
-
-
-def test_bc_trains_with_shared_trainer_and_policy_round_trips(tmp_path):
-    data = _pixel_data()
-    src, w, norm = _source(data)
-    cfg = bcmod.dataclasses.replace(BC_PRESETS["tiny"], image_size=16, cameras=2, history=2, state_dim=4, text_dim=8,
-                                    action_dim=4, chunk=4, channels=(4, 8))
-    torch.manual_seed(0)
-    obj = bcmod.BCObjective(BCPolicyNet(cfg))
-    first = obj(src.batch(np.arange(len(src))))[0].item()
-    res = train(obj, src, TrainConfig(steps=60, batch_size=12, lr=3e-3, ema_decay=0, progress=False, log_every=20), tmp_path / "run")
-    assert res["loss"] < first / 3
-    text = {t: src.text[i] for i, t in enumerate(data.tasks)}
-    pol = bcmod.BCPolicy(obj.net, norm, text, w, seed=0, fps=20.0)
-    pol.save_pretrained(tmp_path / "model")
-    back = bcmod.load_bc_policy(str(tmp_path / "model"))
-    assert back.metadata["cameras"] == ["corner", "gripperPOV"] and back.metadata["n_action_steps"] == 3
-    img = np.random.default_rng(0).integers(0, 255, (32, 32, 3), dtype=np.uint8)  # resized to 16 inside
-    obs = {"images": {"corner": img, "gripperPOV": img}, "state": np.zeros(4, np.float32), "instruction": "b"}
-    chunk = back.predict_action_chunk(obs)
-    assert chunk.shape == (4, 4) and np.allclose(chunk, pol.predict_action_chunk(obs), atol=1e-6)
-    back.reset()
-    acts = [back.select_action(obs) for _ in range(4)]  # 3 from the first chunk, then a new prediction
-    assert np.allclose(acts[:3], chunk[:3], atol=1e-6) and back.t == 4
-    with pytest.raises(KeyError, match="lacks camera"):
-        back.predict_action_chunk({**obs, "images": {"corner": img}})
-    with pytest.raises(KeyError, match="unknown instruction 'zzz'"):
-        back.predict_action_chunk({**obs, "instruction": "zzz"})
-    (tmp_path / "model" / "config.json").write_text(json.dumps({"format": "other"}))
-    with pytest.raises(ValueError, match="is not 'vidman-bc-policy/1'"):
-        bcmod.BCPolicy.from_pretrained(tmp_path / "model")
-
-
-def test_budget_steps():
-    assert bcmod.budget_steps(0.5, 100.0) == 200 and bcmod.budget_steps(10.0, 5.0) == bcmod.PROBE_STEPS
-    with pytest.raises(ValueError, match="positive times"):
-        bcmod.budget_steps(0.0, 10.0)
-    with pytest.raises(ValueError, match="exactly one of steps"):
-        bcmod.train_bc(["d"], "o", steps=10, seconds=5.0)
 
 
 def test_ablate_cpu_reproduces_the_recorded_runs_profile_and_stage1_parametrisation():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from openpi_client import msgpack_numpy as openpi_msgpack
 
-from serving_fakes import FakePolicy, make_obs
+from tests.helpers.serving_fakes import FakePolicy, make_obs
 from vidman.serving.protocol import (
     ObservationError,
     ProtocolError,

@@ -15,7 +15,7 @@ from openpi_client import msgpack_numpy as openpi_msgpack
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.sync.client import connect
 
-from serving_fakes import FakeBatchPolicy, FakePolicy, expected_chunk, make_obs
+from tests.helpers.serving_fakes import FakeBatchPolicy, FakePolicy, expected_chunk, make_obs
 from vidman.serving import Client, ServerConfig, ServerError, ServerThread, load_policy, make_client
 
 pytestmark = pytest.mark.timeout(60)

@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from serving_fakes import expected_chunk, make_obs
+from tests.helpers.serving_fakes import expected_chunk, make_obs
 
 pytestmark = pytest.mark.timeout(60)
 
 SCRIPT = """
 import sys
-sys.path.insert(0, {tests!r})
-from serving_fakes import FakePolicy
+sys.path.insert(0, {root!r})
+from tests.helpers.serving_fakes import FakePolicy
 from vidman.serving import serve
 serve(FakePolicy(delay_s=0.5), port=0)
 print("serve returned", flush=True)
@@ -32,7 +32,7 @@ print("serve returned", flush=True)
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_shutdown_is_clean(tmp_path: Path, sig):
     script = tmp_path / "srv.py"
-    script.write_text(SCRIPT.format(tests=str(Path(__file__).parent)))
+    script.write_text(SCRIPT.format(root=str(Path(__file__).resolve().parents[2])))  # tests.helpers importable
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:

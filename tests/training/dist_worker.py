@@ -55,7 +55,7 @@ def digest(module: torch.nn.Module) -> str:
 
 
 def toy(run_dir: str, report: str, steps: str, grad_accum: str = "1") -> None:
-    from tests.training.test_distributed import RecordingSource, Toy, toy_config
+    from tests.helpers.toy import RecordingSource, Toy, toy_config
     from vidman.training.trainer import train
 
     rank = int(os.environ["RANK"])

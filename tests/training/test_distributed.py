@@ -16,16 +16,9 @@ from safetensors.torch import load_file
 
 from vidman.training.trainer import TrainConfig, latest_checkpoint, lr_at, shard_of, step_indices, train
 
-from tests.helpers.toy import N, RecordingSource, Toy  # noqa: F401  (dist_worker imports them from here)
+from tests.helpers.toy import N, RecordingSource, Toy, toy_config
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def toy_config(steps, grad_accum=1):
-    # inverse-sqrt after a warm-up: a schedule stepped once per process (accelerate's prepared
-    # scheduler) would show in the logged lr
-    return TrainConfig(steps=steps, batch_size=8, grad_accum=grad_accum, lr=1e-2, warmup_steps=3,
-                       schedule="inverse_sqrt", ckpt_every=3, log_every=1, progress=False, mixed_precision="no")
 
 
 def torchrun(*args, procs=2, timeout=300):
@@ -103,7 +96,7 @@ def test_stage1_and_stage2_train_in_two_gloo_processes(tmp_path):
     written by rank 0 alone."""
     from vidman.pipelines.steps import train_vae_on_dataset
 
-    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from tests.helpers.lerobot_fixtures import write_tiny_dataset
 
     root = write_tiny_dataset(tmp_path / "ds" / "tiny")
     vae = tmp_path / "vae"

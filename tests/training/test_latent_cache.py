@@ -14,7 +14,7 @@ from vidman.data.lerobot import DatasetError, LeRobotMeta, LeRobotWriter
 from vidman.models.vae import FrameTokenizer, VAEConfig
 from vidman.training.data import encode_camera
 
-from tests.data.lerobot_fixtures import TINY_FEATURES, TINY_FPS, TINY_LENGTHS, TINY_TASKS, tiny_episode
+from tests.helpers.lerobot_fixtures import TINY_FEATURES, TINY_FPS, TINY_LENGTHS, TINY_TASKS, tiny_episode
 
 VIDEO = "videos/observation.images.corner/chunk-000/file-000.mp4"
 

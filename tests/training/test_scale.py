@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from tests.helpers.tiny import tiny_world
-from tests.training.test_distributed import RecordingSource, Toy
+from tests.helpers.toy import RecordingSource, Toy
 from vidman.models.world_model import VideoWorldModel
 from vidman.training.trainer import EMA, TrainConfig, latest_checkpoint, train
 

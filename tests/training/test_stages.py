@@ -9,7 +9,7 @@ from vidman.models.vidman import VidManPolicy
 from vidman.pipelines.steps import eval_offline, predict_video, train_vae_on_dataset
 from vidman.training.stages import finetune, pretrain
 
-from tests.data.lerobot_fixtures import write_tiny_dataset
+from tests.helpers.lerobot_fixtures import write_tiny_dataset
 
 
 @pytest.fixture(scope="module")

@@ -87,7 +87,7 @@ def test_mixed_fps_fails_with_one_line(tok):
 
 
 def test_state_or_action_widths_that_differ_fail(tok, tmp_path):
-    from tests.data.lerobot_fixtures import write_tiny_dataset  # 4-D state and action, 10 fps
+    from tests.helpers.lerobot_fixtures import write_tiny_dataset  # 4-D state and action, 10 fps
 
     tiny = write_tiny_dataset(tmp_path / "tiny")
     with pytest.raises(ValueError, match=r"\(state, action\) widths \(4, 4\) differ from \(8, 7\)"):
@@ -171,7 +171,7 @@ def test_a_v21_dataset_trains_on_the_same_latents_as_its_v30_conversion(tok):
 
 
 def test_weighted_mixture_draws_datasets_by_weight_deterministically(tok, tmp_path):
-    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from tests.helpers.lerobot_fixtures import write_tiny_dataset
     from vidman.training.trainer import _sample_weights, step_indices
 
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43))  # 120 frames
@@ -223,7 +223,7 @@ def test_an_action_of_unsupported_dtype_names_the_file_and_the_key(tok, tmp_path
 def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_path):
     """finetune with weights: dataset k's actions use its own min/max (saved as action@k beside the first
     dataset's plain "action", the space a deployed policy acts in); offline eval unnormalises the same way."""
-    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from tests.helpers.lerobot_fixtures import write_tiny_dataset
     from vidman.models.vidman import VidManPolicy
     from vidman.pipelines.steps import eval_offline, train_vae_on_dataset
     from vidman.training.data import norm_key
@@ -246,7 +246,7 @@ def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_
 
 
 def test_per_dataset_statistics_map_each_dataset_onto_the_full_range(tok, tmp_path):
-    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from tests.helpers.lerobot_fixtures import write_tiny_dataset
     from vidman.training.data import per_dataset_stats
 
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43))
@@ -304,7 +304,7 @@ def test_float16_latent_cache_from_the_cli(vae, tmp_path, monkeypatch):
 def test_gripper_conventions_map_every_datasets_open_gripper_to_plus_one(tok, tmp_path):
     """Dataset 0 opens at +1, dataset 1 (inverted convention) at -1: normalised, open is +1 in both, and
     unnormalising with dataset 0's statistics (the deployed policy) gives dataset 0's raw values."""
-    from tests.data.lerobot_fixtures import write_tiny_dataset
+    from tests.helpers.lerobot_fixtures import write_tiny_dataset
     from vidman.cli import _mixture_file
     from vidman.training.data import per_dataset_stats
 

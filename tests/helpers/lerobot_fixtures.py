@@ -1,4 +1,4 @@
-"""Builder of the tiny test dataset (importable: ``from lerobot_fixtures import write_tiny_dataset``)."""
+"""Builder of the tiny test dataset (``from tests.helpers.lerobot_fixtures import write_tiny_dataset``)."""
 
 from __future__ import annotations
 
