@@ -56,7 +56,8 @@ def phase(name: str, root: str, cache: str) -> dict:
     os.environ["VIDMAN_CACHE"] = cache
     from vidman.data import lerobot
     from vidman.models.vae import FrameTokenizer, VAEConfig
-    from vidman.training.data import WindowSource, encode_camera, encode_datasets
+    from vidman.data.latents import encode_camera, encode_datasets
+    from vidman.data.windows import WindowSource
     from vidman.config import WindowConfig
 
     meta = lerobot.LeRobotMeta.load(root)

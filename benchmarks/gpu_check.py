@@ -36,8 +36,7 @@ def stage2_samples_per_s(preset: str, steps: int, batch_size: int, device: str, 
     """Samples/s of the preset's stage-2 training step (fwd + bwd + AdamW on the trainable parameters)."""
     from vidman.config import WindowConfig
     from vidman.models.vidman import VidManNet
-    from vidman.training.data import WindowSource
-
+    from vidman.data.windows import WindowSource
     window = WindowConfig(wrist_cameras=("gripperPOV",))
     pcfg, data, normalizer = stage2_step.synthetic_stage2(preset, window)
     net = VidManNet(pcfg).to(device).train()

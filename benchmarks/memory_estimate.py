@@ -62,7 +62,7 @@ def stage_models(checkpointing: bool):
     from vidman.config import WindowConfig
     from vidman.models.vidman import VidManNet
     from vidman.models.world_model import VideoWorldModel
-    from vidman.training.data import WindowSource
+    from vidman.data.windows import WindowSource
     from vidman.training.presets import run_preset
     from vidman.training.stages import world_config_for
 

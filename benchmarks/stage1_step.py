@@ -17,7 +17,8 @@ import torch
 
 from vidman.config import WindowConfig
 from vidman.models.world_model import VideoWorldModel
-from vidman.training.data import EncodedData, WindowSource
+from vidman.data.latents import EncodedData
+from vidman.data.windows import WindowSource
 from vidman.training.presets import run_preset
 from vidman.training.stages import world_config_for
 from vidman.training.trainer import resolve_mixed_precision

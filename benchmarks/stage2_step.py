@@ -31,8 +31,7 @@ def _synthetic_data(latent: tuple[int, int, int], text: tuple[int, int], frames:
     import torch
 
     from vidman.data.normalize import Normalizer
-    from vidman.training.data import EncodedData
-
+    from vidman.data.latents import EncodedData
     ends = np.cumsum(np.full(frames // episode, episode))
     ep = np.repeat(np.arange(frames // episode), episode)
     g = torch.Generator().manual_seed(0)
@@ -66,7 +65,7 @@ def worker(steps: int, batch_size: int, out: str) -> None:
     from vidman.config import WindowConfig
     from vidman.models.vidman import VidManNet
     from vidman.training import stages
-    from vidman.training.data import WindowSource
+    from vidman.data.windows import WindowSource
     from vidman.training.presets import run_preset
     from vidman.training.trainer import TrainConfig, train
 

@@ -87,8 +87,7 @@ def _vae_home(spec: str, root: str) -> Path:
     huggingface_hub owns) $VIDMAN_CACHE/vae/<org>--<name>."""
     if Path(spec).exists():
         return Path(root) / "vae"
-    from vidman.training.data import cache_root
-
+    from vidman.data.latents import cache_root
     return cache_root() / "vae" / spec.split("@")[0].replace("/", "--")
 
 

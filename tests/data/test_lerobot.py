@@ -1,4 +1,4 @@
-"""LeRobot v3.0 writer -> reader round trips, lerobot item semantics, and every bad input."""
+"""LeRobot v3.0 writer -> reader round trips and every bad input."""
 
 from __future__ import annotations
 
@@ -10,17 +10,17 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from tests.helpers.lerobot_fixtures import TINY_FEATURES, TINY_FPS, TINY_LENGTHS, TINY_TASKS, tiny_episode, write_tiny_dataset
 
 from vidman.data.lerobot import (
     INCOMPLETE_MARKER,
     DatasetError,
-    LeRobotDataset,
     LeRobotMeta,
     LeRobotWriter,
     decode_video,
     read_columns,
 )
+
+from tests.helpers.lerobot_fixtures import TINY_FEATURES, TINY_FPS, TINY_LENGTHS, TINY_TASKS, tiny_episode, write_tiny_dataset
 
 STARTS = np.cumsum([0, *TINY_LENGTHS])  # global index of each episode's first frame
 
@@ -83,60 +83,9 @@ def test_stats_match_numpy(tiny_dataset: Path):
     assert meta.stats["index"]["max"].tolist() == [sum(TINY_LENGTHS) - 1]
 
 
-def test_item_format_matches_lerobot(tiny_dataset: Path):
-    ds = LeRobotDataset(tiny_dataset)
-    assert len(ds) == sum(TINY_LENGTHS)
-    item = ds[STARTS[1] + 3]
-    expect = {
-        "observation.images.corner": (torch.float32, (3, 32, 32)),
-        "observation.images.gripperPOV": (torch.float32, (3, 32, 32)),
-        "observation.state": (torch.float32, (4,)), "action": (torch.float32, (4,)),
-        "timestamp": (torch.float32, ()), "frame_index": (torch.int64, ()), "episode_index": (torch.int64, ()),
-        "index": (torch.int64, ()), "task_index": (torch.int64, ()),
-    }
-    assert set(item) == set(expect) | {"task"}
-    for k, (dtype, shape) in expect.items():
-        assert item[k].dtype == dtype and tuple(item[k].shape) == shape, k
-    assert item["task"] == "open the drawer" and item["frame_index"].item() == 3
-    assert item["timestamp"].item() == pytest.approx(0.3)
-    assert item["index"].item() == STARTS[1] + 3 and item["episode_index"].item() == 1
-    np.testing.assert_array_equal(item["action"].numpy(), tiny_episode(1, TINY_LENGTHS[1])["action"][3])
-    img = item["observation.images.corner"]
-    assert 0.0 <= img.min() and img.max() <= 1.0
-    assert brightness(img) == pytest.approx(level(1, 3), abs=3)
-    assert brightness(item["observation.images.gripperPOV"]) == pytest.approx(level(1, 3, cam=1), abs=3)
-
-
-def test_delta_timestamps_clamp_and_pad_at_episode_edges(tiny_dataset: Path):
-    """Exactly lerobot's _get_query_indices: clamp into [from, to), pad where abs_idx + delta leaves it."""
-    deltas = {"action": [-0.2, -0.1, 0.0, 0.1, 0.2], "observation.images.corner": [-0.3, 0.0, 0.3],
-              "observation.state": [-0.1, 0.0]}
-    ds = LeRobotDataset(tiny_dataset, delta_timestamps=deltas)
-    ep_actions = tiny_episode(1, TINY_LENGTHS[1])["action"]
-    first = ds[STARTS[1]]  # first frame of episode 1
-    assert first["action"].shape == (5, 4) and first["action_is_pad"].tolist() == [True, True, False, False, False]
-    np.testing.assert_array_equal(first["action"].numpy(), ep_actions[[0, 0, 0, 1, 2]])
-    assert first["observation.images.corner"].shape == (3, 3, 32, 32)
-    assert first["observation.images.corner_is_pad"].tolist() == [True, False, False]
-    assert [brightness(f) for f in first["observation.images.corner"]] == pytest.approx(
-        [level(1, 0), level(1, 0), level(1, 3)], abs=3)
-    assert first["observation.state_is_pad"].tolist() == [True, False]
-    last = ds[STARTS[2] - 1]  # last frame of episode 1
-    assert last["action_is_pad"].tolist() == [False, False, False, True, True]
-    t = TINY_LENGTHS[1] - 1
-    np.testing.assert_array_equal(last["action"].numpy(), ep_actions[[t - 2, t - 1, t, t, t]])
-    assert last["observation.images.corner_is_pad"].tolist() == [False, False, True]
-    assert "observation.images.gripperPOV_is_pad" not in last
-    assert last["observation.images.gripperPOV"].shape == (3, 32, 32)  # no delta: single frame
-    for k in ("action_is_pad", "observation.images.corner_is_pad"):
-        assert last[k].dtype == torch.bool
-
-
 def test_episode_subset(tiny_dataset: Path):
-    ds = LeRobotDataset(tiny_dataset, episodes=[2], delta_timestamps={"action": [0.0, 0.1]})
-    assert len(ds) == TINY_LENGTHS[2] and ds.num_episodes == 1
-    assert ds[0]["index"].item() == STARTS[2] and ds[0]["episode_index"].item() == 2
-    assert ds[len(ds) - 1]["action_is_pad"].tolist() == [False, True]
+    cols = read_columns(tiny_dataset, ["index", "episode_index"], episodes=[2])
+    assert cols["index"].tolist() == list(range(STARTS[2], STARTS[3])) and set(cols["episode_index"].tolist()) == {2}
     cols = read_columns(tiny_dataset, ["action", "episode_index"], episodes=[0, 2])
     assert cols["action"].shape == (TINY_LENGTHS[0] + TINY_LENGTHS[2], 4)
     assert set(cols["episode_index"].tolist()) == {0, 2}
@@ -156,10 +105,8 @@ def test_av1_round_trip(tmp_path: Path):
     root = write_tiny_dataset(tmp_path / "av1", codec="av1", lengths=(12, 9))
     meta = LeRobotMeta.load(root)
     assert meta.features["observation.images.corner"]["info"]["video.codec"] == "av1"
-    ds = LeRobotDataset(root, delta_timestamps={"observation.images.corner": [-0.1, 0.0]})
-    item = ds[12 + 4]
-    assert [brightness(f) for f in item["observation.images.corner"]] == pytest.approx(
-        [level(1, 3), level(1, 4)], abs=4)
+    frames = decode_video(meta, "observation.images.corner")[[12 + 3, 12 + 4]]  # episode 1, frames 3 and 4
+    assert [brightness(f) for f in frames] == pytest.approx([level(1, 3), level(1, 4)], abs=4)
 
 
 # ---------------------------------------------------------------------------------------- bad input
@@ -200,10 +147,10 @@ def test_bad_parquet_files(tiny_dataset: Path, tmp_path: Path):
     data = root / "data/chunk-000/file-000.parquet"
     data.write_bytes(data.read_bytes()[: 100])
     with pytest.raises(DatasetError, match=r"corrupt parquet file .*data/chunk-000/file-000\.parquet"):
-        LeRobotDataset(root)
+        read_columns(root, ["action"])
     data.unlink()
     with pytest.raises(DatasetError, match=r"missing file .*data/chunk-000/file-000\.parquet"):
-        LeRobotDataset(root)
+        read_columns(root, ["action"])
     (root / "meta/tasks.parquet").unlink()
     with pytest.raises(DatasetError, match=r"missing file .*tasks\.parquet"):
         LeRobotMeta.load(root)
@@ -213,24 +160,18 @@ def test_bad_videos(tiny_dataset: Path, tmp_path: Path):
     root = _copy(tiny_dataset, tmp_path / "d")
     mp4 = root / "videos/observation.images.corner/chunk-000/file-000.mp4"
     mp4.write_bytes(b"\x00" * 64)
-    with pytest.raises(DatasetError, match=r"observation\.images\.corner.*file-000\.mp4"):
-        LeRobotDataset(root)[0]
+    with pytest.raises(DatasetError, match=r"file-000\.mp4"):
+        decode_video(LeRobotMeta.load(root), "observation.images.corner")
     mp4.unlink()
     with pytest.raises(DatasetError, match=r"video file not found: .*corner/chunk-000/file-000\.mp4"):
-        LeRobotDataset(root)[0]
-    with pytest.raises(DatasetError, match=r"video file not found"):
         decode_video(LeRobotMeta.load(root), "observation.images.corner")
 
 
-def test_bad_keys_and_deltas(tiny_dataset: Path):
+def test_bad_keys(tiny_dataset: Path):
     with pytest.raises(DatasetError, match=r"unknown feature key 'observation\.images\.top'"):
-        LeRobotDataset(tiny_dataset, delta_timestamps={"observation.images.top": [0.0]})
-    with pytest.raises(DatasetError, match=r"delta_timestamps\['action'\] value 0\.05 s"):
-        LeRobotDataset(tiny_dataset, delta_timestamps={"action": [0.0, 0.05]})
+        decode_video(LeRobotMeta.load(tiny_dataset), "observation.images.top")
     with pytest.raises(DatasetError, match=r"unknown feature key 'nope'"):
         read_columns(tiny_dataset, ["nope"])
-    with pytest.raises(DatasetError, match=r"episode 7 not in dataset"):
-        LeRobotDataset(tiny_dataset, episodes=[7])
 
 
 def test_writer_refuses_existing_dataset_and_bad_episodes(tiny_dataset: Path, tmp_path: Path):
@@ -273,7 +214,8 @@ def test_interrupted_write_is_incomplete_and_resumable(tmp_path: Path):
     assert w.add_episode(tiny_episode(2, 7), "task a") == 2
     meta = w.finalize()
     assert meta.total_episodes == 3 and meta.total_frames == 21 and meta.tasks == ["task a", "task b"]
-    ds = LeRobotDataset(root)
-    assert ds[14]["episode_index"].item() == 2 and ds[14]["task"] == "task a"
-    assert brightness(ds[14]["observation.images.corner"]) == pytest.approx(level(2, 0), abs=3)
-    assert brightness(ds[13]["observation.images.corner"]) == pytest.approx(level(1, 5), abs=3)
+    cols = read_columns(root, ["episode_index", "task_index"])
+    assert cols["episode_index"][14] == 2 and meta.tasks[cols["task_index"][14]] == "task a"
+    frames = decode_video(meta, "observation.images.corner")
+    assert brightness(frames[14]) == pytest.approx(level(2, 0), abs=3)
+    assert brightness(frames[13]) == pytest.approx(level(1, 5), abs=3)

@@ -25,10 +25,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-import torch
 from PIL import Image
 
-from vidman.data.lerobot import LeRobotDataset, LeRobotMeta, read_columns
+from vidman.data.lerobot import LeRobotMeta, decode_frames, read_columns
 
 FPS, H, W = 15, 32, 48
 LENGTHS = [11, 8]
@@ -181,24 +180,17 @@ def test_official_meta(official):
     assert meta.episodes[1]["videos/observation.images.top/from_timestamp"] == pytest.approx(LENGTHS[0] / FPS)
 
 
-def test_official_items_av1_and_png(official):
+def test_official_frames_av1_and_png(official):
     root, src = official
-    ds = LeRobotDataset(root, delta_timestamps={"observation.images.top": [-2 / FPS, 0.0],
-                                                "observation.images.wrist": [0.0, 1 / FPS],
-                                                "action": [0.0, 1 / FPS, 2 / FPS]})
+    meta = LeRobotMeta.load(root)
     g = LENGTHS[0] + 1  # second frame of episode 1
-    item = ds[g]
-    assert item["task"] == TASKS[1]
-    top = item["observation.images.top"]
-    assert top.shape == (2, 3, H, W) and top.dtype == torch.float32
-    assert item["observation.images.top_is_pad"].tolist() == [True, False]
-    expect_top = src["video"][[LENGTHS[0], g]].transpose(0, 3, 1, 2) / 255.0  # clamped to episode start
-    np.testing.assert_allclose(top.numpy(), expect_top, atol=4 / 255)
-    wrist = item["observation.images.wrist"]  # PNG: lossless
-    np.testing.assert_allclose(wrist.numpy(), src["wrist"][[g, g + 1]].transpose(0, 3, 1, 2) / 255.0, atol=1e-6)
-    np.testing.assert_array_equal(item["action"].numpy(), src["action"][g : g + 3])
-    plain = LeRobotDataset(root)[3]
-    assert plain["observation.images.wrist"].shape == (3, H, W)
-    np.testing.assert_array_equal(plain["observation.state"].numpy(), src["state"][3])
+    top = decode_frames(meta, "observation.images.top")  # AV1 video: lossy
+    assert top.shape == (sum(LENGTHS), H, W, 3) and top.dtype == np.uint8
+    np.testing.assert_allclose(top[[LENGTHS[0], g]].astype(np.float64), src["video"][[LENGTHS[0], g]], atol=4)
+    wrist = decode_frames(meta, "observation.images.wrist")  # PNG: lossless
+    np.testing.assert_array_equal(wrist[[g, g + 1]], src["wrist"][[g, g + 1]])
+    cols = read_columns(root, ["action", "task_index"])
+    np.testing.assert_array_equal(cols["action"][g : g + 3], src["action"][g : g + 3])
+    assert meta.tasks[cols["task_index"][g]] == TASKS[1]
     cols = read_columns(root, ["observation.state", "task_index"])
     np.testing.assert_array_equal(cols["observation.state"], src["state"])

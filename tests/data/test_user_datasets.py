@@ -117,10 +117,6 @@ V21_CONVERTED = FIXTURES / "v21_image_wrist_converted_v30"  # lerobot's convert_
 
 
 def test_v21_reads_as_lerobots_own_conversion_to_v30():
-    import torch
-
-    from vidman.data.lerobot import LeRobotDataset
-
     a, b = LeRobotMeta.load(V21), LeRobotMeta.load(V21_CONVERTED)
     assert (a.version, b.version) == ("v2.1", "v3.0") and a.tasks == b.tasks and a.fps == b.fps
     assert [e["length"] for e in a.episodes] == [e["length"] for e in b.episodes]
@@ -131,9 +127,6 @@ def test_v21_reads_as_lerobots_own_conversion_to_v30():
     ca, cb = read_columns(a, keys), read_columns(b, keys)
     assert all(np.array_equal(ca[k], cb[k]) for k in keys)
     assert np.allclose(a.stats["action"]["mean"], b.stats["action"]["mean"])  # aggregated from episodes_stats.jsonl
-    dt = {"observation.image": [-0.2, 0.0], "action": [0.0, 0.1]}
-    ia, ib = LeRobotDataset(V21, delta_timestamps=dt)[30], LeRobotDataset(V21_CONVERTED, delta_timestamps=dt)[30]
-    assert ia["task"] == ib["task"] and all(torch.equal(ia[k], ib[k]) for k in ("observation.image", "action", "observation.wrist"))
 
 
 def test_other_versions_fail_with_one_line(tmp_path):
@@ -144,8 +137,6 @@ def test_other_versions_fail_with_one_line(tmp_path):
 
 
 def test_a_dataset_spread_over_chunks_and_files():
-    from vidman.data.lerobot import LeRobotDataset
-
     m = LeRobotMeta.load(MULTIFILE)
     assert [str(m.data_file(e).relative_to(MULTIFILE)) for e in range(4)] == [
         "data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet",
@@ -154,9 +145,9 @@ def test_a_dataset_spread_over_chunks_and_files():
     cols = read_columns(m, ["action", "episode_index", "index"])
     assert cols["index"].tolist() == list(range(30)) and cols["episode_index"].tolist() == [0] * 7 + [1] * 9 + [2] * 6 + [3] * 8
     assert np.allclose(cols["action"][7], 10 + 1 + np.arange(7) / 1000)  # episode 1, frame 0
-    item = LeRobotDataset(MULTIFILE, delta_timestamps={"observation.images.front": [-0.1, 0.0]})[17]  # episode 2, frame 1
-    left = item["observation.images.front"][:, :, :, :16].mean((1, 2, 3)) * 255
-    assert np.allclose(left.numpy(), [level(2, 0, 0), level(2, 1, 0)], atol=6)
+    front = decode_frames(m, "observation.images.front")[[16, 17]]  # episode 2, frames 0 and 1
+    left = front[:, :, :16].astype(np.float64).mean((1, 2, 3))
+    assert np.allclose(left, [level(2, 0, 0), level(2, 1, 0)], atol=6)
 
 
 def test_a_depth_camera_is_refused_naming_file_and_key(tmp_path):

@@ -11,10 +11,10 @@ import torch
 
 import vidman.training.bc as bcmod
 from vidman.config import WindowConfig
-from vidman.data.normalize import Normalizer
+from vidman.data.latents import EncodedData
+from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import episode_bounds
 from vidman.models.bc import BC_PRESETS, BCPolicyNet
-from vidman.training.data import EncodedData, action_stats
 from vidman.training.trainer import TrainConfig, train
 
 

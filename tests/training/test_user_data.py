@@ -11,11 +11,12 @@ import pytest
 import torch
 
 from vidman.config import WindowConfig
+from vidman.data.frames import resize_frames
+from vidman.data.latents import encode_datasets
 from vidman.data.lerobot import LeRobotMeta, decode_frames
-from vidman.data.normalize import Normalizer
+from vidman.data.normalize import Normalizer, action_stats
+from vidman.data.windows import WindowSource
 from vidman.models.vae import FrameTokenizer, VAEConfig
-from vidman.training.data import WindowSource, action_stats, encode_datasets, resize_frames
-
 FIXTURES = Path(__file__).parents[1] / "fixtures" / "lerobot"
 WRIST = FIXTURES / "v30_image_wrist"
 BIMANUAL = FIXTURES / "v30_bimanual_nostate"
@@ -81,8 +82,7 @@ def test_mixed_fps_fails_with_one_line(tok):
     with pytest.raises(ValueError, match=r"v30_bimanual_nostate: fps 15 differs from 10 of .*v30_image_wrist; one run "
                                          r"trains on one fps, because the window's interval s counts dataset frames"):
         encode_datasets([str(WRIST), str(BIMANUAL)], ("image",), tok, FakeText(), 16)
-    from vidman.training.data import cache_root
-
+    from vidman.data.latents import cache_root
     assert not list(cache_root().rglob("latents.npy"))  # refused before encoding the first dataset
 
 
@@ -226,7 +226,7 @@ def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
     from vidman.models.vidman import VidManPolicy
     from vidman.pipelines.steps import eval_offline, train_vae_on_dataset
-    from vidman.training.data import norm_key
+    from vidman.data.normalize import norm_key
     from vidman.training.stages import finetune
 
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43, 30, 35))  # action[1] = frame index: 0..42
@@ -247,8 +247,7 @@ def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_
 
 def test_per_dataset_statistics_map_each_dataset_onto_the_full_range(tok, tmp_path):
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
-    from vidman.training.data import per_dataset_stats
-
+    from vidman.data.normalize import per_dataset_stats
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43))
     small = write_tiny_dataset(tmp_path / "small", lengths=(6, 5))
     data = encode_datasets([str(big), str(small)], ("corner",), tok, FakeText(), 16)
@@ -306,8 +305,7 @@ def test_gripper_conventions_map_every_datasets_open_gripper_to_plus_one(tok, tm
     unnormalising with dataset 0's statistics (the deployed policy) gives dataset 0's raw values."""
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
     from vidman.cli import _mixture_file
-    from vidman.training.data import per_dataset_stats
-
+    from vidman.data.normalize import per_dataset_stats
     a = write_tiny_dataset(tmp_path / "a", lengths=(20, 17))  # action[3] alternates +1 (even frames), -1
     b = write_tiny_dataset(tmp_path / "b", lengths=(9, 8))
     mix = tmp_path / "mix.json"

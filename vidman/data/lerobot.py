@@ -10,8 +10,8 @@ Layout (lerobot ``datasets/utils.py``)::
     data/chunk-000/file-000.parquet                  one row per frame (vectors as fixed-size lists)
     videos/<key>/chunk-000/file-000.mp4              episodes back to back; frame time = from_timestamp + t
 
-``LeRobotDataset`` returns the same item keys, dtypes and shapes as
-``lerobot.datasets.lerobot_dataset.LeRobotDataset``. ``LeRobotWriter`` stages every episode under
+Reading is by column (``read_columns``) and by frame, one sequential decode per file
+(``iter_frames``, ``decode_frames``): what training, VAE training and evaluation read. ``LeRobotWriter`` stages every episode under
 ``.staging/`` with a ``meta/.incomplete`` marker and a progress file, and only ``finalize`` turns the
 staged episodes into the v3.0 files, so an interrupted collection is recognisable and resumable.
 """
@@ -21,7 +21,6 @@ from __future__ import annotations
 import io
 import itertools
 import json
-import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -31,11 +30,9 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import torch
 
 from vidman.data import video as _video
 from vidman.io import atomic_file, atomic_write_text
-from vidman.data.windows import episode_bounds, window_indices
 
 CODEBASE_VERSION = "v3.0"
 INFO_PATH = "meta/info.json"
@@ -570,172 +567,6 @@ def _read_columns_of(path: Path, columns: list[str]) -> pa.Table:
 
 
 # ----------------------------------------------------------------------------------------------
-# frame source shared by LeRobotDataset and WindowDataset
-
-
-_INHERITED: list = []  # video readers a forked worker inherited; kept alive so they are never freed there
-
-
-class _FrameStore:
-    """Vector columns in memory plus lazily opened video readers (re-opened in each worker process)."""
-
-    def __init__(self, meta: LeRobotMeta, episodes: list[int] | None, tolerance_s: float):
-        self.meta = meta
-        self.tolerance_s = tolerance_s
-        self.episodes = list(range(meta.total_episodes)) if episodes is None else sorted(set(episodes))
-        for e in self.episodes:
-            if not 0 <= e < meta.total_episodes:
-                raise DatasetError(f"episode {e} not in dataset {meta.root} ({meta.total_episodes} episodes)")
-        self.vector_keys = [k for k, ft in meta.features.items() if ft["dtype"] not in VISUAL_DTYPES + ("string",)]
-        self.columns = read_columns(meta, self.vector_keys, self.episodes)
-        lengths = np.array([meta.episodes[e]["length"] for e in self.episodes], dtype=np.int64)
-        if len(self.columns["index"]) != lengths.sum():
-            raise DatasetError(f"data files of {meta.root} hold {len(self.columns['index'])} frames of the selected "
-                               f"episodes, episodes parquet says {int(lengths.sum())}")
-        # positions inside the selection; global index = self.columns["index"][pos]
-        self.ep_of_pos, self.pos_from, self.pos_to = episode_bounds(lengths)
-        self._images = None
-        self._readers: dict[Path, _video.VideoReader] = {}
-        self._pid = os.getpid()
-
-    def __len__(self) -> int:
-        return len(self.columns["index"])
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_readers"], state["_images"] = {}, None
-        return state
-
-    def reader(self, path: Path) -> _video.VideoReader:
-        if self._pid != os.getpid():  # forked worker: never use (nor close) the parent's demuxers;
-            _INHERITED.append(self._readers)  # freeing them here would join decoder threads that do not exist
-            self._readers, self._pid = {}, os.getpid()
-        r = self._readers.get(path)
-        if r is None:
-            try:
-                r = self._readers[path] = _video.VideoReader(path)
-            except _video.VideoError as e:
-                raise DatasetError(str(e)) from e
-        return r
-
-    def frames(self, key: str, positions: np.ndarray) -> np.ndarray:
-        """uint8 (K, H, W, 3) frames of camera ``key`` at selection positions (one episode)."""
-        ep = self.episodes[int(self.ep_of_pos[positions[0]])]
-        if self.meta.features[key]["dtype"] == "image":
-            return self._image_frames(key, positions)
-        row = self.meta.episodes[ep]
-        times = row[f"videos/{key}/from_timestamp"] + self.columns["timestamp"][positions].astype(np.float64)
-        try:
-            return self.reader(self.meta.video_file(ep, key)).read(times, self.tolerance_s)
-        except _video.VideoError as e:
-            raise DatasetError(f"{key!r}, episode {ep}: {e}") from e
-
-    def _image_frames(self, key: str, positions: np.ndarray) -> np.ndarray:
-        from PIL import Image
-
-        if self._images is None:
-            self._images = {}
-        if key not in self._images:
-            files = sorted({self.meta.data_file(e) for e in self.episodes})
-            t = pa.concat_tables([_read_parquet(f, columns=[key, "index"]) for f in files])
-            idx = _column_to_numpy(t.column("index"), (1,))
-            col = t.column(key).combine_chunks()
-            data = col.field("bytes") if pa.types.is_struct(col.type) else col
-            self._images[key] = (dict(zip(idx.tolist(), range(len(idx)))), data)
-        where, data = self._images[key]
-        out = []
-        for g in self.columns["index"][positions]:
-            raw = data[where[int(g)]].as_py()
-            out.append(np.asarray(Image.open(io.BytesIO(raw)).convert("RGB")))
-        return np.stack(out)
-
-
-def _to_chw_float(frames: np.ndarray) -> torch.Tensor:
-    """uint8 (K, H, W, 3) -> float32 (K, 3, H, W) in [0, 1], as lerobot's decoders return."""
-    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
-
-
-def _scalar_or_tensor(x: np.ndarray) -> torch.Tensor:
-    """lerobot item dtypes: floats -> float32, ints -> int64, bools stay bool; scalars are 0-d."""
-    if x.dtype.kind == "f":
-        x = x.astype(np.float32)
-    elif x.dtype.kind in "iu":
-        x = x.astype(np.int64)
-    x = np.asarray(x)
-    return torch.tensor(x) if x.ndim == 0 else torch.from_numpy(np.ascontiguousarray(x))
-
-
-class LeRobotDataset(torch.utils.data.Dataset):
-    """Frames of a v3.0 dataset with lerobot's item format (optionally with ``delta_timestamps`` windows)."""
-
-    def __init__(self, root: str | Path, delta_timestamps: dict[str, list[float]] | None = None,
-                 episodes: list[int] | None = None, tolerance_s: float = 1e-4):
-        self.meta = LeRobotMeta.load(root)
-        self.root = self.meta.root
-        self.tolerance_s = tolerance_s
-        self.delta_timestamps = delta_timestamps
-        self.delta_indices = None if delta_timestamps is None else _delta_indices(self.meta, delta_timestamps,
-                                                                                  tolerance_s)
-        self.store = _FrameStore(self.meta, episodes, tolerance_s)
-        self.episodes = episodes
-
-    @property
-    def fps(self) -> int:
-        return self.meta.fps
-
-    @property
-    def num_frames(self) -> int:
-        return len(self.store)
-
-    @property
-    def num_episodes(self) -> int:
-        return len(self.store.episodes)
-
-    def __len__(self) -> int:
-        return len(self.store)
-
-    def __getitem__(self, pos: int) -> dict:
-        if not -len(self) <= pos < len(self):
-            raise IndexError(f"index {pos} out of range for dataset of {len(self)} frames")
-        pos = int(pos) % len(self)
-        st, meta = self.store, self.meta
-        lo, hi = int(st.pos_from[pos]), int(st.pos_to[pos])
-        item: dict[str, Any] = {}
-        for key in st.vector_keys:
-            item[key] = _scalar_or_tensor(st.columns[key][pos])
-        deltas = self.delta_indices or {}
-        for key, offs in deltas.items():
-            idx, pad = window_indices(np.array([pos]), np.array([lo]), np.array([hi]), offs)
-            idx, pad = idx[0], pad[0]
-            if meta.features[key]["dtype"] in VISUAL_DTYPES:
-                item[key] = _to_chw_float(st.frames(key, idx))  # (T, 3, H, W)
-            else:
-                item[key] = _scalar_or_tensor(st.columns[key][idx])  # (T, *shape)
-            item[f"{key}_is_pad"] = torch.from_numpy(pad)
-        for key in meta.camera_keys:
-            if key not in deltas:
-                item[key] = _to_chw_float(st.frames(key, np.array([pos])))[0]  # (3, H, W)
-        item["task"] = meta.tasks[int(st.columns["task_index"][pos])]
-        return item
-
-
-def _delta_indices(meta: LeRobotMeta, delta_timestamps: dict[str, list[float]], tolerance_s: float
-                   ) -> dict[str, list[int]]:
-    out = {}
-    for key, deltas in delta_timestamps.items():
-        meta.check_key(key)
-        idx = []
-        for d in deltas:
-            frames = d * meta.fps
-            if abs(frames - round(frames)) / meta.fps > tolerance_s:
-                raise DatasetError(f"delta_timestamps[{key!r}] value {d} s is not a multiple of 1/fps = "
-                                   f"1/{meta.fps} s (tolerance_s={tolerance_s})")
-            idx.append(int(round(frames)))
-        out[key] = idx
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
 # stats (lerobot compute_stats semantics)
 
 
@@ -1041,6 +872,6 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
 
 
 __all__ = [
-    "CODEBASE_VERSION", "DatasetError", "LeRobotMeta", "LeRobotDataset", "LeRobotWriter", "read_columns",
+    "CODEBASE_VERSION", "DatasetError", "LeRobotMeta", "LeRobotWriter", "read_columns",
     "decode_video", "decode_frames", "iter_frames", "camera_files", "camera_name", "aggregate_stats",
 ]

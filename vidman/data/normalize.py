@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
+if TYPE_CHECKING:
+    from vidman.data.latents import EncodedData
+
+STATE_KEY, ACTION_KEY = "observation.state", "action"  # the feature keys normalised for training
 EPS = 1e-8
 MODES = {"mean_std": ("mean", "std"), "min_max": ("min", "max"), "identity": ()}
 
@@ -133,3 +137,58 @@ def require_finite(name: str, x: Any, why: str = "") -> Any:
 
 
 __all__ = ["Normalizer", "MODES", "require_finite"]
+
+
+def action_stats(data: EncodedData, frames: np.ndarray) -> dict:
+    """Normalisation statistics of actions and proprioception over the given frames."""
+    out = {}
+    for key, x in ((ACTION_KEY, data.action), (STATE_KEY, data.state if data.has_state else None)):
+        if x is None:
+            continue
+        v = x[torch.as_tensor(frames)].numpy().astype(np.float64)
+        out[key] = {"mean": v.mean(0), "std": v.std(0), "min": v.min(0), "max": v.max(0), "count": np.array([len(v)])}
+    return out
+
+
+def norm_key(key: str, dataset: int) -> str:
+    """Normalizer key of one dataset's statistics in a per-dataset mixture: dataset 0 (the first
+    ``--data``, whose action space a deployed policy acts in) keeps the plain key, others ``key@k``."""
+    return key if dataset == 0 else f"{key}@{dataset}"
+
+
+def per_dataset_stats(data: EncodedData, frames: np.ndarray, grippers: list[dict | None] | None = None) -> dict:
+    """``action_stats`` of each dataset's own training frames, under ``norm_key`` names.
+
+    ``grippers`` (one per dataset, or None: {"index", "open", "closed"}, a mixture file's gripper
+    convention) set that action dimension's min/max statistics to (closed, open), so min-max
+    normalisation maps every dataset's open gripper to +1 and closed to -1, and the deployed policy's
+    unnormalisation gives the first dataset's own values back."""
+    owner = data.dataset[frames]
+    if not (owner == 0).any():
+        raise ValueError(f"the first dataset ({data.roots[0]}) has no training frames; it sets the deployed action space")
+    out = {}
+    for k in np.unique(owner):
+        stats = action_stats(data, frames[owner == k])
+        spec = (grippers or [None] * len(data.roots))[int(k)]
+        if spec:
+            i, width = int(spec["index"]), stats[ACTION_KEY]["min"].shape[0]
+            if not -width <= i < width or float(spec["open"]) == float(spec["closed"]):
+                raise ValueError(f"{data.roots[k]}: gripper {spec} needs an action index in [0, {width}) and "
+                                 "different open and closed values")
+            stats[ACTION_KEY]["min"][i], stats[ACTION_KEY]["max"][i] = float(spec["closed"]), float(spec["open"])
+        out |= {norm_key(key, int(k)): st for key, st in stats.items()}
+    return out
+
+
+def normalize_by_dataset(normalizer: Normalizer, key: str, x: torch.Tensor, owner: np.ndarray,
+                         inverse: bool = False) -> torch.Tensor:
+    """(Un)normalise each row of ``x`` with its dataset's statistics when the Normalizer holds
+    per-dataset ones (``key@k``), else with the shared ``key``."""
+    fn = normalizer.unnormalize if inverse else normalizer.normalize
+    if not any(k.startswith(key + "@") for k in normalizer.modes):
+        return fn(key, x)
+    out = torch.empty_like(x)
+    for k in np.unique(owner):
+        m = torch.from_numpy(np.asarray(owner) == k)
+        out[m] = fn(norm_key(key, int(k)), x[m])
+    return out

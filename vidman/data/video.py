@@ -4,14 +4,13 @@ LeRobot v3.0 stores many episodes back to back in one mp4 per camera; a frame of
 time ``t`` (seconds from the episode start) lives at ``from_timestamp[e] + t`` in that file.
 Frame conversion to RGB runs single-threaded (``threads=1``): swscale's automatic thread pool
 survives in a cached context, and a DataLoader worker forked after the parent converted a frame
-deadlocks on it. Decoding seeks to the keyframe at or before the first wanted time and decodes forward only as far
-as the last wanted time, so a short GOP (the writer's default is 10) keeps window reads cheap.
+deadlocks on it. Decoding a range seeks to the keyframe at or before its start and decodes forward
+(``iter_decode``), so a short GOP (the writer's default is 10) keeps episode reads cheap.
 """
 
 from __future__ import annotations
 
 import os
-from collections import OrderedDict
 from fractions import Fraction
 from pathlib import Path
 
@@ -120,83 +119,6 @@ def _open(path: str | Path):
         c.close()
         raise VideoError(f"video file {path} has no video stream")
     return c
-
-
-class VideoReader:
-    """Decode frames at given times from one mp4, keeping the container and a small frame cache open.
-
-    Consecutive requests that move forward within a few frames continue decoding instead of seeking
-    again, and frames decoded for one request are reused by the next (neighbouring windows share them).
-    """
-
-    def __init__(self, path: str | Path, cache_frames: int = 64, threads: int = 1):
-        self.path = Path(path)
-        self._c = _open(path)
-        self._s = self._c.streams.video[0]
-        self._s.thread_count = threads
-        self._tb = float(self._s.time_base)
-        rate = self._s.average_rate or self._s.base_rate
-        self.fps = float(rate) if rate else None
-        self._iter = None  # current forward decoder, or None after a seek is needed
-        self._last_time = -np.inf  # time of the last decoded frame
-        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()  # pts -> (H, W, 3) uint8
-        self._cache_size = cache_frames
-
-    def close(self) -> None:
-        self._c.close()
-
-    def read(self, times: list[float] | np.ndarray, tolerance_s: float = 1e-4) -> np.ndarray:
-        """Frames nearest to ``times`` (seconds), uint8 (K, H, W, 3); each must be within tolerance_s."""
-        times = np.asarray(times, dtype=np.float64)
-        want = {self._key(t): t for t in times}
-        found = {k: self._cache[k] for k in want if k in self._cache}
-        for k in found:
-            self._cache.move_to_end(k)
-        missing = sorted(t for k, t in want.items() if k not in found)
-        if missing:
-            self._decode_until(missing, found, tolerance_s)
-        return np.stack([found[self._key(t)] for t in times])
-
-    def _key(self, t: float) -> int:
-        return int(round(t / self._tb))
-
-    def _decode_until(self, missing: list[float], found: dict, tolerance_s: float) -> None:
-        first, last = missing[0], missing[-1]
-        gap = (first - self._last_time) * (self.fps or 30.0)
-        if self._iter is None or not (0 < gap <= 12):  # behind us, or far ahead: seek
-            self._c.seek(max(0, int(first / self._tb)), stream=self._s, backward=True, any_frame=False)
-            self._iter = self._c.decode(self._s)
-            self._last_time = -np.inf
-        pending = {self._key(t): t for t in missing}
-        try:
-            for frame in self._iter:
-                t = float(frame.pts * self._s.time_base)
-                self._last_time = t
-                k = self._key(t)
-                if k in pending or (t >= first - tolerance_s and t <= last + tolerance_s):
-                    img = frame.to_ndarray(format="rgb24", threads=1)
-                    self._remember(k, img)
-                    for pk, pt in list(pending.items()):
-                        if abs(pt - t) <= tolerance_s:
-                            found[pk] = img
-                            del pending[pk]
-                if not pending or t > last + tolerance_s:
-                    break
-        except av.error.FFmpegError as e:
-            self._iter = None
-            raise VideoError(f"cannot decode {self.path} near t={first:.4f}s: {e}") from e
-        if pending:
-            self._iter = None
-            raise VideoError(
-                f"video {self.path} has no frame within tolerance_s={tolerance_s} of "
-                f"t={sorted(pending.values())} (last decoded frame t={self._last_time:.4f}s)"
-            )
-
-    def _remember(self, k: int, img: np.ndarray) -> None:
-        self._cache[k] = img
-        self._cache.move_to_end(k)
-        while len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
 
 
 def iter_decode(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, threads: int = 2):

@@ -1,14 +1,26 @@
-"""Window index arithmetic: which frames and actions one training sample needs.
+"""Windows: which frames and actions one sample needs, and the batches training and evaluation gather.
 
 A window around a *current* frame ``i`` of an episode holds the frames at ``i + offset`` for each
 offset of a :class:`vidman.config.WindowConfig`. Offsets that fall outside the episode are clamped
 to its first/last frame and flagged as padding, exactly as lerobot's ``delta_timestamps`` do.
-Everything here is vectorised over a batch of current frames.
+Everything here is vectorised over a batch of current frames. ``WindowSource`` gathers the windows
+of pre-encoded data (``data.latents.EncodedData``) as one batch; it is the one window
+implementation of stage 1, stage 2 and offline evaluation (the BC baseline gathers pixels through
+the same ``window_indices``).
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+import torch
+
+from vidman.config import WindowConfig
+from vidman.data.normalize import ACTION_KEY, STATE_KEY, Normalizer, normalize_by_dataset
+
+if TYPE_CHECKING:
+    from vidman.data.latents import EncodedData
 
 
 def window_indices(
@@ -40,3 +52,67 @@ def episode_bounds(episode_lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     starts = ends - lengths
     ep = np.repeat(np.arange(len(lengths)), lengths)
     return ep, starts[ep], ends[ep]
+
+
+class WindowSource:
+    """Training windows over pre-encoded data: ``batch(idx)`` is one gather (see trainer.BatchSource).
+
+    ``weights`` (one per dataset of ``data``): each sample comes from dataset k with probability
+    ``weights[k] / sum(weights)``, whatever the datasets' sizes, and from a uniform frame within it:
+    ``sample_weights`` gives each position ``weights[k] / frames of k``, and the trainer draws a step's
+    batch from them as a pure function of seed and step (deterministic, resumable). Without weights
+    every frame is equally likely (the datasets' sizes weigh them)."""
+
+    def __init__(self, data: EncodedData, window: WindowConfig, frames: np.ndarray | None = None,
+                 normalizer: Normalizer | None = None, with_actions: bool = True, wrist_history: bool = False,
+                 weights: list[float] | None = None):
+        self.data, self.window, self.normalizer, self.with_actions = data, window, normalizer, with_actions
+        self.wrist_history = wrist_history  # wrist latents of the m history frames (PolicyConfig.wrist_history)
+        self.frames = np.arange(len(data)) if frames is None else np.asarray(frames)
+        if with_actions and (data.action is None or normalizer is None):
+            raise ValueError("WindowSource(with_actions=True) needs actions in the data and a Normalizer")
+        missing = [c for c in (*window.cameras, *window.wrist_cameras) if c not in data.latents]
+        if missing:
+            raise KeyError(f"cameras {missing} were not encoded; encoded: {sorted(data.latents)}")
+        self.sample_weights = None  # (len,) relative weights of the positions, read by the trainer
+        if weights is not None:
+            w = np.asarray(weights, dtype=np.float64)
+            if len(w) != len(data.roots) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+                raise ValueError(f"weights {list(weights)} must be {len(data.roots)} non-negative numbers, one per "
+                                 f"dataset ({data.roots}), not all zero")
+            owner = data.dataset[self.frames]
+            count = np.bincount(owner, minlength=len(w))
+            empty = [data.roots[k] for k in range(len(w)) if w[k] > 0 and not count[k]]
+            if empty:
+                raise ValueError(f"datasets {empty} have weight but no training frames")
+            self.sample_weights = w[owner] / count[owner]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def batch(self, idx: np.ndarray) -> dict:
+        d, w = self.data, self.window
+        cur = self.frames[np.asarray(idx)]
+        fidx, fpad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.frame_offsets)  # (B, m+n)
+        fidx_t = torch.as_tensor(fidx)
+        video = torch.cat([d.latents[c][fidx_t].float() for c in w.cameras], dim=1)  # (B, cams*(m+n), C, h, w)
+        task = d.task[torch.as_tensor(cur)]
+        out = {
+            "video": video.permute(0, 2, 1, 3, 4).contiguous(),  # (B, C, T, h, w)
+            "video_is_pad": torch.as_tensor(np.tile(fpad, (1, len(w.cameras)))),  # (B, T)
+            "text": d.text[task],  # (B, L, D)
+            "text_mask": d.text_mask[task],  # (B, L)
+        }
+        if w.wrist_cameras and self.wrist_history:
+            hist = fidx_t[:, : w.history]  # (B, m) the history frames, oldest first
+            out["wrist"] = torch.cat([d.latents[c][hist].float() for c in w.wrist_cameras], 1)  # (B, Nw*m, C, h, w)
+        elif w.wrist_cameras:
+            out["wrist"] = torch.stack([d.latents[c][torch.as_tensor(cur)].float() for c in w.wrist_cameras], 1)  # (B, Nw, C, h, w)
+        if self.with_actions:
+            aidx, apad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.action_offsets)  # (B, h)
+            owner = d.dataset[cur]  # each sample's dataset: a mixture may normalise each with its own stats
+            out["action"] = normalize_by_dataset(self.normalizer, ACTION_KEY, d.action[torch.as_tensor(aidx)], owner)  # (B, h, A)
+            out["action_is_pad"] = torch.as_tensor(apad)
+            state = d.state[torch.as_tensor(cur)]  # (B, D); (B, 0) without proprioception
+            out["state"] = normalize_by_dataset(self.normalizer, STATE_KEY, state, owner) if d.has_state else state
+        return out

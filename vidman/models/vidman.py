@@ -317,8 +317,7 @@ class VidManPolicy:
 
     # -- observation encoding -------------------------------------------------------------------
     def _encode(self, frames: np.ndarray) -> torch.Tensor:
-        from vidman.training.data import resize_frames
-
+        from vidman.data.frames import resize_frames
         x = torch.as_tensor(np.ascontiguousarray(frames))[None]  # (1, H, W, 3) uint8
         with torch.inference_mode():
             return self.tokenizer.encode(resize_frames(x, self.cfg.image_size).to(self.device))[0]  # (C, h, w)

@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vidman.data.frames import resize_frames
+from vidman.data.latents import encode_datasets
 from vidman.data.lerobot import LeRobotMeta, decode_frames, iter_frames
+from vidman.data.normalize import normalize_by_dataset
+from vidman.data.windows import WindowSource
 from vidman.io import save_json
-from vidman.training.data import WindowSource, encode_datasets, normalize_by_dataset, resize_frames
-
-
 def _run_json(run_dir: str | Path) -> dict:
     path = Path(run_dir) / "run.json"
     if not path.exists():

@@ -26,14 +26,15 @@ from safetensors.torch import save_file
 from torch import nn
 
 from vidman.config import WindowConfig, from_dict, to_dict
+from vidman.data.frames import resize_frames
+from vidman.data.latents import EncodedData, encode_datasets, split_episodes
 from vidman.data.lerobot import LeRobotMeta, decode_frames
-from vidman.data.normalize import Normalizer, require_finite
+from vidman.data.normalize import Normalizer, action_stats, require_finite
 from vidman.data.windows import window_indices
+from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
 from vidman.models.bc import BC_PRESETS, BCConfig, BCPolicyNet
 from vidman.models.text import InstructionCache
 from vidman.models.vidman import History, policy_state
-from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
-from vidman.training.data import EncodedData, action_stats, encode_datasets, resize_frames, split_episodes
 from vidman.training.trainer import TrainConfig, positive_or, train
 
 PROBE_STEPS = 20  # steps timed to turn a seconds budget into a step count

@@ -17,11 +17,12 @@ import torch
 from safetensors.torch import save_file
 
 from vidman.config import WindowConfig, from_dict, to_dict
+from vidman.data.latents import encode_datasets, split_episodes
+from vidman.data.normalize import Normalizer, action_stats, per_dataset_stats
+from vidman.data.windows import WindowSource
 from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
-from vidman.data.normalize import Normalizer
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
-from vidman.training.data import WindowSource, action_stats, encode_datasets, per_dataset_stats, split_episodes
 from vidman.training.presets import run_preset
 from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first, positive_or,
                                      refuse_other_settings, train, wait_for_everyone)

@@ -103,7 +103,7 @@ class BatchSource(Protocol):
     """In-memory data: ``len`` sampleable positions and a vectorised gather.
 
     A source may also have ``sample_weights``: (len,) relative sampling weights of its positions
-    (a weighted mixture, e.g. ``MixtureDataset.item_weights()``); without it positions are uniform."""
+    (a weighted mixture: ``data.windows.WindowSource(weights=...)``); without it positions are uniform."""
 
     def __len__(self) -> int: ...
 

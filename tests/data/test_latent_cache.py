@@ -12,8 +12,7 @@ import torch
 
 from vidman.data.lerobot import DatasetError, LeRobotMeta, LeRobotWriter
 from vidman.models.vae import FrameTokenizer, VAEConfig
-from vidman.training.data import encode_camera
-
+from vidman.data.latents import encode_camera
 from tests.helpers.lerobot_fixtures import TINY_FEATURES, TINY_FPS, TINY_LENGTHS, TINY_TASKS, tiny_episode
 
 VIDEO = "videos/observation.images.corner/chunk-000/file-000.mp4"
@@ -97,8 +96,8 @@ def test_an_interrupted_encode_continues_after_its_last_chunk(tmp_path, tok, mon
 
 def test_float16_latents_halve_the_cache_and_batches_stay_float32(tmp_path, tok):
     from vidman.config import WindowConfig
-    from vidman.training.data import WindowSource, encode_datasets
-
+    from vidman.data.latents import encode_datasets
+    from vidman.data.windows import WindowSource
     class Text:
         def encode(self, texts):
             return torch.zeros(len(texts), 1, 8), torch.ones(len(texts), 1, dtype=torch.bool)
@@ -143,7 +142,7 @@ def test_concurrent_encodes_of_one_camera_write_it_once(tmp_path, tok, monkeypat
 
 
 def test_unchanged_files_are_not_read_again_to_key_the_cache(tmp_path, tok, monkeypatch):
-    import vidman.training.data as data_mod
+    import vidman.data.latents as data_mod
 
     a = _write(tmp_path / "a")
     encode_camera(LeRobotMeta.load(a), "corner", tok, 16)
@@ -162,7 +161,7 @@ def test_unreadable_leftovers_of_an_encode_start_it_again(tmp_path, tok, monkeyp
     a = _write(tmp_path / "a")
     whole = encode_camera(LeRobotMeta.load(a), "corner", tok, 16, chunk=16).clone()
     monkeypatch.setenv("VIDMAN_CACHE", str(tmp_path / "fresh"))
-    import vidman.training.data as data_mod
+    import vidman.data.latents as data_mod
 
     root = data_mod.cache_root() / "latents" / data_mod.camera_fingerprint(LeRobotMeta.load(a), "observation.images.corner")
     entry = root / tok.identity / "16-float32"

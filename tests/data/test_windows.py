@@ -3,10 +3,9 @@ import numpy as np
 import torch
 
 from vidman.config import WindowConfig
+from vidman.data.latents import EncodedData
 from vidman.data.normalize import Normalizer
-from vidman.training.data import EncodedData, WindowSource
-
-
+from vidman.data.windows import WindowSource
 def _data(frames=30, episode=15):
     ends = np.cumsum(np.full(frames // episode, episode))
     ep = np.repeat(np.arange(frames // episode), episode)

@@ -1,0 +1,339 @@
+"""Pre-encoded data: VAE latents and text embeddings computed once, windows gathered per step.
+
+Training never runs the VAE encoder or the text encoder: every camera frame of a dataset is encoded
+once and cached on disk under ``$VIDMAN_CACHE`` (default ``~/.cache/vidman``), keyed by the content
+identity of the camera's files (``camera_fingerprint``), the VAE's identity and the image size; the
+cache holds one latent per frame in the dataset's global frame order. Cameras are named by full
+feature key or short name (``LeRobotMeta.camera_key``), stored as ``video`` or ``image`` features.
+Encoding goes episode by episode into an on-disk ``.npy`` and resumes after an interruption; a batch
+is one vectorised gather (``data.windows.WindowSource``) over the memory-mapped latents, so neither
+encoding nor training holds a dataset's latents or frames in memory. The tokenizer and the text
+encoder are duck-typed (``encode``, ``identity``): data never imports models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vidman.data.frames import resize_frames
+from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, iter_frames, read_columns
+from vidman.data.normalize import ACTION_KEY, STATE_KEY
+from vidman.data.windows import episode_bounds
+from vidman.io import atomic_write_text, save_json
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("VIDMAN_CACHE", Path.home() / ".cache" / "vidman"))
+
+
+def file_identity(path: Path, edge: int = 1 << 20) -> str:
+    """Content identity of a file: size, mtime and a hash of its first and last MB (cheap on GB videos)."""
+    try:
+        st = path.stat()
+        with open(path, "rb") as f:
+            h = hashlib.sha256(f.read(edge))
+            if st.st_size > edge:
+                f.seek(max(edge, st.st_size - edge))
+                h.update(f.read(edge))
+    except FileNotFoundError:
+        raise DatasetError(f"missing file {path}") from None
+    return f"{st.st_size}:{st.st_mtime_ns}:{h.hexdigest()[:16]}"
+
+
+def file_identities(paths: list[Path], memo_path: Path) -> list[str]:
+    """``file_identity`` of each file, re-read only when its (size, mtime, ctime, inode) changed since
+    the last call: writing to or replacing a file changes them (ctime cannot be set back), so a start
+    over a dataset of 60k per-episode videos stats them instead of reading 2 MB of each."""
+    try:
+        memo = json.loads(memo_path.read_text()) if memo_path.exists() else {}
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        memo = {}
+    out, changed = [], False
+    for p in paths:
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            raise DatasetError(f"missing file {p}") from None
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+        rec = memo.get(str(p))
+        if rec is None or rec[0] != stamp:
+            memo[str(p)], changed = (rec := [stamp, file_identity(p)]), True
+        out.append(rec[1])
+    if changed:
+        memo_path.parent.mkdir(parents=True, exist_ok=True)
+        save_json(memo_path, memo)  # several runs or threads may key the same files at once
+    return out
+
+
+def camera_fingerprint(meta: LeRobotMeta, key: str) -> str:
+    """Identity of the frames of one camera: the metadata that places them (info.json, the episodes'
+    index and time spans) and the content identity of every file they are decoded from. A replaced,
+    re-encoded or touched file gives a new key; a missing one is an error naming it."""
+    h = hashlib.sha256(key.encode())
+    h.update((Path(meta.root) / "meta" / "info.json").read_bytes())
+    cols = ("length", "dataset_from_index", "dataset_to_index", f"videos/{key}/from_timestamp", f"videos/{key}/to_timestamp")
+    h.update(json.dumps([[ep.get(c) for c in cols] for ep in meta.episodes]).encode())
+    files = camera_files(meta, key)
+    memo = cache_root() / "file_ids" / (hashlib.sha256(str(Path(meta.root).resolve()).encode()).hexdigest()[:16] + ".json")
+    for f, ident in zip(files, file_identities(files, memo)):
+        h.update(f"{f.relative_to(meta.root)}={ident}".encode())
+    return h.hexdigest()[:16]
+
+
+LATENT_DTYPES = {"float32": torch.float32, "float16": torch.float16}
+
+
+def _open_latents(path: Path) -> torch.Tensor:
+    """A latent file memory-mapped, not read: pages load when a batch touches them (copy-on-write, never written)."""
+    return torch.from_numpy(np.load(path, mmap_mode="c"))
+
+
+def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, chunk: int = 256,
+                  dtype: str = "float32") -> torch.Tensor:
+    """Latents (N, C, h, w) of every frame of ``camera`` (full key or short name; video or image feature),
+    cached per (frames' content identity, VAE, image size, dtype) and returned memory-mapped.
+
+    Frames are decoded episode by episode and encoded ``chunk`` at a time in global frame order (the
+    same batches whatever the episode lengths), so memory holds at most one episode and one chunk of
+    frames. Each chunk is written straight into an on-disk ``.npy`` and its count recorded; an
+    interrupted encode continues after the last recorded chunk. ``dtype`` "float16" halves the cache;
+    the default float32 keeps the latents the recorded results were trained on."""
+    key = meta.camera_key(camera)
+    if dtype not in LATENT_DTYPES:
+        raise ValueError(f"latent dtype must be one of {sorted(LATENT_DTYPES)}, got {dtype!r}")
+    root = cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / f"{image_size}-{dtype}"
+    final = root / "latents.npy"
+    if final.exists():
+        return _open_latents(final)
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / "lock", "w") as lock:  # one writer: concurrent runs (or ranks) wait, then read its file
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not final.exists():
+            _encode_into(meta, key, tokenizer, image_size, chunk, dtype, root)
+    return _open_latents(final)
+
+
+def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk: int, dtype: str, root: Path) -> None:
+    final, partial, progress = root / "latents.npy", root / "latents.partial.npy", root / "progress.json"
+    lengths = np.array([ep["length"] for ep in meta.episodes])
+    starts, total = np.r_[0, np.cumsum(lengths)[:-1]], int(lengths.sum())
+    done, out = 0, None
+    if partial.exists() and progress.exists():
+        try:
+            saved = json.loads(progress.read_text())
+            if saved.get("chunk") == chunk:
+                out = np.lib.format.open_memmap(partial, mode="r+")
+                if out.shape[0] != total or not 0 <= int(saved["frames"]) <= total:
+                    raise ValueError(f"{partial} holds {out.shape[0]} frames, the dataset {total}")
+                done = int(saved["frames"])
+        except (ValueError, KeyError, OSError, json.JSONDecodeError):  # unreadable leftovers: start again
+            done, out = 0, None
+    first = int(np.searchsorted(starts, done, side="right") - 1)  # episode holding frame `done`
+    skip = done - int(starts[first])  # its frames already encoded
+
+    def write(z: torch.Tensor) -> None:
+        nonlocal out, done
+        z = z.to(LATENT_DTYPES[dtype]).numpy()
+        if out is None:
+            out = np.lib.format.open_memmap(partial, mode="w+", dtype=z.dtype, shape=(total, *z.shape[1:]))
+        out[done : done + len(z)] = z
+        out.flush()
+        done += len(z)
+        atomic_write_text(progress, json.dumps({"frames": done, "chunk": chunk}))  # recorded only once its latents are on disk
+
+    pending, held = [], 0
+    with torch.inference_mode():
+        for ep, frames in iter_frames(meta, key, list(range(first, len(lengths))) if done < total else []):
+            pending.append(torch.from_numpy(frames[skip:] if ep == first else frames))  # (T, H, W, 3) uint8
+            held += len(pending[-1])
+            while held >= chunk:
+                buf = torch.cat(pending)
+                write(tokenizer.encode(resize_frames(buf[:chunk], image_size)).float().cpu())
+                pending, held = [buf[chunk:]], held - chunk
+        if held:
+            write(tokenizer.encode(resize_frames(torch.cat(pending), image_size)).float().cpu())
+    del out
+    os.replace(partial, final)
+    progress.unlink()
+
+
+class ConcatLatents:
+    """Several datasets' memory-mapped latents as one (N, C, h, w) sequence, indexed without copying
+    them all into memory (``torch.cat`` would)."""
+
+    def __init__(self, parts: list[torch.Tensor]):
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self), *self.parts[0].shape[1:])
+
+    def __getitem__(self, idx) -> torch.Tensor:
+        idx = torch.as_tensor(idx)
+        flat = idx.reshape(-1)
+        part = np.searchsorted(self.offsets, flat.numpy(), side="right") - 1
+        out = torch.empty((len(flat), *self.shape[1:]), dtype=self.parts[0].dtype)
+        for k in np.unique(part):
+            m = torch.from_numpy(part == k)
+            out[m] = self.parts[k][flat[m] - int(self.offsets[k])]
+        return out.reshape(*idx.shape, *self.shape[1:])
+
+
+@dataclass
+class EncodedData:
+    """Frames of one or more datasets, concatenated in global order, with everything pre-encoded."""
+
+    latents: dict[str, torch.Tensor | ConcatLatents]  # camera -> (N, C, h, w), memory-mapped
+    state: torch.Tensor | None  # (N, D) raw proprioception; (N, 0) when the data has none; None for video-only
+    action: torch.Tensor | None  # (N, A) raw actions, None for video-only data
+    task: torch.Tensor  # (N,) index into ``tasks`` / ``text``
+    episode: np.ndarray  # (N,) global episode number (unique across datasets)
+    ep_from: np.ndarray  # (N,) first global frame of the frame's episode
+    ep_to: np.ndarray  # (N,) one past its last frame
+    tasks: list[str]  # instruction text per task index
+    text: torch.Tensor  # (num_tasks, L, D) text-encoder output
+    text_mask: torch.Tensor  # (num_tasks, L) bool
+    fps: float
+    frame_sizes: dict[str, tuple[int, int]] = dataclasses.field(default_factory=dict)  # camera -> stored (H, W)
+    dataset: np.ndarray | None = None  # (N,) index into ``roots`` of each frame's dataset
+    roots: list[str] = dataclasses.field(default_factory=list)  # the datasets, in order
+
+    def __post_init__(self) -> None:
+        if self.dataset is None:  # one dataset
+            self.dataset = np.zeros(len(self.task), dtype=np.int64)
+            self.roots = self.roots or [""]
+
+    def __len__(self) -> int:
+        return len(self.task)
+
+    @property
+    def has_state(self) -> bool:
+        """Whether the data carries proprioception (``observation.state``); without it stage 2 runs without proprio."""
+        return self.state is not None and self.state.shape[1] > 0
+
+    def frames_of(self, episodes: np.ndarray) -> np.ndarray:
+        """Global frame indices belonging to the given global episodes."""
+        return np.flatnonzero(np.isin(self.episode, episodes))
+
+
+def _vector_key(meta: LeRobotMeta, key: str) -> int:
+    """Width of a 1-D vector feature, or a DatasetError naming the file and the key."""
+    info = meta.root / "meta" / "info.json"
+    if key not in meta.features:
+        raise DatasetError(f"{info}: no feature {key!r}; features: {sorted(meta.features)}")
+    ft = meta.features[key]
+    if ft["dtype"] in ("video", "image", "string") or len(ft["shape"]) != 1:
+        raise DatasetError(f"{info}: {key!r} must be a 1-D numeric vector, got dtype {ft['dtype']!r} shape {ft['shape']}")
+    return int(ft["shape"][0])
+
+
+def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, with_actions: bool = True,
+                    latent_dtype: str = "float32", camera_maps: list[dict[str, str]] | None = None) -> EncodedData:
+    """Load and pre-encode every frame of ``roots`` for ``cameras`` (full keys or short names, video or
+    image features) and the instructions. With actions, ``observation.state`` is optional: a run's
+    datasets either all have it (same width) or none does (``EncodedData.has_state`` False).
+
+    All datasets of one run share one fps, since the window's interval ``s`` counts dataset frames.
+    ``camera_maps`` (one per dataset, from a mixture file) name each dataset's camera for a camera
+    role of ``cameras`` ({"primary": "observation.images.top"}); a role a map leaves out is looked up
+    by its own name."""
+    if camera_maps is not None and len(camera_maps) != len(roots):
+        raise ValueError(f"{len(camera_maps)} camera maps for {len(roots)} datasets")
+    lat: dict[str, list] = {c: [] for c in cameras}
+    states, actions, tasks_col, episodes, lengths, owners = [], [], [], [], [], []
+    tasks: list[str] = []
+    sizes: dict[str, tuple[int, int]] = {}
+    # every dataset is checked (fps, cameras, widths) before any is encoded: a bad one fails at once
+    metas = [LeRobotMeta.load(root) for root in roots]
+    first, fps = roots[0], metas[0].fps
+    names = camera_maps or [{}] * len(roots)
+    dims = None
+    for root, meta, nm in zip(roots, metas, names):
+        if meta.fps != fps:
+            raise ValueError(f"{root}: fps {meta.fps} differs from {fps} of {first}; one run trains on one fps, "
+                             f"because the window's interval s counts dataset frames (resample, or train them apart)")
+        for c in cameras:
+            meta.camera_key(nm.get(c, c))
+        if with_actions:
+            d = (_vector_key(meta, STATE_KEY) if STATE_KEY in meta.features else 0, _vector_key(meta, ACTION_KEY))
+            if dims is not None and d != dims:
+                raise ValueError(f"{root}: (state, action) widths {d} differ from {dims} of {first}; one run trains "
+                                 f"one state and action space (state 0 = no observation.state)")
+            dims = d
+    ep_offset = 0
+    for i, (root, meta) in enumerate(zip(roots, metas)):
+        for c in cameras:
+            key = meta.camera_key(names[i].get(c, c))
+            sizes.setdefault(c, meta.image_size(key))
+            lat[c].append(encode_camera(meta, key, tokenizer, image_size, dtype=latent_dtype))
+        keys = ["task_index", "episode_index"]
+        if with_actions:
+            keys += [ACTION_KEY] + ([STATE_KEY] if dims[0] else [])
+        cols = read_columns(meta, keys)
+        for t in meta.tasks:  # one task table across datasets, keyed by instruction text
+            if t not in tasks:
+                tasks.append(t)
+        tasks_col.append(np.asarray([tasks.index(t) for t in meta.tasks])[cols["task_index"]])
+        ep = np.asarray(cols["episode_index"])  # frames are stored episode after episode
+        starts = np.r_[0, np.flatnonzero(np.diff(ep)) + 1]
+        lens = np.diff(np.r_[starts, len(ep)])
+        episodes.append(np.repeat(np.arange(len(lens)) + ep_offset, lens))
+        owners.append(np.full(len(ep), i))
+        lengths.extend(lens.tolist())
+        ep_offset += len(lens)
+        if with_actions:
+            action = torch.as_tensor(np.asarray(cols[ACTION_KEY]), dtype=torch.float32).reshape(len(ep), -1)
+            actions.append(action)
+            states.append(torch.as_tensor(np.asarray(cols[STATE_KEY]), dtype=torch.float32).reshape(len(ep), -1)
+                          if dims[0] else torch.zeros(len(ep), 0))
+    _, ep_from, ep_to = episode_bounds(np.asarray(lengths))
+    text, mask = text_encoder.encode(tasks)
+    return EncodedData(
+        latents={c: v[0] if len(v) == 1 else ConcatLatents(v) for c, v in lat.items()},
+        state=torch.cat(states) if with_actions else None,
+        action=torch.cat(actions) if with_actions else None,
+        task=torch.as_tensor(np.concatenate(tasks_col), dtype=torch.long),
+        episode=np.concatenate(episodes),
+        ep_from=ep_from,
+        ep_to=ep_to,
+        tasks=tasks,
+        text=text.float().cpu(),
+        text_mask=mask.cpu(),
+        fps=float(fps),
+        frame_sizes=sizes,
+        dataset=np.concatenate(owners),
+        roots=[str(r) for r in roots],
+    )
+
+
+def split_episodes(data: EncodedData, val_every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Hold out every ``val_every``-th episode of each task, and at least one of every task with two or
+    more episodes (0 = none). Returns (train, val) global episode ids."""
+    eps, starts = np.unique(data.episode, return_index=True)  # one pass, not a scan per episode
+    if val_every <= 0:
+        return eps, eps[:0]
+    first = dict(zip(eps.tolist(), starts.tolist()))
+    val, count, last = [], {}, {}
+    for e in eps:
+        t = int(data.task[first[e]])
+        count[t] = count.get(t, 0) + 1
+        last[t] = e
+        if count[t] % val_every == 0:
+            val.append(e)
+    held = {int(data.task[first[e]]) for e in val}
+    val += [last[t] for t in count if t not in held and count[t] >= 2]  # every task keeps a held-out episode
+    val = np.asarray(sorted(val), dtype=eps.dtype)
+    return np.setdiff1d(eps, val), val
