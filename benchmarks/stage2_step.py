@@ -31,7 +31,10 @@ def _synthetic_data(latent: tuple[int, int, int], text: tuple[int, int], frames:
     import torch
 
     from vidman.data.normalize import Normalizer
-    from vidman.data.latents import EncodedData
+    try:
+        from vidman.data.latents import EncodedData
+    except ImportError:  # a baseline commit from before the data path moved to vidman/data
+        from vidman.training.data import EncodedData
     ends = np.cumsum(np.full(frames // episode, episode))
     ep = np.repeat(np.arange(frames // episode), episode)
     g = torch.Generator().manual_seed(0)
@@ -65,7 +68,10 @@ def worker(steps: int, batch_size: int, out: str) -> None:
     from vidman.config import WindowConfig
     from vidman.models.vidman import VidManNet
     from vidman.training import stages
-    from vidman.data.windows import WindowSource
+    try:
+        from vidman.data.windows import WindowSource
+    except ImportError:  # a baseline commit from before the data path moved to vidman/data
+        from vidman.training.data import WindowSource
     from vidman.training.presets import run_preset
     from vidman.training.trainer import TrainConfig, train
 
