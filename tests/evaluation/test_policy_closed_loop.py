@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from vidman.evaluation.closed_loop import evaluate_metaworld
-from vidman.models.vidman import load_policy
+from vidman.models import load_policy
 from vidman.serving.client import Client, make_client
 from vidman.serving.server import ServerThread
 from vidman.sim.metaworld import INSTRUCTIONS, MetaWorldEnv

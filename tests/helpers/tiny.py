@@ -47,3 +47,26 @@ def random_obs(seed=0, size=32, instruction="push the puck to the goal", cams=("
     rng = np.random.default_rng(seed)
     return {"images": {c: rng.integers(0, 255, (size, size, 3), dtype=np.uint8) for c in cams},
             "state": rng.normal(size=4).astype(np.float32), "instruction": instruction}
+
+
+def tiny_bc_policy(instructions=("push the puck to the goal",), cameras=("corner", "gripperPOV"), seed=0, **window_kw):
+    """An untrained but complete BCPolicy (Normalizer, pooled text cache) over 16 px frames."""
+    import numpy as np
+    import torch
+
+    from vidman.config import WindowConfig
+    from vidman.data.normalize import Normalizer
+    from vidman.models.bc import BCConfig, BCPolicy, BCPolicyNet
+
+    torch.manual_seed(seed)
+    w = WindowConfig(cameras=tuple(cameras), wrist_cameras=(), future=0, chunk=4, **window_kw)
+    cfg = BCConfig(image_size=16, cameras=len(cameras), history=w.history, channels=(4, 8), state_dim=4, text_dim=8,
+                   action_dim=4, chunk=4, hidden=16, dropout=0.0)
+    net = BCPolicyNet(cfg)
+    torch.nn.init.normal_(net.mlp[-1].weight, std=0.1)  # actions that depend visibly on the observation
+    stats = {"action": {"mean": np.zeros(4), "std": np.ones(4)},
+             "observation.state": {"mean": np.zeros(4), "std": np.ones(4)}}
+    norm = Normalizer(stats, {"action": "mean_std", "observation.state": "mean_std"})
+    g = torch.Generator().manual_seed(seed)
+    cache = {t: torch.randn(8, generator=g) for t in instructions}
+    return BCPolicy(net, norm, cache, w, seed=seed, fps=20.0)

@@ -14,7 +14,8 @@ from vidman.config import WindowConfig
 from vidman.data.latents import EncodedData
 from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import episode_bounds
-from vidman.models.bc import BC_PRESETS, BCPolicyNet
+from vidman.models import load_policy
+from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet
 from vidman.training.trainer import TrainConfig, train
 
 
@@ -61,9 +62,10 @@ def test_bc_trains_with_shared_trainer_and_policy_round_trips(tmp_path):
     res = train(obj, src, TrainConfig(steps=60, batch_size=12, lr=3e-3, ema_decay=0, progress=False, log_every=20), tmp_path / "run")
     assert res["loss"] < first / 3
     text = {t: src.text[i] for i, t in enumerate(data.tasks)}
-    pol = bcmod.BCPolicy(obj.net, norm, text, w, seed=0, fps=20.0)
+    pol = BCPolicy(obj.net, norm, text, w, seed=0, fps=20.0)
     pol.save_pretrained(tmp_path / "model")
-    back = bcmod.load_bc_policy(str(tmp_path / "model"))
+    back = load_policy(str(tmp_path / "model"))
+    assert isinstance(back, BCPolicy)
     assert back.metadata["cameras"] == ["corner", "gripperPOV"] and back.metadata["n_action_steps"] == 3
     img = np.random.default_rng(0).integers(0, 255, (32, 32, 3), dtype=np.uint8)  # resized to 16 inside
     obs = {"images": {"corner": img, "gripperPOV": img}, "state": np.zeros(4, np.float32), "instruction": "b"}
@@ -78,7 +80,7 @@ def test_bc_trains_with_shared_trainer_and_policy_round_trips(tmp_path):
         back.predict_action_chunk({**obs, "instruction": "zzz"})
     (tmp_path / "model" / "config.json").write_text(json.dumps({"format": "other"}))
     with pytest.raises(ValueError, match="is not 'vidman-bc-policy/1'"):
-        bcmod.BCPolicy.from_pretrained(tmp_path / "model")
+        BCPolicy.from_pretrained(tmp_path / "model")
 
 
 def test_budget_steps():

@@ -1,4 +1,7 @@
-"""Models: STDiT backbone, VAE frame tokenizer, text encoders (+ adapter, action head, policy).
+"""Models: STDiT backbone, VAE frame tokenizer, text encoders, adapter, action head, and the policies.
+
+``load_policy(path)`` loads a saved policy of whichever class its directory records (``Policy``:
+``VidManPolicy`` or ``BCPolicy``).
 
 Names are imported lazily so ``import vidman.models`` does not pull in diffusers/transformers.
 """
@@ -13,6 +16,8 @@ _LAZY = {
     "stdit_config": "stdit", "load_opensora_checkpoint": "stdit", "LoadReport": "stdit",
     "VAEConfig": "vae", "FrameTokenizer": "vae", "build_vae": "vae", "load_vae": "vae",
     "TextConfig": "text", "TextEncoder": "text", "TextEmbeddingCache": "text",
+    "Policy": "policy", "History": "policy", "load_policy": "policy", "ActionQueue": "action_queue",
+    "VidManPolicy": "vidman", "BCPolicy": "bc",
 }
 
 

@@ -9,6 +9,8 @@ chunk (the deterministic-regression BC of e.g. RT-1/ACT without their tokenisers
 
 No pretrained vision encoder, no diffusion, no world model: whatever VidMan gains over this, it
 gains from the parts this lacks. Sized to train at a useful rate on 2 CPU cores at 64 px.
+``BCPolicy`` is the deployable policy (``vidman.models.policy.Policy``), served and evaluated
+exactly as VidMan's; its training is ``vidman.training.bc``.
 
 Batch (normalised except frames):
     frames: {camera: uint8 (B, m, 3, H, W)}, cameras in sorted name order
@@ -19,12 +21,20 @@ Batch (normalised except frames):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import torch
 from einops import rearrange
 from torch import nn
 
+from vidman.config import WindowConfig, from_dict, to_dict
+from vidman.data.frames import resize_frames
+from vidman.data.normalize import Normalizer
 from vidman.models.init import init_linears_
+from vidman.models.policy import History, Policy
+
+FORMAT = "vidman-bc-policy/1"
 
 
 @dataclass
@@ -60,6 +70,17 @@ class BCConfig:
     def feature_size(self) -> int:
         """Spatial side of the last CNN feature map."""
         return self.image_size // 2 ** len(self.channels)
+
+
+def pool_text(emb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Masked mean over tokens (sentence-transformers' pooling): (B, L, D), (B, L) -> (B, D)."""
+    w = mask.to(emb.dtype)[..., None]  # (B, L, 1)
+    return (emb * w).sum(1) / w.sum(1).clamp_min(1.0)
+
+
+def to_uint8(frames: torch.Tensor, size: int) -> torch.Tensor:
+    """uint8 (N, H, W, 3) -> uint8 (N, 3, size, size): the one resize both training and the policy use."""
+    return (resize_frames(frames, size) * 255).round().to(torch.uint8)
 
 
 BC_PRESETS = {
@@ -149,3 +170,71 @@ class BCPolicyNet(nn.Module):
     def predict(self, batch: dict) -> torch.Tensor:
         """Normalised action chunk (B, h, A) from a batch without actions; call ``eval()`` first."""
         return self(batch)
+
+
+class BCPolicy(Policy):
+    """BC network + Normalizer + pooled instruction embeddings (``Policy``)."""
+
+    policy_type = "bc"
+    FORMAT = FORMAT
+    DESCRIPTION = "BC policy"
+
+    def __init__(self, net: BCPolicyNet, normalizer: Normalizer, text_cache: dict, window: WindowConfig,
+                 text_cfg=None, device: str | torch.device = "cpu", seed: int = 0, fps: float | None = None):
+        if net.cfg.cameras != len(window.cameras) or net.cfg.history != window.history or net.cfg.chunk != window.chunk:
+            raise ValueError(f"BCConfig (cameras={net.cfg.cameras}, history={net.cfg.history}, chunk={net.cfg.chunk}) "
+                             f"disagrees with the window {window}")
+        self.window = window  # bc_window: every camera (wrist included) with m history frames, no future
+        self.cameras = self.history_cameras = window.cameras
+        self.executed_steps = min(window.interval, window.chunk)  # VidMan's receding horizon
+        super().__init__(net, normalizer, text_cache, text_cfg, device, seed, fps)
+
+    # -- text: one pooled vector per instruction ------------------------------------------------
+    @staticmethod
+    def convert_text(emb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return pool_text(emb.float().cpu(), mask.cpu())[0]  # (D_text,)
+
+    def instruction_tokens(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        emb = self.instructions.get(instruction)[None]  # the pooled embedding as a one-token "encoding"
+        return emb, torch.ones(1, dtype=torch.bool)
+
+    def _text(self, instruction: str) -> torch.Tensor:
+        return self.instructions.get(instruction).to(self.device)
+
+    # -- the model code -------------------------------------------------------------------------
+    def observation_batch(self, obs: dict, history: History) -> dict:
+        """Model batch (B=1) for one observation, updating ``history`` with its frames."""
+        steps = self.observe(obs, history)  # m stored steps, oldest first
+        frames = {}
+        for c in self.window.cameras:
+            raw = torch.as_tensor(np.stack([history.raw[s][c] for s in steps]))  # (m, H, W, 3)
+            frames[c] = to_uint8(raw, self.cfg.image_size)[None].to(self.device)  # (1, m, 3, S, S)
+        return {"frames": frames, "state": self.normalized_state(obs), "text": self._text(obs["instruction"])[None]}
+
+    def sample_chunk(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Normalised chunk (B, h, A): one deterministic regression (``generator`` is unused)."""
+        return self.net.predict(batch)
+
+    # -- persistence ----------------------------------------------------------------------------
+    def config_dict(self) -> dict:
+        return {"bc": to_dict(self.cfg), "window": to_dict(self.window)}
+
+    def text_tensors(self, names: list[str]) -> dict[str, torch.Tensor]:
+        return {"emb": torch.stack([self.text_cache[n] for n in names])}
+
+    @staticmethod
+    def text_cache_from(tensors: dict[str, torch.Tensor], names: list[str]) -> dict:
+        return {n: tensors["emb"][i] for i, n in enumerate(names)}
+
+    @staticmethod
+    def cameras_in(meta: dict) -> tuple[str, ...]:
+        return tuple(meta["window"]["cameras"])
+
+    @classmethod
+    def net_from_config(cls, meta: dict) -> BCPolicyNet:
+        return BCPolicyNet(from_dict(BCConfig, meta["bc"]))
+
+    @classmethod
+    def from_parts(cls, path: Path, meta, net, normalizer, text_cache, text_cfg, device, seed) -> "BCPolicy":
+        return cls(net, normalizer, text_cache, from_dict(WindowConfig, meta["window"]), text_cfg, device=device,
+                   seed=seed, fps=meta.get("fps"))

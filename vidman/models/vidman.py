@@ -12,30 +12,27 @@ Switches for the paper's ablations (all config fields):
     tokens before the blocks and carried through them), "cotrain" (adds the stage-1 video loss).
   * ``freeze_backbone``: train only adapters, embedders and head.
 
-Closed loop: ``select_action`` runs a receding-horizon queue over ``predict_action_chunk``; the
-VAE encodes only the current frame, and the history frames' latents are kept in a ``History``.
+Closed loop: ``VidManPolicy`` is a ``Policy`` (models/policy.py), whose ``select_action`` runs a
+receding-horizon queue over ``predict_action_chunk``; the VAE encodes only the current frame, and
+the history frames' latents are kept in the episode's ``History``.
 """
 
 from __future__ import annotations
 
-import json
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from einops import rearrange
-from safetensors.torch import save_file
 from torch import nn
 
 from vidman.config import from_dict, to_dict
-from vidman.io import atomic_dir, load_safetensors, read_model_config
-from vidman.data.normalize import Normalizer, require_finite
+from vidman.data.normalize import Normalizer
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
+from vidman.models.policy import History, Policy
 from vidman.models.stdit import STDiTBlock, modulate, spatial_pos_embed
-from vidman.models.text import InstructionCache
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_condition
 
 FORMAT = "vidman-policy/1"
@@ -215,105 +212,41 @@ class VidManNet(nn.Module):
         return [(n, p) for n, p in self.named_parameters() if p.requires_grad]
 
 
-class History:
-    """Per-episode cache of current-frame latents keyed by environment step.
+class VidManPolicy(Policy):
+    """The deployable VidMan policy: network + VAE + text embeddings + Normalizer (``Policy``)."""
 
-    Frames are stored raw and encoded once, on first use; the window's history frames at
-    ``now - j*s`` are then read from here, never re-encoded. Before the episode's first frame the
-    window clamps to it, as training windows do at episode edges. Only the frames the window can
-    still read are kept, so memory is bounded whatever steps arrive; a step lower than the previous
-    one starts a new episode (frames and sampling noise start over, as after a reset).
-    """
-
-    def __init__(self, interval: int, history: int, stride: int, seed: int = 0, device="cpu"):
-        self.interval, self.history, self.stride = interval, history, stride
-        self.seed, self.device = seed, device
-        self.encoded = 0  # frames encoded so far (a test checks history frames are not re-encoded)
-        self.episodes = 0  # episodes started by a step going backwards
-        self._start()
-
-    def _start(self) -> None:
-        # the episode's own sampling noise: the same observations give the same actions whether the
-        # policy runs in-process or behind a server with many connections
-        self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
-        self.raw: dict[int, dict[str, np.ndarray]] = {}
-        self.latents: dict[int, dict[str, torch.Tensor]] = {}
-        self.step = -1
-
-    def observe(self, images: dict[str, np.ndarray], step: int | None = None) -> None:
-        step = self.step + self.stride if step is None else int(step)
-        if step < self.step:  # the environment started over without a reset
-            self._start()
-            self.episodes += 1
-        self.step = step
-        self.raw[self.step] = images
-        oldest = self.step - self.interval * (self.history - 1)
-        older = [s for s in self.raw if s < oldest]
-        for s in older:  # keep only the newest frame older than the window (it may still be read)
-            if s != max(older):
-                self.raw.pop(s)
-                self.latents.pop(s, None)
-
-    def steps(self) -> list[int]:
-        """Stored steps used for the m history frames, oldest first (nearest stored step <= target)."""
-        known = sorted(self.raw)
-        out = []
-        for j in range(self.history - 1, -1, -1):
-            target = self.step - j * self.interval
-            le = [s for s in known if s <= target]
-            out.append(le[-1] if le else known[0])
-        return out
-
-
-def policy_state(state) -> np.ndarray:
-    """An observation's state as the float32 (D,) the network takes; values float32 cannot hold are an error
-    (a float64 1e300 would otherwise become inf, and NaN actions)."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        out = np.asarray(state, dtype=np.float32)
-    return require_finite("state (as float32)", out, f"got {np.asarray(state).dtype} {state}")
-
-
-class VidManPolicy:
-    """The deployable policy: network + VAE + text embeddings + Normalizer, self-describing on disk."""
+    policy_type = "vidman"
+    FORMAT = FORMAT
+    DESCRIPTION = "vidman policy"
 
     def __init__(self, net: VidManNet, tokenizer, normalizer: Normalizer, text_cache: dict, text_cfg=None,
-                 device: str | torch.device = "cpu", seed: int = 0):
-        self.net = net.eval().to(device)
-        self.cfg = net.cfg
+                 device: str | torch.device = "cpu", seed: int = 0, fps: float | None = None):
+        cfg = net.cfg
+        w = self.window = cfg.world.window
+        self.executed_steps = cfg.executed_steps
+        self.temporal_ensemble = cfg.temporal_ensemble
+        self.cameras = (*w.cameras, *w.wrist_cameras)
+        self.history_cameras = self.cameras if cfg.wrist_history else w.cameras  # the frames read again later
         self.tokenizer = tokenizer.to(device) if hasattr(tokenizer, "to") else tokenizer
-        self.normalizer = normalizer
-        self.text_cache = text_cache  # the training instructions -> (emb (L, D), mask (L,))
-        self.text_cfg = text_cfg
-        self.instructions = InstructionCache(text_cache, text_cfg, lambda emb, mask: (emb[0].float().cpu(), mask[0].cpu()))
-        self.device = torch.device(device)
-        self.seed = seed
-        self.fps: float | None = None  # the training data's frame rate (metadata for robot clients)
         self.input_image_size: int | None = None  # frame size the training data had (what robots should send)
-        self.reset()
+        super().__init__(net, normalizer, text_cache, text_cfg, device, seed, fps)
 
-    # -- metadata -------------------------------------------------------------------------------
     @property
     def metadata(self) -> dict:
-        w = self.cfg.world.window
-        return {
-            "policy": "vidman", "action_dim": self.cfg.action_dim, "chunk": w.chunk,
-            "n_action_steps": self.cfg.executed_steps, "cameras": list(w.cameras) + list(w.wrist_cameras),
-            "image_size": self.input_image_size or self.cfg.image_size, "model_image_size": self.cfg.image_size,
-            "state_dim": self.cfg.state_dim, "interval": w.interval,
-            "history": w.history, "instruction": "text", "known_instructions": sorted(self.text_cache),
-            "fps": self.fps,
-        }
+        return {**super().metadata, "image_size": self.input_image_size or self.cfg.image_size,
+                "model_image_size": self.cfg.image_size}
 
-    # -- episode state --------------------------------------------------------------------------
-    def new_history(self) -> History:
-        w = self.cfg.world.window
-        return History(w.interval, w.history, self.cfg.executed_steps, self.seed, self.device)
+    # -- text -----------------------------------------------------------------------------------
+    @staticmethod
+    def convert_text(emb: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return emb[0].float().cpu(), mask[0].cpu()  # (L, D), (L,): the STDiT's caption tokens
 
-    def reset(self) -> None:
-        self.history = self.new_history()
-        self.queue: deque = deque()
-        self.ensemble: list[tuple[int, np.ndarray]] = []
-        self.t = 0
+    def instruction_tokens(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.instructions.get(instruction)
+
+    def _text(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        emb, mask = self.instructions.get(instruction)
+        return emb.to(self.device), mask.to(self.device)
 
     # -- observation encoding -------------------------------------------------------------------
     def _encode(self, frames: np.ndarray) -> torch.Tensor:
@@ -329,42 +262,18 @@ class VidManPolicy:
             history.encoded += 1
         return cached[cam]
 
-    def _text(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        emb, mask = self.instructions.get(instruction)
-        return emb.to(self.device), mask.to(self.device)
-
-    def knows_instruction(self, instruction: str) -> bool:
-        """Whether the instruction is encoded already (cheap; ``prepare_instruction`` is not)."""
-        return instruction in self.instructions
-
-    def prepare_instruction(self, instruction: str) -> None:
-        """Encode (and cache) an instruction ahead of inference; a server calls it from another thread."""
-        self.instructions.get(instruction)
-
     def observation_batch(self, obs: dict, history: History) -> dict:
         """Pre-encoded model batch (B=1) for one observation, updating ``history``."""
         w = self.cfg.world.window
         images = obs["images"]
-        for cam in (*w.cameras, *w.wrist_cameras):
-            if cam not in images:
-                raise KeyError(f"observation lacks camera {cam!r}; it has {sorted(images)}")
-        kept = (*w.cameras, *w.wrist_cameras) if self.cfg.wrist_history else w.cameras
-        history.observe({c: images[c] for c in kept}, obs.get("step"))
-        steps = history.steps()
+        steps = self.observe(obs, history)
         frames = []
         for cam in w.cameras:
             hist = [self._latent(history, s, cam) for s in steps]  # m x (C, h, w)
             frames += hist + [torch.zeros_like(hist[0])] * w.future  # future slots: replaced by noise/zeros
         video = torch.stack(frames, dim=1)[None]  # (1, C, T, h, w)
-        if self.cfg.state_dim:
-            state = torch.as_tensor(policy_state(obs["state"]), device=self.device)[None]
-            state = require_finite("state after normalisation", self.normalizer.normalize("observation.state", state),
-                                   f"state {obs['state']} is far outside the training statistics")
-        else:  # trained without proprioception: any state sent is ignored
-            state = torch.zeros(1, 0, device=self.device)
         text, mask = self._text(obs["instruction"])
-        batch = {"video": video, "state": state,
-                 "text": text[None], "text_mask": mask[None]}
+        batch = {"video": video, "state": self.normalized_state(obs), "text": text[None], "text_mask": mask[None]}
         if w.wrist_cameras and self.cfg.wrist_history:
             batch["wrist"] = torch.stack([self._latent(history, s, c) for c in w.wrist_cameras for s in steps])[None]  # (1, Nw*m, C, h, w)
         elif w.wrist_cameras:
@@ -372,91 +281,46 @@ class VidManPolicy:
         return batch
 
     # -- the policy API -------------------------------------------------------------------------
+    def sample_chunk(self, batch: dict, generator: torch.Generator | None = None, steps: int | None = None,
+                     scheduler: str = "ddim") -> torch.Tensor:
+        """Normalised chunk (B, h, A): one backbone pass, then the action head's ``steps`` denoising steps."""
+        return self.net.sample_actions(batch, generator=generator, steps=steps, scheduler=scheduler)
+
     def predict_action_chunk(self, obs: dict, history: History | None = None, steps: int | None = None,
                              scheduler: str = "ddim") -> np.ndarray:
-        """Un-normalised action chunk (h, A) for one observation (see docs/DESIGN.md)."""
+        """Un-normalised action chunk (h, A) for one observation (``Policy.predict_action_chunk``)."""
         if self.cfg.future_input == "clean":
             raise RuntimeError("future_input='clean' needs ground-truth future frames: it is an offline-only ablation")
-        history = history if history is not None else self.new_history()
-        with torch.inference_mode():
-            batch = self.observation_batch(obs, history)
-            act = self.net.sample_actions(batch, generator=history.generator, steps=steps, scheduler=scheduler)
-            act = self.normalizer.unnormalize("action", act)
-        return require_finite("actions", act[0].float().cpu().numpy(), "refusing to return them")
-
-    def select_action(self, obs: dict) -> np.ndarray:
-        """Receding horizon: predict a chunk, execute its first ``executed_steps`` actions."""
-        obs = {**obs, "step": self.t}
-        if self.cfg.temporal_ensemble > 0:
-            chunk = self.predict_action_chunk(obs, self.history)
-            self.ensemble = [(t0, c) for t0, c in self.ensemble if self.t - t0 < len(c)] + [(self.t, chunk)]
-            acts = np.stack([c[self.t - t0] for t0, c in self.ensemble])  # oldest first
-            wts = np.exp(-self.cfg.temporal_ensemble * np.arange(len(acts)))
-            self.t += 1
-            return (acts * wts[:, None]).sum(0) / wts.sum()
-        if not self.queue:
-            chunk = self.predict_action_chunk(obs, self.history)
-            self.queue.extend(chunk[: self.cfg.executed_steps])
-        else:
-            self.history.observe({c: obs["images"][c] for c in self.cfg.world.window.cameras}, self.t)
-        self.t += 1
-        return self.queue.popleft()
-
-    def state_range(self, multiple: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(low, high) of the states within ``multiple`` x the training statistics (Normalizer.bounds);
-        None without proprioception (nothing to check)."""
-        return self.normalizer.bounds("observation.state", multiple) if self.cfg.state_dim else None
-
-    def warmup(self) -> None:
-        """One dummy inference so the first real request pays no allocation cost."""
-        w = self.cfg.world.window
-        img = np.zeros((self.cfg.image_size, self.cfg.image_size, 3), np.uint8)
-        obs = {"images": {c: img for c in (*w.cameras, *w.wrist_cameras)},
-               "state": np.zeros(self.cfg.state_dim, np.float32), "instruction": next(iter(self.text_cache), "")}
-        if self.text_cache:
-            self.predict_action_chunk(obs)
-        self.reset()
+        return super().predict_action_chunk(obs, history, steps=steps, scheduler=scheduler)
 
     # -- persistence ----------------------------------------------------------------------------
-    def save_pretrained(self, out_dir: str | Path, extra: dict | None = None) -> Path:
-        """A self-describing directory: config, weights, Normalizer, VAE, text embeddings/identity."""
-        out_dir = Path(out_dir)
-        with atomic_dir(out_dir) as tmp:
-            save_file({k: v.contiguous().cpu() for k, v in self.net.state_dict().items()}, tmp / "model.safetensors")
-            self.normalizer.save(tmp / "normalizer.safetensors")
-            self.tokenizer.save_pretrained(tmp / "vae")
-            names = sorted(self.text_cache)
-            if names:
-                save_file({"emb": torch.stack([self.text_cache[n][0] for n in names]).contiguous(),
-                           "mask": torch.stack([self.text_cache[n][1] for n in names]).contiguous()}, tmp / "text_cache.safetensors")
-            meta = {"format": FORMAT, "policy": to_dict(self.cfg), "instructions": names,
-                    "text": to_dict(self.text_cfg) if self.text_cfg is not None else None, "fps": self.fps,
-                    "input_image_size": self.input_image_size, **(extra or {})}
-            (tmp / "config.json").write_text(json.dumps(meta, indent=2, default=str))
-        return out_dir
+    def config_dict(self) -> dict:
+        return {"policy": to_dict(self.cfg), "input_image_size": self.input_image_size}
+
+    def text_tensors(self, names: list[str]) -> dict[str, torch.Tensor]:
+        return {"emb": torch.stack([self.text_cache[n][0] for n in names]), "mask": torch.stack([self.text_cache[n][1] for n in names])}
+
+    @staticmethod
+    def text_cache_from(tensors: dict[str, torch.Tensor], names: list[str]) -> dict:
+        return {n: (tensors["emb"][i], tensors["mask"][i]) for i, n in enumerate(names)}
+
+    @staticmethod
+    def cameras_in(meta: dict) -> tuple[str, ...]:
+        w = meta["policy"]["world"]["window"]
+        return (*w["cameras"], *w["wrist_cameras"])
+
+    def save_files(self, tmp: Path) -> None:
+        self.tokenizer.save_pretrained(tmp / "vae")
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, device: str = "cpu", seed: int = 0) -> "VidManPolicy":
-        from vidman.models.text import TextConfig
+    def net_from_config(cls, meta: dict) -> VidManNet:
+        return VidManNet(from_dict(PolicyConfig, meta["policy"]))
+
+    @classmethod
+    def from_parts(cls, path, meta, net, normalizer, text_cache, text_cfg, device, seed) -> "VidManPolicy":
         from vidman.models.vae import FrameTokenizer
 
-        path = Path(path)
-        meta = read_model_config(path, FORMAT, "vidman policy")
-        cfg = from_dict(PolicyConfig, meta["policy"])
-        net = VidManNet(cfg)
-        net.load_state_dict(load_safetensors(path / "model.safetensors"))
-        text_cache = {}
-        if meta["instructions"]:
-            t = load_safetensors(path / "text_cache.safetensors")
-            text_cache = {n: (t["emb"][i], t["mask"][i]) for i, n in enumerate(meta["instructions"])}
-        text_cfg = from_dict(TextConfig, meta["text"]) if meta.get("text") else None
-        pol = cls(net, FrameTokenizer.from_pretrained(path / "vae"), Normalizer.load(path / "normalizer.safetensors"),
-                  text_cache, text_cfg, device=device, seed=seed)
-        pol.fps = meta.get("fps")
+        pol = cls(net, FrameTokenizer.from_pretrained(path / "vae"), normalizer, text_cache, text_cfg, device=device,
+                  seed=seed, fps=meta.get("fps"))
         pol.input_image_size = meta.get("input_image_size")
         return pol
-
-
-def load_policy(path: str, device: str = "cpu", seed: int = 0) -> VidManPolicy:
-    """Picklable factory target for evaluation workers: ``functools.partial(load_policy, path)``."""
-    return VidManPolicy.from_pretrained(path, device=device, seed=seed)

@@ -214,7 +214,8 @@ def eval_offline_bc(run: str, seed: int = 0, batch_size: int = 256) -> dict:
 
     from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
                                            offline_metrics, save_offline)
-    from vidman.training.bc import BCPolicy, BCSource, load_frame_data
+    from vidman.models.bc import BCPolicy
+    from vidman.training.bc import BCSource, load_frame_data
 
     run = Path(run)
     info = json.loads((run / "run.json").read_text())
@@ -250,14 +251,14 @@ def eval_offline_bc(run: str, seed: int = 0, batch_size: int = 256) -> dict:
 def eval_closed_loop_bc(run: str, tasks: list[str], episodes: int, seed: int, workers: int, max_steps: int) -> dict:
     """Closed-loop success of a BC run on the collection's held-out configurations (RUN_DIR/eval/eval.json)."""
     from vidman.evaluation.closed_loop import evaluate_metaworld
-    from vidman.training.bc import load_bc_policy
+    from vidman.models.policy import load_policy
 
     run = Path(run)
     info = json.loads((run / "run.json").read_text())
     data_root = info["data"][0]
     collection = json.loads((Path(data_root) / "meta" / "vidman_collection.json").read_text())
     cams = tuple(json.loads((run / "model" / "config.json").read_text())["window"]["cameras"])
-    return evaluate_metaworld(functools.partial(load_bc_policy, str(run / "model"), "cpu", seed), tasks, episodes,
+    return evaluate_metaworld(functools.partial(load_policy, str(run / "model"), "cpu", seed), tasks, episodes,
                               cameras=cams, size=int(collection.get("size", 64)), seed=seed, out_dir=run / "eval",
                               workers=workers, max_steps=max_steps, collection_meta=data_root)
 

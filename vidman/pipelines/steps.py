@@ -300,7 +300,7 @@ def eval_metaworld(run_dir: str | None, tasks=None, episodes_per_task: int = 10,
                    out: str | None = None) -> dict:
     """Closed-loop success of a run's policy (in-process, or behind ``server``) on held-out configs."""
     from vidman.evaluation.closed_loop import evaluate_metaworld
-    from vidman.models.vidman import load_policy
+    from vidman.models.policy import load_policy
 
     if run_dir is None and (server is None or out is None):
         raise ValueError("give RUN_DIR, or --server together with --out and --tasks")

@@ -9,13 +9,13 @@ Worker processes build clients from a picklable zero-arg factory:
 
 from __future__ import annotations
 
-import collections
 from typing import Any
 
 import numpy as np
 import websockets
 from websockets.sync.client import ClientConnection, connect
 
+from vidman.models.action_queue import ActionQueue
 from vidman.serving.protocol import Packer, unpackb
 
 
@@ -55,9 +55,8 @@ class Client:
         if not 1 <= k <= chunk:
             raise ValueError(f"n_action_steps must be in [1, chunk={chunk}], got {k}")
         self.n_action_steps = k
-        self._queue: collections.deque[np.ndarray] = collections.deque()
+        self._queue = ActionQueue(k)  # the in-process policies' receding horizon (the server keeps the frames)
         self._history: RemoteHistory | None = None  # token of the server-side episode in use
-        self._t = 0  # environment steps taken by select_action in this episode
         self.last_timing: dict = {}
         self.last_warnings: list[str] = []  # the server's notes on the last observation (e.g. state out of range)
 
@@ -87,9 +86,8 @@ class Client:
 
     def reset(self) -> None:
         """New episode: clear the action queue and ask the server for a fresh history."""
-        self._queue.clear()
+        self._queue.reset()
         self._history = None
-        self._t = 0
         reply = self._call({"reset": True})
         if reply.get("reset") is not True:
             raise ServerError(f"server did not acknowledge reset: {reply!r}")
@@ -114,11 +112,7 @@ class Client:
         Like the in-process policy, each request carries the episode's environment ``step`` so the
         server-side history places the frame correctly even though frames in between are not sent.
         """
-        if not self._queue:
-            chunk = self.predict_action_chunk({**obs, "step": self._t})
-            self._queue.extend(chunk[: self.n_action_steps])
-        self._t += 1
-        return self._queue.popleft()
+        return self._queue.next(lambda t: self.predict_action_chunk({**obs, "step": t}))
 
     def close(self) -> None:
         self._ws.close()

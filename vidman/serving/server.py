@@ -144,14 +144,11 @@ class _Job:
 
 
 def load_policy(run_dir: str | Path) -> Any:
-    """``VidManPolicy.from_pretrained(RUN_DIR/model)`` (or RUN_DIR itself if it is the model dir)."""
-    run_dir = Path(run_dir)
-    model_dir = run_dir / "model" if (run_dir / "model").is_dir() else run_dir
-    if not model_dir.is_dir():
-        raise FileNotFoundError(f"no model directory at {run_dir}/model (nor is {run_dir} one)")
-    from vidman.models.vidman import VidManPolicy  # lazy: serving must not import torch models eagerly
+    """The policy of RUN_DIR/model (or of RUN_DIR itself if it is the model dir), VidMan or BC:
+    ``vidman.models.load_policy``."""
+    from vidman.models.policy import load_policy as load  # lazy: serving must not import torch models eagerly
 
-    return VidManPolicy.from_pretrained(model_dir)
+    return load(run_dir)
 
 
 def _state_range(policy: Any, config: ServerConfig) -> dict | None:

@@ -1,4 +1,4 @@
-"""Training and deployment of the plain image behaviour-cloning baseline (``vidman.models.bc``).
+"""Training of the plain image behaviour-cloning baseline (network and policy: ``vidman.models.bc``).
 
 The BC baseline sees pixels, not latents: every camera frame is decoded once, resized to the
 model's image size and kept in memory as uint8; a batch is one vectorised gather
@@ -17,43 +17,26 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections import deque
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 from torch import nn
 
-from vidman.config import WindowConfig, from_dict, to_dict
-from vidman.data.frames import resize_frames
+from vidman.config import WindowConfig, to_dict
 from vidman.data.latents import EncodedData, encode_datasets, split_episodes
 from vidman.data.lerobot import LeRobotMeta, decode_frames
-from vidman.data.normalize import Normalizer, action_stats, require_finite
+from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import window_indices
-from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
-from vidman.models.bc import BC_PRESETS, BCConfig, BCPolicyNet
-from vidman.models.text import InstructionCache
-from vidman.models.vidman import History, policy_state
+from vidman.io import save_json
+from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet, pool_text, to_uint8
 from vidman.training.trainer import TrainConfig, positive_or, train
 
 PROBE_STEPS = 20  # steps timed to turn a seconds budget into a step count
 NORMALIZATION = {"action": "mean_std", "observation.state": "mean_std"}  # MSE regression: standardised targets
-FORMAT = "vidman-bc-policy/1"
 
 
 # -- data ----------------------------------------------------------------------------------------
-
-def pool_text(emb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Masked mean over tokens (sentence-transformers' pooling): (B, L, D), (B, L) -> (B, D)."""
-    w = mask.to(emb.dtype)[..., None]  # (B, L, 1)
-    return (emb * w).sum(1) / w.sum(1).clamp_min(1.0)
-
-
-def to_uint8(frames: torch.Tensor, size: int) -> torch.Tensor:
-    """uint8 (N, H, W, 3) -> uint8 (N, 3, size, size): the one resize both training and the policy use."""
-    return (resize_frames(frames, size) * 255).round().to(torch.uint8)
-
 
 def load_frame_data(roots: list[str], cameras: tuple[str, ...], image_size: int, text_encoder,
                     chunk: int = 512) -> EncodedData:
@@ -187,129 +170,3 @@ def train_bc(data: list[str], out: str | Path, window: WindowConfig | None = Non
     policy.save_pretrained(out / "model", extra={"val_episodes": val_eps.tolist(), "data": [str(Path(d).resolve()) for d in data]})
     save_json(out / "train_result.json", result)
     return out
-
-
-# -- the deployable policy -----------------------------------------------------------------------
-
-class BCPolicy:
-    """BC network + Normalizer + pooled instruction embeddings, with the policy interface of docs/DESIGN.md."""
-
-    def __init__(self, net: BCPolicyNet, normalizer: Normalizer, text_cache: dict, window: WindowConfig,
-                 text_cfg=None, device: str | torch.device = "cpu", seed: int = 0, fps: float | None = None):
-        if net.cfg.cameras != len(window.cameras) or net.cfg.history != window.history or net.cfg.chunk != window.chunk:
-            raise ValueError(f"BCConfig (cameras={net.cfg.cameras}, history={net.cfg.history}, chunk={net.cfg.chunk}) "
-                             f"disagrees with the window {window}")
-        self.net = net.eval().to(device)
-        self.cfg, self.window = net.cfg, window
-        self.normalizer = normalizer
-        self.text_cache = text_cache  # instruction -> pooled embedding (D_text,)
-        self.text_cfg = text_cfg
-        self.instructions = InstructionCache(text_cache, text_cfg, lambda emb, mask: pool_text(emb.float().cpu(), mask.cpu())[0])
-        self.device = torch.device(device)
-        self.seed, self.fps = seed, fps
-        self.executed_steps = min(window.interval, window.chunk)  # VidMan's receding horizon
-        self.reset()
-
-    @property
-    def metadata(self) -> dict:
-        w = self.window
-        return {"policy": "bc", "action_dim": self.cfg.action_dim, "chunk": w.chunk, "n_action_steps": self.executed_steps,
-                "cameras": list(w.cameras), "image_size": self.cfg.image_size, "state_dim": self.cfg.state_dim,
-                "interval": w.interval, "history": w.history, "instruction": "text",
-                "known_instructions": sorted(self.text_cache), "fps": self.fps}
-
-    def new_history(self) -> History:
-        return History(self.window.interval, self.window.history, self.executed_steps)
-
-    def reset(self) -> None:
-        self.history = self.new_history()
-        self.queue: deque = deque()
-        self.t = 0
-        torch.manual_seed(self.seed)
-
-    def _text(self, instruction: str) -> torch.Tensor:
-        return self.instructions.get(instruction).to(self.device)
-
-    def knows_instruction(self, instruction: str) -> bool:
-        """Whether the instruction is encoded already (cheap; ``prepare_instruction`` is not)."""
-        return instruction in self.instructions
-
-    def prepare_instruction(self, instruction: str) -> None:
-        """Encode (and cache) an instruction ahead of inference; a server calls it from another thread."""
-        self.instructions.get(instruction)
-
-    def observation_batch(self, obs: dict, history: History) -> dict:
-        """Model batch (B=1) for one observation, updating ``history`` with its frames."""
-        images = obs["images"]
-        missing = [c for c in self.window.cameras if c not in images]
-        if missing:
-            raise KeyError(f"observation lacks camera(s) {missing}; it has {sorted(images)}")
-        history.observe({c: images[c] for c in self.window.cameras}, obs.get("step"))
-        steps = history.steps()  # m stored steps, oldest first
-        frames = {}
-        for c in self.window.cameras:
-            raw = torch.as_tensor(np.stack([history.raw[s][c] for s in steps]))  # (m, H, W, 3)
-            frames[c] = to_uint8(raw, self.cfg.image_size)[None].to(self.device)  # (1, m, 3, S, S)
-        state = torch.as_tensor(policy_state(obs["state"]), device=self.device)[None]
-        state = require_finite("state after normalisation", self.normalizer.normalize("observation.state", state),
-                               f"state {obs['state']} is far outside the training statistics")
-        return {"frames": frames, "state": state,
-                "text": self._text(obs["instruction"])[None]}
-
-    def predict_action_chunk(self, obs: dict, history: History | None = None) -> np.ndarray:
-        """Un-normalised action chunk (h, A) for one observation."""
-        history = history if history is not None else self.new_history()
-        with torch.inference_mode():
-            act = self.normalizer.unnormalize("action", self.net.predict(self.observation_batch(obs, history)))
-        return require_finite("actions", act[0].float().cpu().numpy(), "refusing to return them")
-
-    def state_range(self, multiple: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(low, high) of the states within ``multiple`` x the training statistics (Normalizer.bounds)."""
-        return self.normalizer.bounds("observation.state", multiple)
-
-    def select_action(self, obs: dict) -> np.ndarray:
-        """Receding horizon: predict a chunk, execute its first ``executed_steps`` actions."""
-        obs = {**obs, "step": self.t}
-        if not self.queue:
-            self.queue.extend(self.predict_action_chunk(obs, self.history)[: self.executed_steps])
-        else:
-            self.history.observe({c: obs["images"][c] for c in self.window.cameras}, self.t)
-        self.t += 1
-        return self.queue.popleft()
-
-    def save_pretrained(self, out_dir: str | Path, extra: dict | None = None) -> Path:
-        """A self-describing directory: config, weights, Normalizer, instruction embeddings (atomic)."""
-        out_dir = Path(out_dir)
-        with atomic_dir(out_dir) as tmp:
-            save_file({k: v.contiguous().cpu() for k, v in self.net.state_dict().items()}, tmp / "model.safetensors")
-            self.normalizer.save(tmp / "normalizer.safetensors")
-            names = sorted(self.text_cache)
-            if names:
-                save_file({"emb": torch.stack([self.text_cache[n] for n in names]).contiguous()}, tmp / "text_cache.safetensors")
-            meta = {"format": FORMAT, "bc": to_dict(self.cfg), "window": to_dict(self.window), "instructions": names,
-                    "text": to_dict(self.text_cfg) if self.text_cfg is not None else None, "fps": self.fps, **(extra or {})}
-            (tmp / "config.json").write_text(json.dumps(meta, indent=2, default=str))
-        return out_dir
-
-    @classmethod
-    def from_pretrained(cls, path: str | Path, device: str = "cpu", seed: int = 0) -> "BCPolicy":
-        path = Path(path)
-        meta = read_model_config(path, FORMAT, "BC policy")
-        net = BCPolicyNet(from_dict(BCConfig, meta["bc"]))
-        net.load_state_dict(load_safetensors(path / "model.safetensors"))
-        text_cache = {}
-        if meta["instructions"]:
-            emb = load_safetensors(path / "text_cache.safetensors")["emb"]
-            text_cache = {n: emb[i] for i, n in enumerate(meta["instructions"])}
-        text_cfg = None
-        if meta.get("text"):
-            from vidman.models.text import TextConfig
-
-            text_cfg = from_dict(TextConfig, meta["text"])
-        return cls(net, Normalizer.load(path / "normalizer.safetensors"), text_cache, from_dict(WindowConfig, meta["window"]),
-                   text_cfg, device=device, seed=seed, fps=meta.get("fps"))
-
-
-def load_bc_policy(path: str, device: str = "cpu", seed: int = 0) -> BCPolicy:
-    """Picklable factory target for evaluation workers: ``functools.partial(load_bc_policy, path)``."""
-    return BCPolicy.from_pretrained(path, device=device, seed=seed)
