@@ -160,3 +160,27 @@ def test_one_step_sampling_is_the_x0_estimate_from_pure_noise_at_k_max():
     a = m.scheduler.alphas_cumprod[-1]
     x0 = a.sqrt() * x - (1 - a).sqrt() * v
     assert torch.allclose(out[:, :, 2:], x0[:, :, 2:], atol=1e-5)
+
+
+def test_save_and_load_round_trip_a_stage1_model_directory(tmp_path):
+    import json
+
+    from vidman.models.text import TextConfig
+    from vidman.models.vae import FrameTokenizer, VAEConfig
+    from vidman.models.world_model import load_world_model, save_world_model
+
+    torch.manual_seed(0)
+    cfg = tiny_world(prediction_type="v_prediction")
+    model = VideoWorldModel(cfg).eval()
+    tok = FrameTokenizer.from_config(VAEConfig(image_size=16, block_out_channels=(8, 8, 8), norm_num_groups=4))
+    save_world_model(model, tmp_path / "run" / "model", tok, TextConfig(), 16)
+    back, tok2, text_cfg, size = load_world_model(tmp_path / "run")  # a run directory or its model directory
+    assert back.cfg == cfg and text_cfg == TextConfig() and size == 16 and not back.training
+    assert all(torch.equal(v, back.state_dict()[k]) for k, v in model.state_dict().items())
+    b = batch(cfg, b=1)
+    kw = dict(steps=2, guidance=1.0)
+    assert torch.equal(model.sample(b["video"], b["text"], b["text_mask"], generator=torch.Generator().manual_seed(1), **kw),
+                       back.sample(b["video"], b["text"], b["text_mask"], generator=torch.Generator().manual_seed(1), **kw))
+    (tmp_path / "run" / "model" / "config.json").write_text(json.dumps({"format": "vidman-policy/1"}))
+    with pytest.raises(ValueError, match="is not 'vidman-world-model/1'"):
+        load_world_model(tmp_path / "run")

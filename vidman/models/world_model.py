@@ -10,15 +10,21 @@ The network (``STDiT``), the noise process (diffusers' ``DDPMScheduler``) and th
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
+from safetensors.torch import save_file
 from torch import nn
 
-from vidman.config import WindowConfig
+from vidman.config import WindowConfig, from_dict, to_dict
+from vidman.io import atomic_dir, load_safetensors, read_model_config
 from vidman.models.stdit import STDiT, STDiTConfig
+
+WORLD_FORMAT = "vidman-world-model/1"
 
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
@@ -183,3 +189,27 @@ class VideoWorldModel(nn.Module):
 def mse_per_frame(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(B, C, T, H, W) pair -> (T,) mean squared error per frame (diagnostics)."""
     return F.mse_loss(a.float(), b.float(), reduction="none").mean(dim=(0, 1, 3, 4))
+
+
+# -- the stage-1 model directory -------------------------------------------------------------------
+
+def save_world_model(model: VideoWorldModel, path: Path, tokenizer, text_cfg, image_size: int) -> None:
+    """RUN_DIR/model of a stage-1 run, written atomically: config.json, model.safetensors, vae/."""
+    with atomic_dir(path) as tmp:
+        save_file({k: v.contiguous() for k, v in model.state_dict().items()}, tmp / "model.safetensors")
+        tokenizer.save_pretrained(tmp / "vae")
+        (tmp / "config.json").write_text(json.dumps({"format": WORLD_FORMAT, "world": to_dict(model.cfg),
+                                                     "text": to_dict(text_cfg), "image_size": image_size}, indent=2))
+
+
+def load_world_model(run_or_model_dir: str | Path):
+    """(VideoWorldModel with EMA weights, FrameTokenizer, TextConfig, image_size) from a stage-1 run."""
+    from vidman.models.text import TextConfig
+    from vidman.models.vae import FrameTokenizer
+
+    path = Path(run_or_model_dir)
+    path = path / "model" if (path / "model" / "config.json").exists() else path
+    meta = read_model_config(path, WORLD_FORMAT, "vidman stage-1 model (did `vidman pretrain` finish?)")
+    model = VideoWorldModel(from_dict(WorldModelConfig, meta["world"]))
+    model.load_state_dict(load_safetensors(path / "model.safetensors"))
+    return model.eval(), FrameTokenizer.from_pretrained(path / "vae"), from_dict(TextConfig, meta["text"]), meta["image_size"]

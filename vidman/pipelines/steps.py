@@ -138,8 +138,7 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     """Sample future frames for held-out windows; write a PNG grid and PSNR/SSIM vs the copy baseline."""
     from vidman.evaluation.video import paired_psnr_gain, video_prediction_metrics
     from vidman.models.text import TextEncoder
-    from vidman.models.world_model import history_anchor, mse_per_frame
-    from vidman.training.stages import load_world_model
+    from vidman.models.world_model import history_anchor, load_world_model, mse_per_frame
 
     out = Path(out) if out else Path(run_dir) / "video_pred"
     out.mkdir(parents=True, exist_ok=True)

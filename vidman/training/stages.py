@@ -8,26 +8,23 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import json
 import subprocess
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 
-from vidman.config import WindowConfig, from_dict, to_dict
+from vidman.config import WindowConfig, to_dict
 from vidman.data.latents import encode_datasets, split_episodes
 from vidman.data.normalize import Normalizer, action_stats, per_dataset_stats
 from vidman.data.windows import WindowSource
-from vidman.io import atomic_dir, load_safetensors, read_model_config, save_json
+from vidman.io import load_safetensors, save_json
 from vidman.models.stdit import stdit_config
-from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor
+from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor, load_world_model, save_world_model
 from vidman.training.presets import run_preset
 from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first, positive_or,
                                      refuse_other_settings, train, wait_for_everyone)
 
-WORLD_FORMAT = "vidman-world-model/1"
 NORMALIZATION = {"action": "min_max", "observation.state": "mean_std"}  # head diffuses in [-1, 1]
 
 
@@ -175,27 +172,6 @@ def _residual_scale(wcfg: WorldModelConfig, source, seed: int, windows: int = 51
         raise ValueError("residual diffusion: the training windows' future frames never differ from the last history "
                          "frame (static video?); train without --residual")
     return 1.0 / std
-
-
-def save_world_model(model: VideoWorldModel, path: Path, tokenizer, text_cfg, image_size: int) -> None:
-    with atomic_dir(path) as tmp:
-        save_file({k: v.contiguous() for k, v in model.state_dict().items()}, tmp / "model.safetensors")
-        tokenizer.save_pretrained(tmp / "vae")
-        (tmp / "config.json").write_text(json.dumps({"format": WORLD_FORMAT, "world": to_dict(model.cfg),
-                                                     "text": to_dict(text_cfg), "image_size": image_size}, indent=2))
-
-
-def load_world_model(run_or_model_dir: str | Path):
-    """(VideoWorldModel with EMA weights, FrameTokenizer, TextConfig, image_size) from a stage-1 run."""
-    from vidman.models.text import TextConfig
-    from vidman.models.vae import FrameTokenizer
-
-    path = Path(run_or_model_dir)
-    path = path / "model" if (path / "model" / "config.json").exists() else path
-    meta = read_model_config(path, WORLD_FORMAT, "vidman stage-1 model (did `vidman pretrain` finish?)")
-    model = VideoWorldModel(from_dict(WorldModelConfig, meta["world"]))
-    model.load_state_dict(load_safetensors(path / "model.safetensors"))
-    return model.eval(), FrameTokenizer.from_pretrained(path / "vae"), from_dict(TextConfig, meta["text"]), meta["image_size"]
 
 
 # -- stage 2 -------------------------------------------------------------------------------------
