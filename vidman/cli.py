@@ -421,12 +421,13 @@ def _run(a) -> int:
                  grad_accum=a.grad_accum, compile=a.compile)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
-        from vidman.pipelines.steps import predict_video
+        from vidman.evaluation.runs import predict_video
 
         print(json.dumps(predict_video(a.run_dir, a.data, a.episodes, a.samples, a.steps, a.guidance, a.seed, a.out,
                                        a.fid_weights, a.fvd_weights), indent=2))
     elif a.cmd == "eval" and a.ecmd == "metaworld":
-        from vidman.pipelines.steps import checkpoint_run, eval_metaworld
+        from vidman.evaluation.runs import eval_metaworld
+        from vidman.pipelines.steps import checkpoint_run
 
         if a.checkpoint is not None:
             a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
@@ -434,7 +435,8 @@ def _run(a) -> int:
                              a.videos_per_task, a.server, a.api_key, a.out)
         print(json.dumps({"tasks": res["tasks"], "mean_success": res["mean_success"], **({"groups": res["groups"]} if "groups" in res else {})}, indent=2))
     elif a.cmd == "eval" and a.ecmd == "offline":
-        from vidman.pipelines.steps import checkpoint_run, eval_offline
+        from vidman.evaluation.runs import eval_offline
+        from vidman.pipelines.steps import checkpoint_run
 
         if a.checkpoint is not None:
             a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))

@@ -116,42 +116,14 @@ def test_shape_mismatch_names_shapes():
         om.offline_metrics(np.zeros((2, 4)), np.zeros((2, 3)), None, None)
 
 
-class _Scale:
-    """Normalizer stand-in: (x - 0) / 2 for the action key."""
-
-    def normalize(self, key, x):
-        assert key == "action"
-        return x / 2.0
-
-
-def test_evaluate_offline_uses_first_action_of_chunk(tmp_path):
+def test_save_offline_writes_nan_as_null_and_the_episode_arrays(tmp_path):
     rng = np.random.default_rng(0)
-    gt_chunks = [rng.normal(size=(3, 5, 4)) for _ in range(2)]  # (B, H, A)
-    batches = [{"action": c} for c in gt_chunks]
-
-    def perfect_first(batch):
-        chunk = np.array(batch["action"], copy=True)
-        chunk[:, 1:] += 100.0  # later actions wrong: must not matter
-        return chunk
-
-    m = om.evaluate_offline(perfect_first, batches, _Scale(), "action", gripper_threshold=0.0)
-    assert m["mse"] == 0.0 and m["num_steps"] == 6
-    assert m["angle_accuracy"] == 1.0 and m["xyz_accuracy"] == 1.0 and m["gripper_accuracy"] == 1.0
-
-    def off_by_one(batch):
-        return np.asarray(batch["action"]) + 1.0
-
-    m2 = om.evaluate_offline(off_by_one, batches, lambda x: x / 2.0, "action")
-    assert m2["mse"] == pytest.approx(4 * 0.25)  # 4 dims x (1/2)^2
-
-    gt, pred = om.collect_predictions(off_by_one, batches)
-    path = om.save_offline(tmp_path / "offline.json", m, gt, pred, ["x", "y", "z", "g"])
+    gt = rng.normal(size=(6, 4))
+    m = om.offline_metrics(gt, gt + 1.0, gt / 2.0, (gt + 1.0) / 2.0, rotation_dims=None, gripper_threshold=0.0)
+    assert m["mse"] == pytest.approx(4 * 0.25) and math.isnan(m["rotation_accuracy"])  # 4 dims x (1/2)^2; no rotation dims
+    path = om.save_offline(tmp_path / "offline.json", m, gt, gt + 1.0, ["x", "y", "z", "g"])
     loaded = json.loads(path.read_text())
     assert loaded["rotation_accuracy"] is None and loaded["num_steps"] == 6
     npz = np.load(tmp_path / "offline_episode.npz")
-    assert npz["gt"].shape == (6, 4) and list(npz["dim_names"]) == ["x", "y", "z", "g"]
-
-    with pytest.raises(ValueError, match="predict_chunk returned shape"):
-        om.evaluate_offline(lambda b: np.zeros((3, 4)), batches, _Scale())
-    with pytest.raises(KeyError, match="'act'"):
-        om.evaluate_offline(perfect_first, batches, _Scale(), "act")
+    assert npz["gt"].shape == (6, 4) and np.array_equal(npz["pred"], gt + 1.0)
+    assert list(npz["dim_names"]) == ["x", "y", "z", "g"]

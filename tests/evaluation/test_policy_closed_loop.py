@@ -55,3 +55,34 @@ def test_server_gives_the_same_chunks_and_eval_as_in_process(tmp_path):
     evaluate_metaworld(functools.partial(load_policy, str(tmp_path / "model")), out_dir=tmp_path / "c", **kw)
     assert _episodes(tmp_path / "a") == _episodes(tmp_path / "b")
     assert (tmp_path / "a" / "eval.json").read_text() == (tmp_path / "c" / "eval.json").read_text()  # deterministic
+
+
+def test_a_bc_policy_is_served_and_evaluated_through_the_server_as_in_process(tmp_path):
+    from vidman.evaluation.runs import eval_metaworld
+    from vidman.models.bc import BCPolicy
+    from vidman.serving.server import load_policy as server_load_policy
+
+    from tests.helpers.tiny import tiny_bc_policy
+
+    tiny_bc_policy(instructions=(INSTRUCTIONS[TASK],)).save_pretrained(tmp_path / "run" / "model")
+    served = server_load_policy(tmp_path / "run")  # what `vidman serve RUN_DIR` loads
+    assert isinstance(served, BCPolicy)
+    kw = dict(episodes_per_task=2, seed=0, workers=1, max_steps=12, videos_per_task=0)
+    env = MetaWorldEnv(TASK, cameras=("corner", "gripperPOV"), size=16, max_steps=10)
+    obs_seq = [env.reset((0, 1))] + [env.step(np.full(4, 0.5, np.float32))[0] for _ in range(3)]
+    env.close()
+    with ServerThread(served) as st:
+        with Client(st.uri) as client:
+            assert client.metadata["policy"] == "bc"
+            local = load_policy(tmp_path / "run")
+            hist = local.new_history()
+            chunks = [local.predict_action_chunk({**obs, "step": 3 * t}, hist) for t, obs in enumerate(obs_seq)]
+            for t, obs in enumerate(obs_seq):
+                np.testing.assert_array_equal(client.predict_action_chunk({**obs, "step": 3 * t}), chunks[t])
+            assert not np.allclose(chunks[0], chunks[-1])  # the actions follow the observations
+        # `vidman eval metaworld --server URI --tasks T --out DIR`: cameras and frame size from the server's metadata
+        remote = eval_metaworld(None, TASK, server=st.uri, out=str(tmp_path / "remote"), **kw)
+    local = evaluate_metaworld(functools.partial(load_policy, str(tmp_path / "run")), TASK, cameras=("corner", "gripperPOV"),
+                               size=16, out_dir=tmp_path / "local", **kw)
+    assert remote["settings"]["cameras"] == ["corner", "gripperPOV"] and remote["settings"]["size"] == 16
+    assert _episodes(tmp_path / "remote") == _episodes(tmp_path / "local") and len(_episodes(tmp_path / "local")) == 2

@@ -199,9 +199,7 @@ class _Fakes:
         m.setattr(ab, "finetune", self.finetune)
         m.setattr(bcmod, "train_bc", self.train_bc)
         m.setattr(ab, "eval_offline", lambda run, seed: self._offline(run))
-        m.setattr(ab, "eval_offline_bc", lambda run, seed: self._offline(run))
         m.setattr(ab, "eval_metaworld", lambda run, tasks, *a: self._closed(run))
-        m.setattr(ab, "eval_closed_loop_bc", lambda run, tasks, *a: self._closed(run))
 
     @staticmethod
     def _done(out, seconds):

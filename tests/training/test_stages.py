@@ -6,7 +6,8 @@ import torch
 from safetensors.torch import load_file
 
 from vidman.models.vidman import VidManPolicy
-from vidman.pipelines.steps import eval_offline, predict_video, train_vae_on_dataset
+from vidman.evaluation.runs import eval_offline, predict_video
+from vidman.pipelines.steps import train_vae_on_dataset
 from vidman.training.stages import finetune, pretrain
 
 from tests.helpers.lerobot_fixtures import write_tiny_dataset

@@ -105,7 +105,7 @@ def vae(tmp_path_factory):
 
 def test_stage1_and_stage2_on_a_non_square_image_feature_dataset(vae, tmp_path):
     from vidman.models.vidman import VidManPolicy
-    from vidman.pipelines.steps import eval_offline
+    from vidman.evaluation.runs import eval_offline
     from vidman.training.stages import finetune, pretrain
 
     w = WindowConfig(cameras=("image",), interval=2)
@@ -146,7 +146,7 @@ def test_stage2_without_proprioception(vae, tmp_path):
 
     with ServerThread(pol) as st, Client(st.uri) as client:  # no state statistics: no state-range check
         assert "state_range" not in client.metadata and client.predict_action_chunk(obs).shape == (4, 14)
-    from vidman.pipelines.steps import eval_offline
+    from vidman.evaluation.runs import eval_offline
 
     off = eval_offline(str(s2))  # 14-D actions: rotation dims 3..5 scored, the last dim as gripper
     assert off["windows"] > 0 and np.isfinite(off["mse"])
@@ -225,8 +225,9 @@ def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_
     dataset's plain "action", the space a deployed policy acts in); offline eval unnormalises the same way."""
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
     from vidman.models.vidman import VidManPolicy
-    from vidman.pipelines.steps import eval_offline, train_vae_on_dataset
     from vidman.data.normalize import norm_key
+    from vidman.evaluation.runs import eval_offline
+    from vidman.pipelines.steps import train_vae_on_dataset
     from vidman.training.stages import finetune
 
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43, 30, 35))  # action[1] = frame index: 0..42
@@ -269,7 +270,7 @@ def test_encode_a_dataset_spread_over_chunks_and_files(tok):
 def test_a_mixture_file_maps_each_datasets_cameras_to_roles(vae, tmp_path):
     """Two datasets whose main cameras have different names ("image", "front") train as role "primary"."""
     from vidman.cli import main
-    from vidman.pipelines.steps import predict_video
+    from vidman.evaluation.runs import predict_video
 
     mix = tmp_path / "mix.json"
     mix.write_text(json.dumps({"datasets": [

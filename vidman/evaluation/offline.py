@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -217,63 +217,6 @@ def offline_metrics(
     }
 
 
-def _to_numpy(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):  # torch tensor, without importing torch here
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=np.float64)
-
-
-def _normalize(normalizer: Any, key: str, x: np.ndarray) -> np.ndarray:
-    """Apply ``normalizer.normalize(key, x)`` if it has that method, else call ``normalizer(x)``."""
-    if hasattr(normalizer, "normalize"):
-        return _to_numpy(normalizer.normalize(key, x))
-    if callable(normalizer):
-        return _to_numpy(normalizer(x))
-    raise TypeError(f"normalizer must have .normalize(key, x) or be callable, got {type(normalizer).__name__}")
-
-
-def collect_predictions(
-    predict_chunk: Callable[[dict], Any], batches: Iterable[dict], action_key: str = "action"
-) -> tuple[np.ndarray, np.ndarray]:
-    """Run ``predict_chunk`` over held-out windows; first predicted action vs the current action.
-
-    Each batch holds ``batch[action_key]``: (B, H, A) ground-truth chunk starting at the current
-    frame (or (B, A)). ``predict_chunk(batch)`` returns (B, H', A) un-normalised actions.
-    Returns (gt (N, A), pred (N, A)), both un-normalised.
-    """
-    gts, preds = [], []
-    for i, batch in enumerate(batches):
-        if action_key not in batch:
-            raise KeyError(f"batch {i} has no {action_key!r} (keys: {sorted(batch)})")
-        gt = _to_numpy(batch[action_key])
-        gt = gt[:, 0] if gt.ndim == 3 else gt  # (B, A): the action at the current frame
-        pred = _to_numpy(predict_chunk(batch))
-        if pred.ndim != 3 or pred.shape[0] != gt.shape[0] or pred.shape[-1] != gt.shape[-1]:
-            raise ValueError(f"batch {i}: predict_chunk returned shape {pred.shape}, expected (B={gt.shape[0]}, H, A={gt.shape[-1]})")
-        gts.append(gt)
-        preds.append(pred[:, 0])  # (B, A): only the first action is executed
-    if not gts:
-        raise ValueError("collect_predictions: no batches to evaluate")
-    return np.concatenate(gts), np.concatenate(preds)
-
-
-def evaluate_offline(
-    predict_chunk: Callable[[dict], Any],
-    batches: Iterable[dict],
-    normalizer: Any,
-    action_key: str = "action",
-    **metric_kwargs: Any,
-) -> dict[str, float]:
-    """Offline metrics of a policy over held-out windows (see :func:`offline_metrics` kwargs).
-
-    ``normalizer`` maps un-normalised actions to normalised ones for the MSE: an object with
-    ``normalize(key, x)`` (the dataset Normalizer) or a plain callable ``f(x)``.
-    """
-    gt, pred = collect_predictions(predict_chunk, batches, action_key)
-    gt_n, pred_n = _normalize(normalizer, action_key, gt), _normalize(normalizer, action_key, pred)
-    return offline_metrics(gt, pred, gt_n, pred_n, **metric_kwargs)
-
-
 def save_offline(path: str | Path, metrics: dict, gt: np.ndarray | None = None, pred: np.ndarray | None = None,
                  dim_names: Sequence[str] | None = None) -> Path:
     """Write ``offline.json`` (NaN -> null) and, given arrays, ``offline_episode.npz`` beside it."""
@@ -289,6 +232,5 @@ def save_offline(path: str | Path, metrics: dict, gt: np.ndarray | None = None, 
 
 __all__ = [
     "xyz_angle", "angle_accuracy", "xyz_accuracy", "moving_mask", "rotation_angle_accuracy", "rotating_mask",
-    "action_mse", "gripper_accuracy", "masked_mean", "offline_metrics", "collect_predictions",
-    "evaluate_offline", "save_offline", "GRIPPER_THRESHOLD_STANDARD", "GRIPPER_THRESHOLD_METAWORLD",
+    "action_mse", "gripper_accuracy", "masked_mean", "offline_metrics", "save_offline", "GRIPPER_THRESHOLD_STANDARD", "GRIPPER_THRESHOLD_METAWORLD",
 ]

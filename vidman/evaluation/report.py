@@ -49,7 +49,7 @@ PRODUCERS = {
     "run.json": "the trainer (vidman.training) at the start of a run",
     "metrics.jsonl": "the trainer's step logging",
     "eval": "closed-loop evaluation (vidman.evaluation.closed_loop), writing eval/eval.json and eval/videos/",
-    "offline.json": "offline action evaluation (vidman.evaluation.offline.evaluate_offline + save_offline)",
+    "offline.json": "offline action evaluation (vidman.evaluation.runs.eval_offline)",
     "offline_episode.npz": "offline evaluation with arrays (vidman.evaluation.offline.save_offline(..., gt, pred))",
     "video_pred": "video-prediction evaluation of a stage-1 model (vidman.evaluation.video), writing video_pred/",
 }

@@ -22,7 +22,6 @@ adapter, unfrozen, pure noise, s=3, (2,2)) is the reference row of every axis, t
 
 from __future__ import annotations
 
-import functools
 import html
 import json
 import math
@@ -37,7 +36,7 @@ import numpy as np
 
 from vidman.config import WindowConfig
 from vidman.pipelines.quickstart import MT10_EXTRA, PROFILES, Phases, Profile, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
-from vidman.pipelines.steps import eval_metaworld, eval_offline
+from vidman.evaluation.runs import eval_metaworld, eval_offline
 from vidman.training.stages import finetune, pretrain
 
 # -- profiles ------------------------------------------------------------------------------------
@@ -208,61 +207,6 @@ def _train_seconds(run: Path) -> float:
     return float(json.loads(path.read_text())["seconds"])
 
 
-def eval_offline_bc(run: str, seed: int = 0, batch_size: int = 256) -> dict:
-    """Octo's offline metrics of a BC run on its held-out episodes (RUN_DIR/offline.json), as ``eval_offline``."""
-    import torch
-
-    from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
-                                           offline_metrics, save_offline)
-    from vidman.models.bc import BCPolicy
-    from vidman.training.bc import BCSource, load_frame_data
-
-    run = Path(run)
-    info = json.loads((run / "run.json").read_text())
-    policy = BCPolicy.from_pretrained(run / "model", seed=seed)
-    eps = np.asarray(info.get("val_episodes") or [])
-    if len(eps) == 0:
-        raise ValueError(f"{run}: no held-out episodes recorded (too few demos per task for val_every)")
-
-    class _Cached:  # pooled embeddings as a one-token "text encoder"
-        def encode(self, texts):
-            emb = torch.stack([policy._text(t).cpu() for t in texts])[:, None]  # (B, 1, D)
-            return emb, torch.ones(emb.shape[:2], dtype=torch.bool)
-
-    data = load_frame_data(info["data"], policy.window.cameras, policy.cfg.image_size, _Cached())
-    frames = data.frames_of(eps)
-    source = BCSource(data, policy.window, policy.normalizer, frames)
-    preds = []
-    for i in range(0, len(frames), batch_size):
-        b = source.batch(np.arange(i, min(i + batch_size, len(frames))))
-        preds.append(policy.normalizer.unnormalize("action", policy.net.predict(b))[:, 0].numpy())
-    gt, pred = data.action[torch.as_tensor(frames)].numpy(), np.concatenate(preds)
-    kw = dict(rotation_dims=None, gripper_index=-1, gripper_threshold=GRIPPER_THRESHOLD_METAWORLD)
-    train_frames = np.setdiff1d(np.arange(len(data)), frames)
-    norm = minmax_normalizer(data.action[torch.as_tensor(train_frames)].numpy())  # the units of VidMan's rows
-    mean_action = np.broadcast_to(data.action[torch.as_tensor(train_frames)].numpy().mean(0), gt.shape)
-    result = {**offline_metrics(gt, pred, norm(gt), norm(pred), **kw),
-              "baseline_mean_action": offline_metrics(gt, mean_action, norm(gt), norm(mean_action), **kw),
-              "episodes": eps.tolist(), "windows": int(len(frames)), "mse_normalization": MSE_NORMALIZATION}
-    save_offline(run / "offline.json", result)
-    return result
-
-
-def eval_closed_loop_bc(run: str, tasks: list[str], episodes: int, seed: int, workers: int, max_steps: int) -> dict:
-    """Closed-loop success of a BC run on the collection's held-out configurations (RUN_DIR/eval/eval.json)."""
-    from vidman.evaluation.closed_loop import evaluate_metaworld
-    from vidman.models.policy import load_policy
-
-    run = Path(run)
-    info = json.loads((run / "run.json").read_text())
-    data_root = info["data"][0]
-    collection = json.loads((Path(data_root) / "meta" / "vidman_collection.json").read_text())
-    cams = tuple(json.loads((run / "model" / "config.json").read_text())["window"]["cameras"])
-    return evaluate_metaworld(functools.partial(load_policy, str(run / "model"), "cpu", seed), tasks, episodes,
-                              cameras=cams, size=int(collection.get("size", 64)), seed=seed, out_dir=run / "eval",
-                              workers=workers, max_steps=max_steps, collection_meta=data_root)
-
-
 def _train_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases, console, video_data: list[str],
                    target: str) -> dict:
     """Train one variant (its stage 1 first when needed); returns {"run", "seconds"}."""
@@ -297,18 +241,12 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
     trained = phases.run(f"{tag}: train", lambda: _train_variant(v, prof, seed, out, phases, console, video_data, target),
                          console)
     run = trained["run"]
-    if v.kind == "bc":
-        offline = phases.run(f"{tag}: offline", lambda: _offline_summary(eval_offline_bc(run, seed=seed)), console)
-    else:
-        offline = phases.run(f"{tag}: offline", lambda: _offline_summary(eval_offline(run, seed=seed)), console)
+    # VidMan and BC runs alike: the evaluation loads whichever policy the run's model directory records
+    offline = phases.run(f"{tag}: offline", lambda: _offline_summary(eval_offline(run, seed=seed)), console)
     closed = None
     if v.closed_loop:
-        if v.kind == "bc":
-            fn = lambda: _eval_summary(eval_closed_loop_bc(run, targets, prof.eval_episodes, seed, workers, prof.max_steps))  # noqa: E731
-        else:
-            fn = lambda: _eval_summary(eval_metaworld(run, ",".join(targets), prof.eval_episodes, seed, workers,  # noqa: E731
-                                                      prof.max_steps))
-        closed = phases.run(f"{tag}: closed loop", fn, console)
+        closed = phases.run(f"{tag}: closed loop", lambda: _eval_summary(eval_metaworld(
+            run, ",".join(targets), prof.eval_episodes, seed, workers, prof.max_steps)), console)
     return {"seconds": trained["seconds"], "offline": offline, "closed_loop": closed}
 
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from vidman.io import save_json
-from vidman.pipelines.steps import checkpoint_run, eval_metaworld, eval_offline
+from vidman.evaluation.runs import eval_metaworld, eval_offline
+from vidman.pipelines.steps import checkpoint_run
 
 
 def kept_steps(run_dir: str | Path) -> list[int]:
@@ -59,14 +60,11 @@ def _final_step(run_dir: Path) -> int | None:
 
 
 def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: int, seed: int, max_steps: int) -> dict:
-    from vidman.pipelines.ablate import eval_closed_loop_bc, eval_offline_bc
-
     info = json.loads((run_dir / "run.json").read_text())
-    bc = info["stage"] == "bc"
     # the last checkpoint's EMA weights are the final export: reuse the run's own scores when it has them
     run = run_dir if step == _final_step(run_dir) else checkpoint_run(run_dir, step)
     off_file = run / "offline.json"
-    off = json.loads(off_file.read_text()) if off_file.exists() else (eval_offline_bc if bc else eval_offline)(str(run), seed=seed)
+    off = json.loads(off_file.read_text()) if off_file.exists() else eval_offline(str(run), seed=seed)
     success = None
     if closed_loop:
         ev_file = run / "eval" / "eval.json"
@@ -75,8 +73,7 @@ def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: 
         else:
             collection = json.loads((Path(info["data"][0]) / "meta" / "vidman_collection.json").read_text())
             tasks = collection["tasks"]
-            ev = (eval_closed_loop_bc(str(run), tasks, episodes, seed, workers, max_steps) if bc else
-                  eval_metaworld(str(run), ",".join(tasks), episodes, seed, workers, max_steps))
+            ev = eval_metaworld(str(run), ",".join(tasks), episodes, seed, workers, max_steps)
         success = float(ev["mean_success"])
     return {"xyz_accuracy": off.get("xyz_accuracy"), "mse": off.get("mse"), "success": success}
 

@@ -142,7 +142,7 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
 
     from vidman.config import WindowConfig
     from vidman.evaluation.report import build_report
-    from vidman.pipelines.steps import eval_metaworld, eval_offline, predict_video
+    from vidman.evaluation.runs import eval_metaworld, eval_offline, predict_video
     from vidman.training.stages import finetune, pretrain
 
     console = Console()

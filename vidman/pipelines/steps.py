@@ -1,26 +1,17 @@
-"""Single pipeline steps the CLI and the quickstart share: VAE training on a dataset, video
-prediction, offline and closed-loop evaluation of a run directory."""
+"""Single pipeline steps the CLI and the quickstart share: VAE training on a dataset, and a run's
+checkpoint as a run directory of its own (evaluation of a run directory: ``vidman.evaluation.runs``)."""
 
 from __future__ import annotations
 
-import functools
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from vidman.data.frames import resize_frames
-from vidman.data.latents import encode_datasets
-from vidman.data.lerobot import LeRobotMeta, decode_frames, iter_frames
-from vidman.data.normalize import normalize_by_dataset
-from vidman.data.windows import WindowSource
+from vidman.data.lerobot import LeRobotMeta, iter_frames
+from vidman.evaluation.runs import read_run
 from vidman.io import save_json
-def _run_json(run_dir: str | Path) -> dict:
-    path = Path(run_dir) / "run.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: not a vidman run directory (no run.json)")
-    return json.loads(path.read_text())
 
 
 def checkpoint_run(run_dir: str | Path, step: int) -> Path:
@@ -57,7 +48,7 @@ def checkpoint_run(run_dir: str | Path, step: int) -> Path:
             if f.name != "model.safetensors":
                 (tmp / f.name).symlink_to(f.resolve())
         save_file({k: weights[prefix + k].contiguous() for k in export}, tmp / "model.safetensors")
-    info = _run_json(run_dir)
+    info = read_run(run_dir)
     save_json(out / "run.json", {**info, "checkpoint": int(step), "of_run": str(run_dir.resolve())})
     for f in ("train_result.json", "metrics.jsonl"):
         if (run_dir / f).exists() and not (out / f).exists():
@@ -96,230 +87,3 @@ def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64
     cfg = VAEConfig(image_size=image_size, latent_channels=latent_channels,
                     **({"block_out_channels": tuple(block_out_channels)} if block_out_channels else {}))
     return train_vae(np.concatenate(frames), cfg, out, steps=steps, batch_size=batch_size, lr=lr, seed=seed, progress=progress)
-
-
-class _CachedText:
-    """A text 'encoder' over a policy's stored instruction embeddings."""
-
-    def __init__(self, policy):
-        self.policy = policy
-
-    def encode(self, texts):
-        embs = [self.policy._text(t) for t in texts]
-        return torch.stack([e for e, _ in embs]).cpu(), torch.stack([m for _, m in embs]).cpu()
-
-
-def _camera_maps(run: dict, roots: list[str]) -> list[dict] | None:
-    """A mixture run's camera roles for these datasets (each its own map, if it was one of the run's)."""
-    maps = run.get("camera_maps")
-    if not maps:
-        return None
-    known = {str(Path(d).resolve()): m for d, m in zip(run["data"], maps)}
-    return [known.get(str(Path(r).resolve()), {}) for r in roots]
-
-
-def _window_starts(data, episodes: np.ndarray, count: int, span: int) -> np.ndarray:
-    """Up to ``count`` current frames spread over ``episodes`` whose whole window is inside the episode."""
-    cand = []
-    for e in episodes:
-        fr = np.flatnonzero(data.episode == e)
-        lo, hi = fr[0] + span[0], fr[-1] - span[1]
-        if hi >= lo:
-            cand.append(np.linspace(lo, hi, num=3).round().astype(int))
-    if not cand:
-        raise ValueError("no held-out window fits inside the chosen episodes; choose longer episodes")
-    cand = np.unique(np.concatenate(cand))
-    return cand[np.linspace(0, len(cand) - 1, num=min(count, len(cand))).round().astype(int)]
-
-
-def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, steps: int = 50, guidance: float = 1.0,
-                  seed: int = 0, out: str | None = None, fid_weights: str | None = None,
-                  fvd_weights: str | None = None) -> dict:
-    """Sample future frames for held-out windows; write a PNG grid and PSNR/SSIM vs the copy baseline."""
-    from vidman.evaluation.video import paired_psnr_gain, video_prediction_metrics
-    from vidman.models.text import TextEncoder
-    from vidman.models.world_model import history_anchor, load_world_model, mse_per_frame
-
-    out = Path(out) if out else Path(run_dir) / "video_pred"
-    out.mkdir(parents=True, exist_ok=True)
-    model, tokenizer, text_cfg, image_size = load_world_model(run_dir)
-    w = model.cfg.window
-    run = _run_json(run_dir)
-    cams = _camera_maps(run, [data])
-    encoded = encode_datasets([data], w.cameras, tokenizer, TextEncoder(text_cfg), image_size, with_actions=False,
-                              camera_maps=cams, latent_dtype=run.get("latent_dtype", "float32"))
-    present = np.unique(encoded.episode)
-    if episodes is None:  # the run's held-out episodes that belong to this dataset, else its last two
-        episodes = [e for e in run.get("val_episodes") or [] if e in present] or present[-2:]
-    eps = np.asarray(episodes)
-    unknown = sorted(set(eps.tolist()) - set(present.tolist()))
-    if unknown:
-        raise ValueError(f"{data}: no episodes {unknown}; it has episodes 0..{present[-1]}")
-    offs = w.frame_offsets
-    cur = _window_starts(encoded, eps, samples, (-offs[0], offs[-1]))
-    source = WindowSource(encoded, w, frames=cur, with_actions=False)
-    batch = source.batch(np.arange(len(cur)))
-    gen = torch.Generator().manual_seed(seed)
-    pred = model.sample(batch["video"], batch["text"], batch["text_mask"], steps=steps, guidance=guidance, generator=gen)
-    m, per, cam = w.history, w.num_frames, w.cameras[0]
-    meta = LeRobotMeta.load(data)
-    from vidman.data.windows import window_indices
-
-    idx, _ = window_indices(cur, encoded.ep_from[cur], encoded.ep_to[cur], offs)  # (B, m+n)
-    used = np.unique(encoded.episode[idx.reshape(-1)])  # decode only these episodes, not the dataset
-    real = torch.from_numpy(decode_frames(meta, (cams[0] if cams else {}).get(cam, cam), episodes=used.tolist()))
-    starts = np.cumsum(np.r_[0, [meta.episodes[e]["length"] for e in used]])[:-1]  # where each begins in `real`
-    at = starts[np.searchsorted(used, encoded.episode[idx])] + idx - encoded.ep_from[idx]  # (B, m+n) rows of `real`
-    truth = resize_frames(real[torch.as_tensor(at.reshape(-1))], image_size).unflatten(0, idx.shape)  # (B, T, 3, S, S)
-    with torch.inference_mode():
-        lat = pred[:, :, :per].permute(0, 2, 1, 3, 4).flatten(0, 1)  # first camera's frames (B*T, C, h, w)
-        decoded = tokenizer.decode(lat).clamp(0, 1).unflatten(0, (len(cur), per))  # (B, T, 3, S, S)
-        recon = tokenizer.decode(batch["video"][:, :, :per].permute(0, 2, 1, 3, 4).flatten(0, 1)).clamp(0, 1).unflatten(0, (len(cur), per))
-    # model vs the real future, beside copying the real last history frame; the prediction also carries
-    # the VAE's reconstruction error, so the copy baseline is also given through the same VAE, and the
-    # VAE's own reconstruction of the future is the ceiling
-    metrics = video_prediction_metrics(decoded[:, m:], truth[:, m:], truth[:, :m])
-    metrics["copy_last_frame_decoded"] = video_prediction_metrics(decoded[:, m:], truth[:, m:], recon[:, :m])["copy_last_frame"]
-    metrics["vae_reconstruction"] = video_prediction_metrics(recon[:, m:], truth[:, m:])["model"]
-    # the dynamics alone, free of the VAE's reconstruction error: future latents vs the true ones,
-    # beside the last history latent copied forward
-    z_true, z_pred = batch["video"][:, :, :per], pred[:, :, :per]  # (B, C, T, h, w), first camera
-    z_copy = history_anchor(z_true, w)  # every frame replaced by the last history frame
-    lat_model = mse_per_frame(z_pred[:, :, m:], z_true[:, :, m:]).tolist()
-    lat_copy = mse_per_frame(z_copy[:, :, m:], z_true[:, :, m:]).tolist()
-    metrics["latent_mse"] = {"model": lat_model, "copy_last_frame": lat_copy,
-                             "model_mean": float(np.mean(lat_model)), "copy_last_frame_mean": float(np.mean(lat_copy))}
-    # history-anchored decoding: the real last history frame plus the decoded change D(z_future) - D(z_last),
-    # so the VAE's static reconstruction error cancels; predicting "no change" gives exactly the copy baseline
-    anchored = (truth[:, m - 1:m] + decoded[:, m:] - recon[:, m - 1:m]).clamp(0, 1)
-    metrics["anchored"] = video_prediction_metrics(anchored, truth[:, m:])["model"]
-    copy = metrics["copy_last_frame"]
-    metrics["gain_over_copy"] = {"decoded": paired_psnr_gain(metrics["model"], copy),
-                                 "anchored": paired_psnr_gain(metrics["anchored"], copy)}
-    from vidman.evaluation.video import fid, fvd
-
-    # FID / FVD need feature-extractor weights that cannot ship here: computed only when given
-    metrics["fid"] = fid(truth[:, m:].flatten(0, 1), decoded[:, m:].flatten(0, 1), fid_weights) if fid_weights else None
-    metrics["fvd"] = fvd(truth, torch.cat([truth[:, :m], decoded[:, m:]], 1), fvd_weights) if fvd_weights else None
-    metrics["settings"] = {"ddim_steps": steps, "guidance": guidance, "samples": int(len(cur)), "episodes": eps.tolist(), "seed": seed}
-    # columns: true history | true future | predicted future, decoded | the same, history-anchored
-    _write_grid(truth[:, :m], truth[:, m:], decoded[:, m:], anchored, path=out / "grid.png")
-    save_json(out / "metrics.json", _jsonable(metrics))
-    return {"grid": str(out / "grid.png"), "psnr": metrics["model"].get("psnr_mean"),
-            "psnr_copy_last_frame": (metrics["copy_last_frame"] or {}).get("psnr_mean"),
-            "psnr_copy_last_frame_decoded": metrics["copy_last_frame_decoded"].get("psnr_mean"),
-            "psnr_vae_reconstruction": metrics["vae_reconstruction"].get("psnr_mean"),
-            "psnr_anchored": metrics["anchored"].get("psnr_mean"),
-            "latent_mse": metrics["latent_mse"]["model_mean"],
-            "latent_mse_copy_last_frame": metrics["latent_mse"]["copy_last_frame_mean"],
-            "gain_over_copy_db": metrics["gain_over_copy"]["decoded"]["gain_db"],
-            "gain_over_copy_anchored_db": metrics["gain_over_copy"]["anchored"]["gain_db"],
-            "ssim": metrics["model"].get("ssim_mean"), "ssim_copy_last_frame": (metrics["copy_last_frame"] or {}).get("ssim_mean"),
-            "fid": metrics["fid"] if fid_weights else "not computed: pass --fid-weights (a TorchScript Inception feature extractor)",
-            "fvd": metrics["fvd"] if fvd_weights else "not computed: pass --fvd-weights (a TorchScript I3D feature extractor)"}
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.ndarray, torch.Tensor)):
-        return np.asarray(x).tolist()
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    return x
-
-
-def _write_grid(history: torch.Tensor, future: torch.Tensor, *preds: torch.Tensor, path: Path, scale: int = 2) -> None:
-    """Rows: samples; column groups: true history | true future | each predicted future (white gutters)."""
-    from PIL import Image
-
-    def row(frames):  # (T, 3, S, S) -> (S, T*(S+2), 3)
-        f = (frames.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
-        pad = np.full((f.shape[1], 2, 3), 255, np.uint8)
-        return np.concatenate([np.concatenate([x, pad], 1) for x in f], 1)
-
-    gutter = lambda h: np.full((h, 8, 3), 255, np.uint8)  # noqa: E731
-    rows = []
-    for groups in zip(history, future, *preds):
-        parts = [row(g) for g in groups]
-        sep = gutter(parts[0].shape[0])
-        rows.append(np.concatenate([x for p in parts for x in (p, sep)][:-1], 1))
-        rows.append(np.full((4, rows[-1].shape[1], 3), 255, np.uint8))
-    img = Image.fromarray(np.concatenate(rows, 0))
-    img.resize((img.width * scale, img.height * scale), Image.NEAREST).save(path)
-
-
-def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_size: int = 64) -> dict:
-    """Octo's offline metrics of a stage-2 run on held-out episodes, beside the dataset-mean baseline."""
-    from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
-                                           offline_metrics, save_offline)
-    from vidman.models.vidman import VidManPolicy
-
-    run = _run_json(run_dir)
-    policy = VidManPolicy.from_pretrained(Path(run_dir) / "model", seed=seed)
-    w = policy.cfg.world.window
-    roots = data or run["data"]
-    encoded = encode_datasets(roots, (*w.cameras, *w.wrist_cameras), policy.tokenizer, _CachedText(policy), policy.cfg.image_size,
-                              camera_maps=_camera_maps(run, roots), latent_dtype=run.get("latent_dtype", "float32"))
-    eps = np.asarray(episodes if episodes is not None else run.get("val_episodes") or [])
-    if len(eps) == 0:
-        raise ValueError(f"{run_dir}: no held-out episodes recorded; pass --episodes")
-    frames = encoded.frames_of(eps)
-    train_frames = np.setdiff1d(np.arange(len(encoded)), frames)
-    source = WindowSource(encoded, w, frames=frames, normalizer=policy.normalizer, wrist_history=policy.cfg.wrist_history)
-    gen = torch.Generator().manual_seed(seed)
-    gts, preds = [], []
-    with torch.inference_mode():
-        for i in range(0, len(frames), batch_size):
-            b = source.batch(np.arange(i, min(i + batch_size, len(frames))))
-            act = policy.net.sample_actions(b, generator=gen)
-            owner = encoded.dataset[frames[i : i + batch_size]]  # a mixture's own per-dataset statistics
-            preds.append(normalize_by_dataset(policy.normalizer, "action", act, owner, inverse=True)[:, 0].numpy())
-            gts.append(encoded.action[torch.as_tensor(frames[i : i + batch_size])].numpy())
-    gt, pred = np.concatenate(gts), np.concatenate(preds)
-    norm = minmax_normalizer(encoded.action[torch.as_tensor(train_frames)].numpy())
-    kw = dict(rotation_dims=None if gt.shape[1] < 6 else (3, 4, 5), gripper_index=-1,
-              gripper_threshold=GRIPPER_THRESHOLD_METAWORLD if gt.shape[1] == 4 else 0.5)
-    metrics = offline_metrics(gt, pred, norm(gt), norm(pred), **kw)
-    mean_action = np.broadcast_to(encoded.action[torch.as_tensor(train_frames)].numpy().mean(0), gt.shape)
-    baseline = offline_metrics(gt, mean_action, norm(gt), norm(mean_action), **kw)
-    result = {**metrics, "baseline_mean_action": baseline, "episodes": eps.tolist(), "windows": int(len(frames)),
-              "mse_normalization": MSE_NORMALIZATION}
-    first = frames[encoded.episode[frames] == eps[0]]
-    n = len(first)
-    save_offline(Path(run_dir) / "offline.json", _jsonable(result), gt[:n], pred[:n],
-                 dim_names=["dx", "dy", "dz", "gripper"] if gt.shape[1] == 4 else None)
-    return _jsonable(result)
-
-
-def eval_metaworld(run_dir: str | None, tasks=None, episodes_per_task: int = 10, seed: int = 0, workers: int = 2,
-                   max_steps: int = 500, videos_per_task: int = 2, server: str | None = None, api_key: str | None = None,
-                   out: str | None = None) -> dict:
-    """Closed-loop success of a run's policy (in-process, or behind ``server``) on held-out configs."""
-    from vidman.evaluation.closed_loop import evaluate_metaworld
-    from vidman.models.policy import load_policy
-
-    if run_dir is None and (server is None or out is None):
-        raise ValueError("give RUN_DIR, or --server together with --out and --tasks")
-    run = _run_json(run_dir) if run_dir else {"data": []}
-    data_root = run["data"][0] if run["data"] else None
-    collection = json.loads((Path(data_root) / "meta" / "vidman_collection.json").read_text()) if data_root else {}
-    if tasks is None:
-        if not collection:
-            raise ValueError("--tasks is required when the run's dataset has no Meta-World collection record")
-        tasks = ",".join(collection["tasks"])
-    if server:
-        from vidman.serving.client import make_client
-
-        make_policy = functools.partial(make_client, server, api_key)
-        cams = tuple(collection.get("cameras") or ("corner",))
-    else:
-        make_policy = functools.partial(load_policy, str(Path(run_dir) / "model"), "cpu", seed)
-        cfg = json.loads((Path(run_dir) / "model" / "config.json").read_text())["policy"]["world"]["window"]
-        cams = tuple(cfg["cameras"]) + tuple(cfg["wrist_cameras"])
-    size = int(collection.get("size", 64))
-    out_dir = Path(out) if out else Path(run_dir) / "eval"
-    return evaluate_metaworld(make_policy, tasks, episodes_per_task, cameras=cams, size=size, seed=seed, out_dir=out_dir,
-                              workers=workers, max_steps=max_steps, collection_meta=data_root, videos_per_task=videos_per_task)
