@@ -1,5 +1,6 @@
 """The paper preset's scale switches on a CPU: bf16 autocast over fp32 state, activation
-checkpointing, torch.compile, gradient accumulation, and what FSDP needs."""
+checkpointing, torch.compile, gradient accumulation, and FSDP's wrap policy (FSDP itself, on 2 gloo
+processes: tests/training/test_distributed.py)."""
 import dataclasses
 import json
 
@@ -104,9 +105,29 @@ def test_a_run_recorded_before_compile_existed_resumes(tmp_path):
     assert schedule_conflicts(before, dataclasses.replace(cfg, compile=True), 5)  # a real change is refused
 
 
-@pytest.mark.skip(reason="accelerate 1.16 enables FSDP only for GPU-family devices: AcceleratorState sets "
-                         "DistributedType.FSDP inside the MULTI_GPU/NPU/XPU/... branch of state.py and never for "
-                         "MULTI_CPU, so an fsdp_plugin on gloo CPU processes is ignored; train() refuses FSDP anyway "
-                         "(README, Scale-out: DDP + activation checkpointing fits the paper preset on 24 GB)")
-def test_fsdp_with_two_gloo_processes():
-    pass
+def test_fsdp_shards_every_stdit_block_and_adapter_as_a_unit():
+    """The wrap policy: each STDiT block of the backbone and each stage-2 adapter is a unit of its own;
+    everything else (embedders, final layer, action head) stays in the root unit."""
+    from tests.helpers.tiny import tiny_policy
+    from vidman.models.adapter import GatedSelfAttentionAdapter
+    from vidman.models.stdit import STDiTBlock
+    from vidman.training.trainer import fsdp_units
+
+    net = tiny_policy().net
+    units = fsdp_units(net)
+    blocks = [m for m in units if isinstance(m, STDiTBlock)]
+    assert len(blocks) == net.cfg.world.stdit.depth == 2 and blocks == list(net.world.net.blocks)
+    assert [m for m in units if isinstance(m, GatedSelfAttentionAdapter)] == list(net.adapters)
+    assert len(units) == 4 and fsdp_units(Toy()) == []  # a model without blocks is one root unit
+
+
+def test_fsdp_in_one_process_trains_exactly_as_without(tmp_path):
+    """TrainConfig.fsdp with one process has nothing to shard over: the run equals an unsharded one."""
+    losses, weights = [], []
+    for fsdp in (False, True):
+        model = Toy()
+        train(model, RecordingSource(), TrainConfig(steps=3, batch_size=8, lr=1e-2, log_every=1, progress=False,
+                                                    mixed_precision="no", fsdp=fsdp), tmp_path / str(fsdp))
+        losses.append([json.loads(ln)["loss"] for ln in (tmp_path / str(fsdp) / "metrics.jsonl").read_text().splitlines()])
+        weights.append(model.state_dict())
+    assert losses[0] == losses[1] and all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])

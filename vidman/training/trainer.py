@@ -18,11 +18,15 @@ is refused, except a longer ``steps`` that keeps the learning rate of the steps 
 Multi-GPU / multi-node runs go through ``accelerate launch`` or ``torchrun`` unchanged:
 ``batch_size`` is the global batch, each process trains on its own shard of it (``step_indices``),
 and only the main process logs and saves (docs/DESIGN.md, "Multi-process training").
+``TrainConfig.fsdp`` shards the weights, gradients, optimizer state and EMA over the processes
+instead of copying them (PyTorch's FSDP2 ``fully_shard``, one unit per STDiT block and adapter);
+checkpoints gather them, so they are the same files a 1-process run writes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import math
 import random
@@ -62,6 +66,7 @@ class TrainConfig:
     keep_checkpoints: int = 2  # older checkpoints are deleted
     mixed_precision: str = "auto"  # "auto" (bf16 on CUDA and on CPUs with AMX, else fp32), "no", "bf16"
     compile: bool = False  # torch.compile the model (GPUs: faster steps after a one-off compile)
+    fsdp: bool = False  # shard weights, gradients, AdamW state and EMA over the processes (FSDP2) instead of copying them
     wandb: bool = False  # also log to Weights & Biases when installed
     progress: bool = True  # show a progress bar with loss and ETA
 
@@ -153,6 +158,30 @@ class EMA:
         keys = list(named_params)
         # one fused call instead of one lerp per tensor (the per-tensor loop was ~2% of a tiny step)
         torch._foreach_lerp_([self.shadow[k] for k in keys], [named_params[k].detach().float() for k in keys], 1 - d)
+
+    def full_state(self, keep: bool = True) -> dict[str, torch.Tensor]:
+        """The shadow as whole CPU tensors ({} unless ``keep``). A sharded (FSDP) shadow is gathered
+        one tensor at a time, a collective: every process must call it."""
+        from torch.distributed.tensor import DTensor
+
+        out = {}
+        for k, v in self.shadow.items():
+            whole = v.full_tensor() if isinstance(v, DTensor) else v
+            if keep:
+                out[k] = whole.cpu()
+        return out
+
+    def load_full_state(self, full: dict[str, torch.Tensor]) -> None:
+        """Inverse of ``full_state``: each whole tensor cut into this process's shard where the shadow is sharded."""
+        from torch.distributed.tensor import DTensor, distribute_tensor
+
+        def like(k: str, v: torch.Tensor) -> torch.Tensor:
+            own = self.shadow.get(k)
+            if isinstance(own, DTensor):  # every process holds the whole tensor: each keeps its shard
+                return distribute_tensor(v.to(own.device, own.dtype), own.device_mesh, own.placements, src_data_rank=None)
+            return v if own is None else v.to(own.device)
+
+        self.shadow = {k: like(k, v) for k, v in full.items()}
 
     def copy_to(self, model: nn.Module) -> None:
         own = dict(model.named_parameters())
@@ -267,16 +296,17 @@ def _set_rng_states(rng: dict) -> None:
         torch.cuda.set_rng_state_all(rng["cuda"])
 
 
-def _save_checkpoint(run_dir: Path, step: int, model, ema, optimizer, scheduler, cfg: TrainConfig, extra: dict) -> Path:
+def _save_checkpoint(run_dir: Path, step: int, state: dict, scheduler, cfg: TrainConfig, extra: dict) -> Path:
+    """Write ``state`` ({"model", "ema" (or None), "optimizer"}: whole-tensor state dicts, ``_full_state``)."""
     root = Path(run_dir) / "checkpoints"
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step-{step:07d}"
     with atomic_dir(final) as tmp:  # written as step-XXXXXXX.tmp, renamed when complete
-        save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, tmp / "model.safetensors")
-        if ema is not None:
-            save_file({k: v.contiguous() for k, v in ema.shadow.items()}, tmp / "ema.safetensors")
+        save_file({k: v.detach().contiguous().cpu() for k, v in state["model"].items()}, tmp / "model.safetensors")
+        if state["ema"] is not None:
+            save_file({k: v.contiguous().cpu() for k, v in state["ema"].items()}, tmp / "ema.safetensors")
         tensors: dict[str, torch.Tensor] = {}
-        structure = _split({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+        structure = _split({"optimizer": state["optimizer"], "scheduler": scheduler.state_dict(),
                             "rng": _rng_states()}, tensors, "state")
         save_file(tensors, tmp / "optimizer.safetensors")
         (tmp / "optimizer.json").write_text(json.dumps(structure))
@@ -285,6 +315,99 @@ def _save_checkpoint(run_dir: Path, step: int, model, ema, optimizer, scheduler,
         if old != final:
             shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+# -- FSDP: sharded training, checkpoints in the 1-process format -------------------------------------
+
+def fsdp_units(model: nn.Module) -> list[nn.Module]:
+    """The modules FSDP shards as units of their own (wrap policy): every STDiT block and every
+    stage-2 adapter, each all-gathered just before it runs and freed after; the rest of the model
+    (embedders, final layer, action head) is the root unit."""
+    from vidman.models.adapter import GatedSelfAttentionAdapter
+    from vidman.models.stdit import STDiTBlock
+
+    return [m for m in model.modules() if isinstance(m, (STDiTBlock, GatedSelfAttentionAdapter))]
+
+
+def _shard(model: nn.Module, named: list[tuple[str, nn.Parameter]], device: torch.device):
+    """A copy of ``model`` sharded over the processes with FSDP2 (``fully_shard`` per ``fsdp_units``
+    and the root), and ``named``'s parameters in it. The caller's model stays whole (``_unshard_into``
+    gives it the trained weights): sharding replaces a module's parameters, so an optimizer, EMA or
+    export holding the originals would see stale ones."""
+    from torch.distributed.device_mesh import init_device_mesh
+    from torch.distributed.fsdp import fully_shard
+
+    sharded = copy.deepcopy(model)
+    mesh = init_device_mesh(device.type, (torch.distributed.get_world_size(),))  # gloo on CPUs, NCCL on GPUs
+    for unit in fsdp_units(sharded):
+        fully_shard(unit, mesh=mesh)
+    fully_shard(sharded, mesh=mesh)
+    live = dict(sharded.named_parameters())
+    missing = [n for n, _ in named if n not in live]
+    if missing:
+        raise ValueError(f"train(fsdp): params {missing[:5]} are not names of the model's parameters "
+                         "(pass (name, parameter) pairs from model.named_parameters())")
+    return sharded, [(n, live[n]) for n, _ in named]
+
+
+def _full_state(model: nn.Module, ema: EMA | None, optimizer, fsdp: bool, main: bool) -> dict | None:
+    """{"model", "ema", "optimizer"} state dicts as one process holds them (whole tensors; the
+    optimizer's state keyed by parameter index, ``Optimizer.state_dict``'s format), on the main
+    process; None on the others. Under FSDP the shards are gathered, so every process must call it."""
+    if not fsdp:
+        return {"model": model.state_dict(), "ema": None if ema is None else ema.shadow,
+                "optimizer": optimizer.state_dict()} if main else None
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict, get_optimizer_state_dict
+
+    whole = StateDictOptions(full_state_dict=True, cpu_offload=True)  # gathered onto rank 0's CPU; {} elsewhere
+    out = {"model": get_model_state_dict(model, options=whole),
+           "optimizer": _optimizer_by_index(get_optimizer_state_dict(model, optimizer, options=whole)),
+           "ema": None if ema is None else ema.full_state(keep=main)}
+    return out if main else None
+
+
+def _optimizer_by_index(named_state: dict) -> dict:
+    """torch.distributed.checkpoint's optimizer state (keyed by parameter name) keyed as
+    ``Optimizer.state_dict()`` keys it: parameters numbered through the param groups in order."""
+    if not named_state:  # not the main process
+        return {}
+    index: dict[str, int] = {}
+    groups = [{**{k: v for k, v in g.items() if k != "params"}, "params": [index.setdefault(n, len(index)) for n in g["params"]]}
+              for g in named_state["param_groups"]]
+    state = {index[n]: v for n, v in named_state["state"].items()}
+    return {"state": dict(sorted(state.items())), "param_groups": groups}
+
+
+def _load_optimizer_state(model: nn.Module, optimizer, state: dict, fsdp: bool) -> None:
+    """``optimizer.load_state_dict(state)``; under FSDP the whole tensors (every process holds them)
+    are cut into each process's shards."""
+    if not fsdp:
+        optimizer.load_state_dict(state)
+        return
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+    name_of = {id(p): n for n, p in model.named_parameters()}
+    names = [name_of[id(p)] for g in optimizer.param_groups for p in g["params"]]
+    if len(names) != sum(len(g["params"]) for g in state["param_groups"]):
+        raise ValueError(f"the checkpoint's optimizer has {sum(len(g['params']) for g in state['param_groups'])} "
+                         f"parameters, this model trains {len(names)}")
+    named_state = {"state": {names[i]: v for i, v in state["state"].items()},
+                   "param_groups": [{**g, "params": [names[i] for i in g["params"]]} for g in state["param_groups"]]}
+    # strict=False: a parameter that never had a gradient (STDiT's cross-attention q_linear with a
+    # one-token caption) has no AdamW state, as Optimizer.load_state_dict allows; the count is checked above
+    set_optimizer_state_dict(model, optimizer, named_state, options=StateDictOptions(full_state_dict=True, strict=False))
+    # set_optimizer_state_dict first makes every parameter's state (a step at lr 0): drop the ones the
+    # checkpoint has none for, so that AdamW starts their step count where an unsharded resume would
+    params = {name_of[id(p)]: p for g in optimizer.param_groups for p in g["params"]}
+    for name in set(names) - set(named_state["state"]):
+        optimizer.state.pop(params[name], None)
+
+
+def _unshard_into(plain: nn.Module, sharded: nn.Module) -> None:
+    """The sharded model's trained weights gathered into the caller's whole ``plain`` model, on every process."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
+
+    plain.load_state_dict(get_model_state_dict(sharded, options=StateDictOptions(full_state_dict=True)))
 
 
 def load_checkpoint(ckpt: Path) -> dict:
@@ -333,8 +456,9 @@ def resume_checkpoint(run_dir: Path) -> tuple[Path | None, dict | None]:
     return None, None
 
 
-# TrainConfig fields that do not change what is trained (steps is checked apart: it may grow)
-_BOOKKEEPING = ("steps", "log_every", "ckpt_every", "keep_checkpoints", "wandb", "progress")
+# TrainConfig fields that do not change what is trained (steps is checked apart: it may grow; fsdp
+# changes only where the state lives, and a resume across it warns, as across a process count)
+_BOOKKEEPING = ("steps", "log_every", "ckpt_every", "keep_checkpoints", "wandb", "progress", "fsdp")
 
 
 def schedule_conflicts(before: dict, cfg: TrainConfig, taken: int) -> list[str]:
@@ -426,28 +550,21 @@ def train(
                       kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
     if acc.distributed_type == DistributedType.FSDP:
         raise NotImplementedError(
-            "train() does not support FSDP (an accelerate config with distributed_type FSDP): its EMA and "
-            "checkpoints read whole parameters on the main process, which FSDP shards. The paper preset does "
-            "not need it: DDP with activation checkpointing fits a 24 GB card (README, Scale-out); launch with "
-            "configs/paper/accelerate_8gpu.yaml (distributed_type MULTI_GPU)")
+            "train() does not take accelerate's FSDP plugin (an accelerate config with distributed_type FSDP): "
+            "it shards with PyTorch's FSDP2 itself, one unit per STDiT block, when TrainConfig.fsdp is set. "
+            "Launch with distributed_type MULTI_GPU (configs/paper/accelerate_8gpu.yaml) and pass --fsdp")
     if acc.is_main_process:  # only the main process writes under run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
     processes = acc.num_processes
+    fsdp = cfg.fsdp and processes > 1
+    if cfg.fsdp and not fsdp and acc.is_main_process:
+        print("note: fsdp in a 1-process run: nothing to shard over, training unsharded", file=sys.stderr)
     # a global batch that does not split into processes x micro-batches is refused before any work
     step_indices(1, cfg.batch_size, cfg.seed, 0, processes=processes, grad_accum=cfg.grad_accum)
     weights = _sample_weights(data)
     named = params if params is not None else [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
         raise ValueError("train(): the model has no trainable parameters")
-    decay = [p for n, p in named if p.ndim >= 2 and "embedding" not in n and "gate" not in n]
-    no_decay = [p for n, p in named if not (p.ndim >= 2 and "embedding" not in n and "gate" not in n)]
-    optimizer = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        # one fused kernel per parameter (CPU and CUDA): ~5% of a tiny stage-2 step against foreach=True
-        # (benchmarks/stage2_step.py); on CPU the default is a Python loop per tensor
-        lr=cfg.lr, betas=cfg.betas, fused=True,
-    )
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(s, cfg) / cfg.lr)
     start = 0
     ckpt, loaded = resume_checkpoint(run_dir)
     if ckpt is not None:
@@ -464,20 +581,41 @@ def train(
         if was != mp and acc.is_main_process:  # "auto" resolves per machine (CUDA, AMX)
             print(f"warning: {ckpt} was trained with mixed_precision={was}, this machine resolves "
                   f"{cfg.mixed_precision!r} to {mp}: the continuation is not bit-identical", file=sys.stderr)
+        if loaded["state"].get("fsdp", False) != fsdp and acc.is_main_process:
+            print(f"warning: {ckpt} was trained {'with' if loaded['state'].get('fsdp') else 'without'} FSDP, this run "
+                  f"{'is' if fsdp else 'is not'} sharded: gradients are summed in another order, so the continuation "
+                  "is not bit-identical", file=sys.stderr)
         model.load_state_dict(loaded["model"])
-        optimizer.load_state_dict(loaded["optimizer"])
+    plain = model
+    if fsdp:  # sharded after the resumed weights are in: fully_shard cuts the current values
+        model, named = _shard(model, named, acc.device)
+    decay = [p for n, p in named if p.ndim >= 2 and "embedding" not in n and "gate" not in n]
+    no_decay = [p for n, p in named if not (p.ndim >= 2 and "embedding" not in n and "gate" not in n)]
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        # one fused kernel per parameter (CPU and CUDA): ~5% of a tiny stage-2 step against foreach=True
+        # (benchmarks/stage2_step.py); on CPU the default is a Python loop per tensor
+        lr=cfg.lr, betas=cfg.betas, fused=True,
+    )
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(s, cfg) / cfg.lr)
+    if ckpt is not None:
+        _load_optimizer_state(model, optimizer, loaded["optimizer"], fsdp)
         scheduler.load_state_dict(loaded["scheduler"])
         _set_rng_states(loaded["rng"])
     ema = None
-    if cfg.ema_decay > 0:
+    if cfg.ema_decay > 0:  # under FSDP its shadows are sharded as the parameters are
         ema = EMA({n: p for n, p in named}, cfg.ema_decay)
         if ckpt is not None and loaded["ema"] is not None:
-            ema.shadow = loaded["ema"]
+            ema.load_full_state(loaded["ema"])
+    named_live = dict(named)
     # The scheduler is not prepared: accelerate steps a prepared one once per process at each step,
     # which would run the schedule `processes` times too fast. Ours steps once per optimizer step.
-    model, optimizer = acc.prepare(model, optimizer)
+    # An FSDP model is not prepared either: it is sharded already (accelerate would wrap it in DDP).
+    if not fsdp:
+        model, optimizer = acc.prepare(model, optimizer)
+        if ema is not None:  # prepare moved the parameters to the device (a GPU): the shadows follow
+            ema.shadow = {k: v.to(named_live[k].device) for k, v in ema.shadow.items()}
     forward = torch.compile(model) if cfg.compile else model
-    named_live = dict(named)
 
     log = _Logger(run_dir, cfg, acc.is_main_process, start)
     bar = _progress(cfg, start, desc, acc.is_main_process)
@@ -493,8 +631,10 @@ def train(
                     idx = step_indices(len(data), cfg.batch_size, cfg.seed, step, micro, acc.process_index,
                                        processes, cfg.grad_accum, weights)
                     batch = _to_device(data.batch(idx), acc.device)
-                    # gradients are all-reduced once per step, on its last micro-batch
-                    with acc.no_sync(model) if micro < cfg.grad_accum - 1 else contextlib.nullcontext():
+                    # DDP all-reduces gradients once per step, on its last micro-batch. FSDP reduce-scatters
+                    # each micro-batch's into the shards: whole accumulated gradients would undo its saving
+                    last = micro == cfg.grad_accum - 1
+                    with acc.no_sync(model) if not (last or fsdp) else contextlib.nullcontext():
                         with acc.autocast():
                             loss, metrics = forward(batch)
                         acc.backward(loss / cfg.grad_accum)
@@ -517,22 +657,32 @@ def train(
                     bar.update(1)
                     bar.set_postfix(loss=f"{metrics_sum['loss']:.4f}", refresh=False)
                 saved = done % cfg.ckpt_every == 0 or done == cfg.steps
-                extra = {"processes": processes, "mixed_precision": mp}
-                if acc.is_main_process and saved:
-                    _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg, extra)
+                extra = {"processes": processes, "mixed_precision": mp, **({"fsdp": True} if fsdp else {})}
+                if saved:
+                    _checkpoint(acc, run_dir, done, model, ema, optimizer, scheduler, cfg, extra, fsdp)
                 acc.wait_for_everyone()
                 if interrupt.requested(acc):  # a step boundary: keep the work, then stop
-                    if acc.is_main_process and not saved:
-                        _save_checkpoint(run_dir, done, acc.unwrap_model(model), ema, optimizer, scheduler, cfg,
-                                         {**extra, "interrupted": True})
+                    if not saved:
+                        _checkpoint(acc, run_dir, done, model, ema, optimizer, scheduler, cfg,
+                                    {**extra, "interrupted": True}, fsdp)
                     acc.wait_for_everyone()
                     raise KeyboardInterrupt
         finally:
             if bar is not None:
                 bar.close()
             log.close()
+    if fsdp:  # the caller's model holds the trained weights, as after a DDP run
+        _unshard_into(plain, model)
     tail = window[-max(cfg.log_every, 1):]
     return {"step": cfg.steps, "loss": float(np.mean(tail)) if tail else float("nan"), "seconds": time.time() - t0}
+
+
+def _checkpoint(acc, run_dir: Path, step: int, model, ema, optimizer, scheduler, cfg: TrainConfig, extra: dict,
+                fsdp: bool) -> None:
+    """The main process writes a checkpoint; under FSDP every process first takes part in gathering it."""
+    state = _full_state(model if fsdp else acc.unwrap_model(model), ema, optimizer, fsdp, acc.is_main_process)
+    if state is not None:
+        _save_checkpoint(run_dir, step, state, scheduler, cfg, extra)
 
 
 def _sample_weights(data) -> np.ndarray | None:
