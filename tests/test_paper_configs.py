@@ -40,7 +40,7 @@ def test_a_config_with_an_unknown_option_or_name_is_refused(tmp_path):
     assert cli.main(["pretrain", "--config", "nope", "--data", "d", "--out", "o"]) == 2
 
 
-def test_the_cli_passes_grad_accum_and_compile_to_the_stage(monkeypatch, tmp_path):
+def test_the_cli_passes_grad_accum_compile_and_fsdp_to_the_stage(monkeypatch, tmp_path):
     import vidman.training.stages as stages
 
     seen = {}
@@ -51,8 +51,8 @@ def test_the_cli_passes_grad_accum_and_compile_to_the_stage(monkeypatch, tmp_pat
     data = tmp_path / "d"  # --data is resolved (a local directory or a hub id) before the stage runs
     data.mkdir()
     assert cli.main(["pretrain", "--config", "paper/stage1", "--data", str(data), "--out", str(tmp_path / "o"),
-                     "--vae", str(vae), "--grad-accum", "8", "--compile"]) in (0, None)
-    assert seen["grad_accum"] == 8 and seen["compile"] is True and seen["args"][3:6] == ("paper", 100_000, 384)
+                     "--vae", str(vae), "--grad-accum", "8", "--compile", "--fsdp"]) in (0, None)
+    assert seen["grad_accum"] == 8 and seen["compile"] is True and seen["fsdp"] is True and seen["args"][3:6] == ("paper", 100_000, 384)
 
 
 def test_launcher_files():

@@ -79,6 +79,9 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grad-accum", type=_positive, default=None,
                    help="micro-batches per step: each process runs batch-size / (processes x grad-accum) at once")
     p.add_argument("--compile", action="store_true", help="train under torch.compile")
+    p.add_argument("--fsdp", action="store_true",
+                   help="multi-process runs: shard weights, gradients, optimizer state and EMA over the processes "
+                        "(FSDP2, one unit per STDiT block) instead of copying them; checkpoints are unchanged")
     _config_arg(p)
 
 
@@ -405,7 +408,7 @@ def _run(a) -> int:
         pretrain(a.data, a.out, _default_vae(a), a.preset, a.steps, a.batch_size, a.seed, _window(a), a.loss_frames,
                  a.text_encoder_path, a.val_every, a.ckpt_every, prediction_type=a.prediction_type,
                  residual=a.residual, weights=weights, camera_maps=maps, latent_dtype=a.latent_dtype,
-                 grad_accum=a.grad_accum, compile=a.compile)
+                 grad_accum=a.grad_accum, compile=a.compile, fsdp=a.fsdp)
         print(f"stage-1 model: {Path(a.out) / 'model'}")
     elif a.cmd == "finetune":
         from vidman.training.stages import finetune
@@ -418,7 +421,7 @@ def _run(a) -> int:
                  a.val_every, a.head_prediction, a.ckpt_every, schedule=a.schedule, head_state=a.head_state,
                  keep_checkpoints=a.keep_checkpoints, wrist_history=a.wrist_history, weights=weights, camera_maps=maps,
                  latent_dtype=a.latent_dtype, grippers=grippers if grippers and any(grippers) else None,
-                 grad_accum=a.grad_accum, compile=a.compile)
+                 grad_accum=a.grad_accum, compile=a.compile, fsdp=a.fsdp)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.evaluation.runs import predict_video

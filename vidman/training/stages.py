@@ -113,7 +113,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
              ckpt_every: int = 500, progress: bool = True, prediction_type: str | None = None,
              residual: bool | None = None, weights: list[float] | None = None,
              camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32",
-             grad_accum: int | None = None, compile: bool = False) -> Path:
+             grad_accum: int | None = None, compile: bool = False, fsdp: bool = False) -> Path:
     """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
 
     ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
@@ -123,7 +123,7 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     dataset's camera for each camera role (``encode_datasets``), from a mixture file.
     ``latent_dtype`` "float16" halves the on-disk latent cache. ``grad_accum`` micro-batches per step
     (default: the preset's) reach a global ``batch_size`` on fewer GPUs; ``compile`` runs the model
-    under torch.compile."""
+    under torch.compile; ``fsdp`` shards it over the processes (``TrainConfig.fsdp``)."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
@@ -143,8 +143,8 @@ def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: i
     if residual:
         wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, seed))
     tcfg = TrainConfig(steps=steps or p.stage1_steps, batch_size=batch_size or p.batch_size, lr=p.stage1_lr,
-                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, ema_decay=p.ema_decay,
-                       progress=progress)
+                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, fsdp=fsdp,
+                       ema_decay=p.ema_decay, progress=progress)
     write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg), "image_size": p.image_size}, data,
                    vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(), **_mixture_fields(weights, camera_maps, latent_dtype))
@@ -214,13 +214,13 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
              wrist_history: bool = False, weights: list[float] | None = None,
              camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32",
              grippers: list[dict | None] | None = None, grad_accum: int | None = None,
-             compile: bool = False) -> Path:
+             compile: bool = False, fsdp: bool = False) -> Path:
     """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
 
     ``gate_init`` and ``schedule`` (the LR after warm-up) default to the preset's; ``head_state``
     also feeds the proprioception to the action head as a token (the released code's design);
-    ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves; ``grad_accum`` and
-    ``compile`` as for ``pretrain``. ``weights``: per-dataset sampling weights (``WindowSource``;
+    ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves; ``grad_accum``,
+    ``compile`` and ``fsdp`` as for ``pretrain``. ``weights``: per-dataset sampling weights (``WindowSource``;
     None samples frames uniformly), and then each dataset is normalised with its own statistics;
     ``camera_maps``: each dataset's camera for each camera role, from a mixture file;
     ``latent_dtype`` "float16" halves the on-disk latent cache; ``grippers``: each dataset's gripper
@@ -274,8 +274,8 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
     tcfg = TrainConfig(steps=steps or p.stage2_steps, batch_size=batch_size or p.batch_size, lr=p.stage2_lr,
                        schedule=schedule or p.stage2_schedule,
                        warmup_steps=min(p.warmup_steps, max((steps or p.stage2_steps) // 10, 1)),
-                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, ema_decay=p.ema_decay,
-                       progress=progress, keep_checkpoints=keep_checkpoints)
+                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, fsdp=fsdp,
+                       ema_decay=p.ema_decay, progress=progress, keep_checkpoints=keep_checkpoints)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
                                    "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist(),
                    **_mixture_fields(weights, camera_maps, latent_dtype), **({"grippers": grippers} if grippers else {}))
