@@ -35,8 +35,9 @@ class Toy(nn.Module):
         return loss, {"noise": torch.randn(()).item()}  # exercises the per-step (per-shard) RNG
 
 
-def toy_config(steps, grad_accum=1):
+def toy_config(steps, grad_accum=1, fsdp=False):
     # inverse-sqrt after a warm-up: a schedule stepped once per process (accelerate's prepared
     # scheduler) would show in the logged lr
     return TrainConfig(steps=steps, batch_size=8, grad_accum=grad_accum, lr=1e-2, warmup_steps=3,
-                       schedule="inverse_sqrt", ckpt_every=3, log_every=1, progress=False, mixed_precision="no")
+                       schedule="inverse_sqrt", ckpt_every=3, log_every=1, progress=False, mixed_precision="no",
+                       fsdp=fsdp)

@@ -89,29 +89,125 @@ def test_two_gloo_processes_match_one_process_and_resume_bit_identically(tmp_pat
     assert [r["loss"] for r in rows(tmp_path / "b")] == [r["loss"] for r in ra]
 
 
-@pytest.mark.slow
-def test_stage1_and_stage2_train_in_two_gloo_processes(tmp_path):
-    """The library's stages under torchrun: identical parameters on both ranks after each stage, and
-    every file of the run directories (run.json, checkpoints, metrics, TensorBoard, model export)
-    written by rank 0 alone."""
+@pytest.fixture(scope="module")
+def stage_runs(tmp_path_factory):
+    """A tiny LeRobot dataset, a VAE trained 2 steps on it, and the stages trained on it by 2 DDP
+    processes (the reference of the FSDP test): (dataset, vae, runs directory, reports directory)."""
     from vidman.pipelines.steps import train_vae_on_dataset
 
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
 
-    root = write_tiny_dataset(tmp_path / "ds" / "tiny")
-    vae = tmp_path / "vae"
+    tmp = tmp_path_factory.mktemp("stages")
+    root = write_tiny_dataset(tmp / "ds" / "tiny")
+    vae = tmp / "vae"
     train_vae_on_dataset(str(root), str(vae), None, 64, steps=2, batch_size=4, progress=False)
-    rep = tmp_path / "reports"
+    rep = tmp / "reports"
     rep.mkdir()
-    torchrun("stages", root, vae, tmp_path / "runs", rep)
-    r0, r1 = (json.loads((rep / f"stages-rank{r}.json").read_text()) for r in (0, 1))
+    torchrun("stages", root, vae, tmp / "ddp", rep)
+    return root, vae, tmp, rep
+
+
+def reports(rep, name):
+    return [json.loads((rep / f"{name}-rank{r}.json").read_text()) for r in (0, 1)]
+
+
+@pytest.mark.slow
+def test_stage1_and_stage2_train_in_two_gloo_processes(stage_runs):
+    """The library's stages under torchrun: identical parameters on both ranks after each stage, and
+    every file of the run directories (run.json, checkpoints, metrics, TensorBoard, model export)
+    written by rank 0 alone."""
+    _, _, tmp, rep = stage_runs
+    r0, r1 = reports(rep, "ddp")
     assert set(r0["digest"]) == {"s1", "s2"} and r0["digest"] == r1["digest"]
     assert r1["writes"] == []
     for stage in ("s1", "s2"):
-        run = tmp_path / "runs" / stage
+        run = tmp / "ddp" / stage
         assert (run / "model" / "config.json").exists() and (run / "run.json").exists()
-        assert [r["step"] for r in rows(run)] == [2]
+        assert [r["step"] for r in rows(run)] == [1, 2]
         assert any(f"{stage}/model" in w for w in r0["writes"]) and any(f"{stage}/run.json" in w for w in r0["writes"])
+
+
+def same_format(a: Path, b: Path) -> None:
+    """Checkpoints ``a`` and ``b`` hold the same files, tensor names, shapes and dtypes, and the same
+    optimizer/scheduler structure (the RNG states aside: they are values)."""
+    assert sorted(f.name for f in a.iterdir()) == sorted(f.name for f in b.iterdir())
+    for name in ("model", "ema", "optimizer"):
+        ta, tb = load_file(a / f"{name}.safetensors"), load_file(b / f"{name}.safetensors")
+        assert {k: (v.shape, v.dtype) for k, v in ta.items()} == {k: (v.shape, v.dtype) for k, v in tb.items()}, name
+    ja, jb = ({k: v for k, v in json.loads((c / "optimizer.json").read_text())["__dict__"] if k != "rng"} for c in (a, b))
+    assert ja == jb
+
+
+@pytest.mark.slow
+def test_fsdp_stages_match_one_process_and_ddp_resume_bit_identically_and_export(stage_runs):
+    """Stage 1 and stage 2 under FSDP (TrainConfig.fsdp: FSDP2, one unit per STDiT block and adapter)
+    on 2 gloo processes, 2 steps each.
+    - The losses equal a 1-process run of the same global batch in 2 micro-batches (the same shards
+      and noise) to rtol 1e-5 (measured: equal; bf16 autocast on this AMX CPU).
+    - The gathered parameters are the same on both ranks; they match DDP's to 1e-3 (measured: equal
+      after stage 1; after stage 2 at most 7e-5, on the qkv bias, whose key part has an exactly zero
+      gradient: AdamW scales the reductions' different rounding up to +-lr).
+    - The checkpoints have DDP's (the 1-process) format, and the exported models load in this process
+      with the EMA weights of the last checkpoint.
+    - A stage 2 stopped after step 1 and relaunched ends bit-identical to the uninterrupted FSDP run."""
+    from vidman.models.vidman import VidManPolicy
+    from vidman.models.world_model import load_world_model
+
+    root, vae, tmp, rep = stage_runs
+    torchrun("stages", root, vae, tmp / "fsdp", rep, 1, 1)
+    torchrun("stages", root, vae, tmp / "one", rep, 2, 0, procs=1)
+    torchrun("stages", root, vae, tmp / "cut", rep, 1, 1, 1)  # stage 2 stops after step 1 ...
+    torchrun("stages", root, vae, tmp / "cut", rep, 1, 1, 2)  # ... and fresh processes resume it
+    f0, f1 = reports(rep, "fsdp")
+    assert f0["digest"] == f1["digest"] and f1["writes"] == []
+    for stage in ("s1", "s2"):
+        fsdp, ddp, one = (tmp / d / stage for d in ("fsdp", "ddp", "one"))
+        assert [r["loss"] for r in rows(fsdp)] == pytest.approx([r["loss"] for r in rows(one)], rel=1e-5)
+        assert [r["loss"] for r in rows(fsdp)] == pytest.approx([r["loss"] for r in rows(ddp)], rel=1e-5)
+        cf, cd = latest_checkpoint(fsdp), latest_checkpoint(ddp)
+        assert json.loads((cf / "state.json").read_text())["fsdp"] is True
+        same_format(cf, cd)
+        mf, md = load_file(cf / "model.safetensors"), load_file(cd / "model.safetensors")
+        assert all(torch.allclose(mf[k], md[k], rtol=0, atol=1e-3) for k in mf)
+        # the export is the last checkpoint's EMA, loaded by a plain 1-process reader
+        ema = load_file(cf / "ema.safetensors")
+        model = VidManPolicy.from_pretrained(fsdp / "model").net if stage == "s2" else load_world_model(fsdp)[0]
+        own = model.state_dict()
+        assert len(ema) > 10 and all(torch.equal(own[k], v) for k, v in ema.items())
+    cut, whole = latest_checkpoint(tmp / "cut" / "s2"), latest_checkpoint(tmp / "fsdp" / "s2")
+    assert json.loads((cut / "state.json").read_text())["step"] == 2
+    for name in ("model", "ema"):
+        a, b = load_file(cut / f"{name}.safetensors"), load_file(whole / f"{name}.safetensors")
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+    oa, ob = (load_file(c / "optimizer.safetensors") for c in (cut, whole))
+    assert all(torch.equal(oa[k], ob[k]) for k in oa if "/optimizer/" in k)
+    assert [r["loss"] for r in rows(tmp / "cut" / "s2")] == [r["loss"] for r in rows(tmp / "fsdp" / "s2")]
+    assert reports(rep, "cut")[0]["digest"] == f0["digest"]
+
+
+@pytest.mark.slow
+def test_fsdp_toy_matches_ddp_and_resumes_bit_identically(tmp_path):
+    """The toy under FSDP on 2 gloo processes: losses equal DDP's to rtol 1e-5 (measured: equal),
+    parameters to 1e-6 (measured: 2e-9), checkpoints in DDP's format; a run stopped at step 3 and
+    relaunched ends bit-identical to an uninterrupted FSDP run (weights, EMA, AdamW state, losses)."""
+    rep = tmp_path / "reports"
+    rep.mkdir()
+    torchrun("toy", tmp_path / "ddp", rep, 6)
+    torchrun("toy", tmp_path / "a", rep, 6, 1, 1)
+    torchrun("toy", tmp_path / "b", rep, 3, 1, 1)  # the "interrupted" run: only its checkpoint survives
+    torchrun("toy", tmp_path / "b", rep, 6, 1, 1)  # fresh processes resume from step 3
+    a0, a1 = (json.loads((rep / f"a-6-rank{r}.json").read_text()) for r in (0, 1))
+    assert a0["digest"] == a1["digest"] and a1["writes"] == []  # whole on both ranks; rank 1 wrote nothing
+    ra, rd = rows(tmp_path / "a"), rows(tmp_path / "ddp")
+    assert [r["loss"] for r in ra] == pytest.approx([r["loss"] for r in rd], rel=1e-5)
+    ca, cb, cd = (latest_checkpoint(tmp_path / d) for d in ("a", "b", "ddp"))
+    same_format(ca, cd)
+    ma, md = load_file(ca / "model.safetensors"), load_file(cd / "model.safetensors")
+    assert all(torch.allclose(ma[k], md[k], rtol=0, atol=1e-6) for k in ma)
+    for name in ("model", "ema", "optimizer"):
+        ta, tb = load_file(ca / f"{name}.safetensors"), load_file(cb / f"{name}.safetensors")
+        assert all(torch.equal(ta[k], tb[k]) for k in ta if "/rng/" not in k), name
+    assert [r["loss"] for r in rows(tmp_path / "b")] == [r["loss"] for r in ra]
 
 
 @pytest.mark.slow
