@@ -1,11 +1,12 @@
 """One process of a multi-process run, launched by tests/training/test_distributed.py through torchrun.
 
     torchrun --standalone --nproc_per_node 2 tests/training/dist_worker.py toy RUN_DIR REPORT_DIR STEPS [GRAD_ACCUM [FSDP]]
-    torchrun --standalone --nproc_per_node 2 tests/training/dist_worker.py stages DATA VAE OUT REPORT_DIR [GRAD_ACCUM [FSDP [STAGE2_STEPS]]]
+    torchrun --standalone --nproc_per_node 2 tests/training/dist_worker.py stages DATA VAE OUT REPORT_DIR [GRAD_ACCUM [FSDP [STAGE2_STEPS [CHECKPOINTING]]]]
 
 FSDP is 1 to train with TrainConfig.fsdp. ``stages`` trains stage 1 and then stage 2 from it, 2 steps
 each unless STAGE2_STEPS says otherwise (a shorter first launch is an interrupted run), logging every
-step (metrics.jsonl holds the loss trajectory).
+step (metrics.jsonl holds the loss trajectory); CHECKPOINTING 1 recomputes each STDiT block in
+backward (the paper preset's activation checkpointing).
 
 Each process writes REPORT_DIR/<name>-rank<r>.json (outside the run directory): the sample indices it
 trained on, a digest of its parameters after training, and every write under the run directory that
@@ -71,10 +72,11 @@ def toy(run_dir: str, report: str, steps: str, grad_accum: str = "1", fsdp: str 
 
 
 def stages(data: str, vae: str, out: str, report: str, grad_accum: str = "1", fsdp: str = "0",
-           stage2_steps: str = "2") -> None:
+           stage2_steps: str = "2", checkpointing: str = "0") -> None:
     import dataclasses
 
     import vidman.training.stages as stages_mod
+    from vidman.models.stdit import STDiT
     from vidman.training.stages import finetune, pretrain
 
     rank = int(os.environ["RANK"])
@@ -83,23 +85,25 @@ def stages(data: str, vae: str, out: str, report: str, grad_accum: str = "1", fs
     real_train = stages_mod.train
 
     def train_and_digest(model, source, cfg, run_dir, **kw):  # the model each process holds after training
-        cfg = dataclasses.replace(cfg, log_every=1, fsdp=fsdp == "1")
-        result = real_train(model, source, cfg, run_dir, **kw)
+        for m in model.modules():
+            if isinstance(m, STDiT):
+                m.config = dataclasses.replace(m.config, grad_checkpointing=checkpointing == "1")
+        result = real_train(model, source, dataclasses.replace(cfg, log_every=1), run_dir, **kw)
         digests[Path(run_dir).name] = digest(model)
         return result
 
     stages_mod.train = train_and_digest
     s1 = pretrain([data], Path(out) / "s1", vae, "tiny", steps=2, batch_size=4, seed=1, progress=False, val_every=0,
-                  grad_accum=int(grad_accum))
+                  grad_accum=int(grad_accum), fsdp=fsdp == "1")
     finetune([data], Path(out) / "s2", init=str(s1), steps=int(stage2_steps), batch_size=4, seed=1, progress=False, val_every=0,
-             wrist_cameras=("gripperPOV",), grad_accum=int(grad_accum))
+             wrist_cameras=("gripperPOV",), grad_accum=int(grad_accum), fsdp=fsdp == "1")
     Path(report, f"{Path(out).name}-rank{rank}.json").write_text(json.dumps({"digest": digests, "writes": writes}))
 
 
 if __name__ == "__main__":
     torch.set_num_threads(1)
     {"toy": toy, "stages": stages}[sys.argv[1]](*sys.argv[2:])
-    # an orderly shutdown: a process group left to interpreter exit once aborted a worker after its
-    # work was done ("terminate called without an active exception", 1 FSDP launch in ~15 under load)
+    # an orderly shutdown (a process group left to interpreter exit: one FSDP launch in ~30 aborted,
+    # "terminate called without an active exception", on this loaded 2-core machine)
     if torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()

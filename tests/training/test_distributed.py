@@ -149,7 +149,8 @@ def test_fsdp_stages_match_one_process_and_ddp_resume_bit_identically_and_export
       gradient: AdamW scales the reductions' different rounding up to +-lr).
     - The checkpoints have DDP's (the 1-process) format, and the exported models load in this process
       with the EMA weights of the last checkpoint.
-    - A stage 2 stopped after step 1 and relaunched ends bit-identical to the uninterrupted FSDP run."""
+    - A stage 2 stopped after step 1 and relaunched ends bit-identical to the uninterrupted FSDP run.
+    - With activation checkpointing per STDiT block (the paper preset's) both stages end bit-identical."""
     from vidman.models.vidman import VidManPolicy
     from vidman.models.world_model import load_world_model
 
@@ -158,6 +159,7 @@ def test_fsdp_stages_match_one_process_and_ddp_resume_bit_identically_and_export
     torchrun("stages", root, vae, tmp / "one", rep, 2, 0, procs=1)
     torchrun("stages", root, vae, tmp / "cut", rep, 1, 1, 1)  # stage 2 stops after step 1 ...
     torchrun("stages", root, vae, tmp / "cut", rep, 1, 1, 2)  # ... and fresh processes resume it
+    torchrun("stages", root, vae, tmp / "recompute", rep, 1, 1, 2, 1)
     f0, f1 = reports(rep, "fsdp")
     assert f0["digest"] == f1["digest"] and f1["writes"] == []
     for stage in ("s1", "s2"):
@@ -183,6 +185,9 @@ def test_fsdp_stages_match_one_process_and_ddp_resume_bit_identically_and_export
     assert all(torch.equal(oa[k], ob[k]) for k in oa if "/optimizer/" in k)
     assert [r["loss"] for r in rows(tmp / "cut" / "s2")] == [r["loss"] for r in rows(tmp / "fsdp" / "s2")]
     assert reports(rep, "cut")[0]["digest"] == f0["digest"]
+    assert reports(rep, "recompute")[0]["digest"] == f0["digest"]
+    for stage in ("s1", "s2"):
+        assert [r["loss"] for r in rows(tmp / "recompute" / stage)] == [r["loss"] for r in rows(tmp / "fsdp" / stage)]
 
 
 @pytest.mark.slow
