@@ -9,7 +9,10 @@ blocks' inputs, which the checkpoint keeps, and one block's activations rebuilt 
 linearly with the per-GPU micro-batch; backward's transient peak is not included, hence the
 headroom (``HEADROOM``) before a card counts as fitting.
 
-    .venv/bin/python benchmarks/memory_estimate.py [--batches 1,8,16,24,48] [--json out.json]
+Under FSDP (``--fsdp``) the static state is sharded: ``fsdp_static_bytes`` is 1/P of it plus the
+units FSDP gathers whole while they run (computed from the wrap policy, not measured on a GPU).
+
+    .venv/bin/python benchmarks/memory_estimate.py [--batches 1,8,16,24,48] [--processes 8] [--json out.json]
 """
 
 from __future__ import annotations
@@ -85,6 +88,18 @@ def stage_models(checkpointing: bool):
     yield "stage 2", net, trainable, sum(q.numel() for q in net.parameters()), src.batch(np.array([150]))
 
 
+def fsdp_static_bytes(model: torch.nn.Module, static: float, processes: int) -> float:
+    """Static bytes per GPU under TrainConfig.fsdp over ``processes`` GPUs: 1/P of the state, plus the
+    fp32 weights and gradients (8 B per parameter) of what is gathered whole at once: the root unit
+    (embedders, final layer, action head: FSDP keeps the root gathered through the step) and two
+    block/adapter units (the one running and the one prefetched)."""
+    from vidman.training.trainer import fsdp_units
+
+    units = [sum(q.numel() for q in u.parameters()) for u in fsdp_units(model)]
+    root = sum(q.numel() for q in model.parameters()) - sum(units)
+    return static / processes + 8 * (root + 2 * max(units, default=0))
+
+
 def attention_as_on_cuda() -> None:
     """vidman computes bf16 attention in fp32 on the CPU (torch's bf16 CPU kernel is slow), which would
     count fp32 copies a GPU never makes: measure with plain bf16 scaled_dot_product_attention."""
@@ -102,6 +117,7 @@ def attention_as_on_cuda() -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", default="1,8,16,24,48")
+    ap.add_argument("--processes", type=int, default=8, help="GPUs the FSDP column shards over")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     torch.manual_seed(0)
@@ -120,16 +136,18 @@ def main() -> None:
             static = 20 * trainable + 4 * (total - trainable)
             rows.append({"stage": name, "grad_checkpointing": ckpt, "params_M": total / 1e6, "trainable_M": trainable / 1e6,
                          "static_GB": static / GB, "activations_GB_per_sample": act / GB,
+                         "static_GB_fsdp": fsdp_static_bytes(model, static, a.processes) / GB,
                          "per_gpu_GB": {b: (static + b * act) / GB for b in batches}})
     print("paper preset, per-GPU memory under DDP (static: 20 B per trainable parameter, 4 per frozen; "
           "activations measured at batch 1 in bf16 on the CPU and scaled by the micro-batch)\n")
     head = " | ".join(f"micro-batch {b}" for b in batches)
-    print(f"| stage | activation checkpointing | params (M) | static GB | activations GB/sample | {head} |")
-    print("|---|---|---|---|---|" + "---|" * len(batches))
+    print(f"| stage | activation checkpointing | params (M) | static GB | static GB, FSDP x{a.processes} | "
+          f"activations GB/sample | {head} |")
+    print("|---|---|---|---|---|---|" + "---|" * len(batches))
     for r in rows:
         cells = " | ".join(f"{v:.1f} ({_fits(v)})" for v in r["per_gpu_GB"].values())
         print(f"| {r['stage']} | {'on' if r['grad_checkpointing'] else 'off'} | {r['params_M']:.0f} | {r['static_GB']:.1f} | "
-              f"{r['activations_GB_per_sample']:.2f} | {cells} |")
+              f"{r['static_GB_fsdp']:.2f} | {r['activations_GB_per_sample']:.2f} | {cells} |")
     print(f"\n(fits: the smallest of {CARDS} GB cards whose {HEADROOM:.0%} holds the estimate)")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=2))
