@@ -194,13 +194,17 @@ def test_fsdp_stages_match_one_process_and_ddp_resume_bit_identically_and_export
 def test_fsdp_toy_matches_ddp_and_resumes_bit_identically(tmp_path):
     """The toy under FSDP on 2 gloo processes: losses equal DDP's to rtol 1e-5 (measured: equal),
     parameters to 1e-6 (measured: 2e-9), checkpoints in DDP's format; a run stopped at step 3 and
-    relaunched ends bit-identical to an uninterrupted FSDP run (weights, EMA, AdamW state, losses)."""
+    relaunched ends bit-identical to an uninterrupted FSDP run (weights, EMA, AdamW state, losses).
+    With 2 micro-batches per step (reduce-scattered one by one) it matches 1 process x 4 micro-batches."""
     rep = tmp_path / "reports"
     rep.mkdir()
     torchrun("toy", tmp_path / "ddp", rep, 6)
     torchrun("toy", tmp_path / "a", rep, 6, 1, 1)
     torchrun("toy", tmp_path / "b", rep, 3, 1, 1)  # the "interrupted" run: only its checkpoint survives
     torchrun("toy", tmp_path / "b", rep, 6, 1, 1)  # fresh processes resume from step 3
+    torchrun("toy", tmp_path / "acc", rep, 6, 2, 1)
+    train(Toy(), RecordingSource(), toy_config(6, grad_accum=4), tmp_path / "one")
+    assert [r["loss"] for r in rows(tmp_path / "acc")] == pytest.approx([r["loss"] for r in rows(tmp_path / "one")], rel=1e-5)
     a0, a1 = (json.loads((rep / f"a-6-rank{r}.json").read_text()) for r in (0, 1))
     assert a0["digest"] == a1["digest"] and a1["writes"] == []  # whole on both ranks; rank 1 wrote nothing
     ra, rd = rows(tmp_path / "a"), rows(tmp_path / "ddp")
