@@ -131,3 +131,14 @@ def test_fsdp_in_one_process_trains_exactly_as_without(tmp_path):
         losses.append([json.loads(ln)["loss"] for ln in (tmp_path / str(fsdp) / "metrics.jsonl").read_text().splitlines()])
         weights.append(model.state_dict())
     assert losses[0] == losses[1] and all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_resuming_across_fsdp_processes_or_precision_says_why_it_is_not_bit_identical():
+    from vidman.training.trainer import _not_bit_identical
+
+    same = {"processes": 2, "mixed_precision": "bf16", "fsdp": True}
+    assert _not_bit_identical(same, 2, "bf16", "auto", True) == []
+    assert _not_bit_identical({"processes": 2, "mixed_precision": "bf16"}, 2, "bf16", "auto", False) == []  # pre-FSDP state.json
+    (why,) = _not_bit_identical(same, 2, "bf16", "auto", False)
+    assert "with FSDP, this run is not sharded" in why
+    assert len(_not_bit_identical(same, 1, "no", "auto", False)) == 3

@@ -573,18 +573,9 @@ def train(
         if conflicts:
             raise ValueError(f"{ckpt} was trained with other settings: " + "; ".join(conflicts)
                              + "; use a new --out directory (or delete that one)")
-        before = loaded["state"].get("processes", 1)
-        if before != processes and acc.is_main_process:
-            print(f"warning: {ckpt} was trained by {before} process(es), this run has {processes}: the batches are "
-                  "the same, the noise of each shard is not, so the continuation is not bit-identical", file=sys.stderr)
-        was = loaded["state"].get("mixed_precision", mp)
-        if was != mp and acc.is_main_process:  # "auto" resolves per machine (CUDA, AMX)
-            print(f"warning: {ckpt} was trained with mixed_precision={was}, this machine resolves "
-                  f"{cfg.mixed_precision!r} to {mp}: the continuation is not bit-identical", file=sys.stderr)
-        if loaded["state"].get("fsdp", False) != fsdp and acc.is_main_process:
-            print(f"warning: {ckpt} was trained {'with' if loaded['state'].get('fsdp') else 'without'} FSDP, this run "
-                  f"{'is' if fsdp else 'is not'} sharded: gradients are summed in another order, so the continuation "
-                  "is not bit-identical", file=sys.stderr)
+        if acc.is_main_process:
+            for why in _not_bit_identical(loaded["state"], processes, mp, cfg.mixed_precision, fsdp):
+                print(f"warning: {ckpt} was trained {why}, so the continuation is not bit-identical", file=sys.stderr)
         model.load_state_dict(loaded["model"])
     plain = model
     if fsdp:  # sharded after the resumed weights are in: fully_shard cuts the current values
@@ -675,6 +666,23 @@ def train(
         _unshard_into(plain, model)
     tail = window[-max(cfg.log_every, 1):]
     return {"step": cfg.steps, "loss": float(np.mean(tail)) if tail else float("nan"), "seconds": time.time() - t0}
+
+
+def _not_bit_identical(state: dict, processes: int, mp: str, asked_mp: str, fsdp: bool) -> list[str]:
+    """Why resuming checkpoint ``state`` (state.json) in this run changes the arithmetic (allowed: the
+    batches are the same)."""
+    out = []
+    before = state.get("processes", 1)
+    if before != processes:
+        out.append(f"by {before} process(es), this run has {processes}: the batches are the same, the noise of "
+                   "each shard is not")
+    was = state.get("mixed_precision", mp)
+    if was != mp:  # "auto" resolves per machine (CUDA, AMX)
+        out.append(f"with mixed_precision={was}, this machine resolves {asked_mp!r} to {mp}")
+    if state.get("fsdp", False) != fsdp:
+        out.append(f"{'with' if state.get('fsdp') else 'without'} FSDP, this run {'is' if fsdp else 'is not'} "
+                   "sharded: gradients are summed in another order")
+    return out
 
 
 def _checkpoint(acc, run_dir: Path, step: int, model, ema, optimizer, scheduler, cfg: TrainConfig, extra: dict,
