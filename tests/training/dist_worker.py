@@ -103,7 +103,7 @@ def stages(data: str, vae: str, out: str, report: str, grad_accum: str = "1", fs
 if __name__ == "__main__":
     torch.set_num_threads(1)
     {"toy": toy, "stages": stages}[sys.argv[1]](*sys.argv[2:])
-    # an orderly shutdown (a process group left to interpreter exit: one FSDP launch in ~30 aborted,
-    # "terminate called without an active exception", on this loaded 2-core machine)
+    # an orderly shutdown, not the process group left to interpreter exit: 2 of ~60 FSDP launches on
+    # the loaded 2-core machine aborted with "terminate called without an active exception" (cause not found)
     if torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()
