@@ -75,14 +75,15 @@ def phase(name: str, root: str, cache: str) -> dict:
         z = encode_camera(meta, "corner", tok, 64)
         out["frames_per_s"] = len(z) / (time.perf_counter() - t0)
     elif name == "pretrain":
+        from vidman.training.configs import Stage1Config
         from vidman.training.stages import pretrain
 
         vae = Path(cache) / "vae"
         if not (vae / "vidman_vae.json").exists():
             tok.save_pretrained(vae)
         t0 = time.perf_counter()
-        pretrain([root], Path(cache) / "run", str(vae), "tiny", steps=30, batch_size=16, progress=False, val_every=0,
-                 ckpt_every=1000)
+        pretrain([root], Path(cache) / "run", Stage1Config.resolve("tiny", steps=30, batch_size=16, val_every=0, ckpt_every=1000),
+                 vae=str(vae), progress=False)
         out["steps_per_s"] = 30 / (time.perf_counter() - t0)
     else:
         class Text:

@@ -41,8 +41,10 @@ def seconds_per_step(run: Path) -> float:
 
 def worker(kind: str, q: str, steps: int, out: str, init: str | None) -> None:
     """Train ``kind`` (stage1 | stage2 | bc) for ``steps`` steps the way `vidman ablate --budget quick` does."""
+    import dataclasses
+
     from vidman.config import WindowConfig
-    from vidman.pipelines.ablate import VARIANTS, ablate_profile, finetune_kwargs, pretrain_kwargs
+    from vidman.pipelines.ablate import VARIANTS, ablate_profile, stage1_config, stage2_config
     from vidman.training.bc import train_bc
     from vidman.training.stages import finetune, pretrain
 
@@ -50,10 +52,10 @@ def worker(kind: str, q: str, steps: int, out: str, init: str | None) -> None:
     target = str(qd / "data" / "target")
     if kind == "stage1":
         videos = [target] + ([str(qd / "data" / "pretrain")] if (qd / "data" / "pretrain").exists() else [])
-        pretrain(videos, out, str(qd / "vae"), **{**pretrain_kwargs(v, prof, 0), "steps": steps, "progress": False})
+        cfg = dataclasses.replace(stage1_config(v, prof, 0), steps=steps)
+        pretrain(videos, out, cfg, vae=str(qd / "vae"), progress=False)
     elif kind == "stage2":
-        finetune([target], out, **{**finetune_kwargs(v, prof, 0, Path(init), qd / "vae"), "steps": steps,
-                                   "progress": False})
+        finetune([target], out, dataclasses.replace(stage2_config(v, prof, 0), steps=steps), init=str(init), progress=False)
     else:
         m, n, s = v.window
         window = WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras, wrist_cameras=prof.wrist_cameras)

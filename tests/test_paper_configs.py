@@ -52,7 +52,8 @@ def test_the_cli_passes_grad_accum_compile_and_fsdp_to_the_stage(monkeypatch, tm
     data.mkdir()
     assert cli.main(["pretrain", "--config", "paper/stage1", "--data", str(data), "--out", str(tmp_path / "o"),
                      "--vae", str(vae), "--grad-accum", "8", "--compile", "--fsdp"]) in (0, None)
-    assert seen["grad_accum"] == 8 and seen["compile"] is True and seen["fsdp"] is True and seen["args"][3:6] == ("paper", 100_000, 384)
+    cfg = seen["args"][2]  # the Stage1Config: the config file's values, the flags over them
+    assert (cfg.preset, cfg.steps, cfg.batch_size, cfg.grad_accum, cfg.compile, cfg.fsdp) == ("paper", 100_000, 384, 8, True, True)
 
 
 def test_launcher_files():

@@ -398,30 +398,31 @@ def _run(a) -> int:
         print(json.dumps(summary, indent=2, default=str))
     elif a.cmd == "train-vae":
         from vidman.pipelines.steps import train_vae_on_dataset
+        from vidman.training.configs import VAETrainConfig
 
-        print(json.dumps(train_vae_on_dataset(a.data, a.out or str(_vae_home(a.data_specs[0], a.data)), a.cameras, a.image_size,
-                                              a.steps, a.batch_size, a.seed, lr=a.lr, latent_channels=a.latent_channels,
-                                              block_out_channels=a.block_out), indent=2))
+        cfg = VAETrainConfig.resolve(image_size=a.image_size, steps=a.steps, batch_size=a.batch_size, lr=a.lr, seed=a.seed,
+                                     latent_channels=a.latent_channels, block_out_channels=a.block_out, cameras=a.cameras)
+        print(json.dumps(train_vae_on_dataset(a.data, a.out or str(_vae_home(a.data_specs[0], a.data)), cfg), indent=2))
     elif a.cmd == "pretrain":
+        from vidman.training.configs import Stage1Config
         from vidman.training.stages import pretrain
 
-        pretrain(a.data, a.out, _default_vae(a), a.preset, a.steps, a.batch_size, a.seed, _window(a), a.loss_frames,
-                 a.text_encoder_path, a.val_every, a.ckpt_every, prediction_type=a.prediction_type,
-                 residual=a.residual, weights=weights, camera_maps=maps, latent_dtype=a.latent_dtype,
-                 grad_accum=a.grad_accum, compile=a.compile, fsdp=a.fsdp)
+        cfg = Stage1Config.resolve(a.preset, steps=a.steps, batch_size=a.batch_size, seed=a.seed, window=_window(a),
+                                   loss_frames=a.loss_frames, text_encoder_path=a.text_encoder_path, val_every=a.val_every,
+                                   ckpt_every=a.ckpt_every, prediction_type=a.prediction_type, residual=a.residual,
+                                   latent_dtype=a.latent_dtype, grad_accum=a.grad_accum, compile=a.compile, fsdp=a.fsdp)
+        pretrain(a.data, a.out, cfg, vae=_default_vae(a), weights=weights, camera_maps=maps)
         print(f"stage-1 model: {Path(a.out) / 'model'}")
     elif a.cmd == "finetune":
+        from vidman.training.configs import Stage2Config
         from vidman.training.stages import finetune
 
-        vae = None if a.init else _default_vae(a)
-        # --chunk travels on its own: `--init RUN --chunk 4` keeps stage 1's m, n, s and cameras
-        finetune(a.data, a.out, a.init, vae, a.preset, a.steps, a.batch_size, a.seed,
-                 _window(a, ("history", "future", "interval", "cameras")), a.variant,
-                 a.future_input, a.freeze_backbone, a.gate_init, a.chunk, a.wrist_cameras, a.text_encoder_path,
-                 a.val_every, a.head_prediction, a.ckpt_every, schedule=a.schedule, head_state=a.head_state,
-                 keep_checkpoints=a.keep_checkpoints, wrist_history=a.wrist_history, weights=weights, camera_maps=maps,
-                 latent_dtype=a.latent_dtype, grippers=grippers if grippers and any(grippers) else None,
-                 grad_accum=a.grad_accum, compile=a.compile, fsdp=a.fsdp)
+        cfg = Stage2Config.resolve(a.preset, **{k: getattr(a, k) for k in (
+            "steps", "batch_size", "seed", "history", "future", "interval", "chunk", "cameras", "wrist_cameras", "variant",
+            "future_input", "freeze_backbone", "gate_init", "text_encoder_path", "val_every", "head_prediction", "ckpt_every",
+            "schedule", "head_state", "keep_checkpoints", "wrist_history", "latent_dtype", "grad_accum", "compile", "fsdp")})
+        finetune(a.data, a.out, cfg, init=a.init, vae=None if a.init else _default_vae(a), weights=weights, camera_maps=maps,
+                 grippers=grippers if grippers and any(grippers) else None)
         print(f"policy: {Path(a.out) / 'model'}")
     elif a.cmd == "predict-video":
         from vidman.evaluation.runs import predict_video

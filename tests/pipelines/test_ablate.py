@@ -6,7 +6,7 @@ ones write (train_result.json) and count their calls.
 
 from __future__ import annotations
 
-import inspect
+import dataclasses
 import json
 from pathlib import Path
 
@@ -15,67 +15,59 @@ import torch
 
 import vidman.pipelines.ablate as ab
 import vidman.training.bc as bcmod
-from vidman.training.stages import finetune, pretrain
 
 PROF = ab.ablate_profile("ablate")
 
 
 # -- the variant table ---------------------------------------------------------------------------
 
-def _kwargs(name, seed=0, out=Path("/o")):
+def _configs(name, seed=0):
     v = ab.VARIANTS[name]
-    s1 = ab.stage1_dir(out, v, seed) if v.kind == "two_stage" else None
-    return ab.pretrain_kwargs(v, PROF, seed), ab.finetune_kwargs(v, PROF, seed, s1, out / "vae")
+    return ab.stage1_config(v, PROF, seed), ab.stage2_config(v, PROF, seed)
 
 
 def test_reference_variant_is_the_paper_default():
-    pk, fk = _kwargs("vidman", seed=3)
-    w = pk["window"]
+    s1, s2 = _configs("vidman", seed=3)
+    w = s1.window
     assert (w.history, w.future, w.interval, w.cameras) == (2, 2, 3, PROF.cameras)
-    assert pk["steps"] == PROF.stage1_steps and pk["seed"] == 3
-    assert fk["init"] == str(Path("/o/stage1/m2n2s3/seed3")) and fk["steps"] == PROF.stage2_steps
-    assert not {"variant", "future_input", "freeze_backbone", "vae"} & set(fk)  # finetune's defaults: adapter, noise, unfrozen
-    assert fk["wrist_cameras"] == PROF.wrist_cameras
+    assert s1.steps == PROF.stage1_steps and s1.seed == 3 and s2.seed == 3
+    assert ab.stage1_dir(Path("/o"), ab.VARIANTS["vidman"], 3) == Path("/o/stage1/m2n2s3/seed3")
+    assert s2.steps == PROF.stage2_steps
+    assert (s2.variant, s2.future_input, s2.freeze_backbone) == ("adapter", "noise", False)
+    assert s2.wrist_cameras == PROF.wrist_cameras
 
 
 @pytest.mark.parametrize("name, key, value", [
     ("cotrain", "variant", "cotrain"), ("no_adapter", "variant", "no_adapter"), ("frozen", "freeze_backbone", True),
     ("zeros", "future_input", "zeros"), ("clean", "future_input", "clean"),
 ])
-def test_stage2_variants_change_one_finetune_kwarg_and_share_stage1(name, key, value):
-    pk, fk = _kwargs(name)
-    ref_pk, ref_fk = _kwargs("vidman")
-    assert fk[key] == value
-    assert {k: v for k, v in fk.items() if k != key} == ref_fk  # everything else, stage-1 run included, is the reference's
-    assert pk["window"] == ref_pk["window"]
+def test_stage2_variants_change_one_stage2_setting_and_share_stage1(name, key, value):
+    s1, s2 = _configs(name)
+    ref_s1, ref_s2 = _configs("vidman")
+    assert getattr(s2, key) == value
+    assert dataclasses.replace(s2, **{key: getattr(ref_s2, key)}) == ref_s2  # everything else is the reference's
+    assert s1 == ref_s1  # so is stage 1, whose run they share
+    assert ab.stage1_dir(Path("/o"), ab.VARIANTS[name], 0) == ab.stage1_dir(Path("/o"), ab.VARIANTS["vidman"], 0)
 
 
 @pytest.mark.parametrize("name, window", [("interval1", (2, 2, 1)), ("interval2", (2, 2, 2)), ("interval4", (2, 2, 4)),
                                           ("mn11", (1, 1, 3)), ("mn21", (2, 1, 3))])
 def test_window_variants_get_their_own_stage1(name, window):
-    pk, fk = _kwargs(name)
-    w = pk["window"]
+    s1, s2 = _configs(name)
+    w = s1.window
     assert (w.history, w.future, w.interval) == window
     m, n, s = window
-    assert fk["init"] == str(Path(f"/o/stage1/m{m}n{n}s{s}/seed0"))
-    assert "window" not in fk  # stage 2 inherits the window of its stage-1 run
+    assert ab.stage1_dir(Path("/o"), ab.VARIANTS[name], 0) == Path(f"/o/stage1/m{m}n{n}s{s}/seed0")
+    assert (s2.history, s2.future, s2.interval, s2.cameras) == (None,) * 4  # stage 2 inherits its stage-1 run's window
 
 
 def test_stage2_only_and_bc():
-    pk, fk = _kwargs("stage2_only")
-    assert pk is None and "init" not in fk
-    assert fk["vae"] == str(Path("/o/vae")) and fk["steps"] == PROF.stage1_steps + PROF.stage2_steps  # same optimizer steps
-    assert fk["window"].interval == 3
-    assert _kwargs("bc") == (None, None)
+    s1, s2 = _configs("stage2_only")
+    assert s1 is None
+    assert s2.steps == PROF.stage1_steps + PROF.stage2_steps  # same optimizer steps
+    assert (s2.history, s2.future, s2.interval, s2.cameras) == (2, 2, 3, PROF.cameras)
+    assert _configs("bc") == (None, None)
     assert not ab.VARIANTS["clean"].closed_loop and all(v.closed_loop for n, v in ab.VARIANTS.items() if n != "clean")
-
-
-@pytest.mark.parametrize("name", [n for n in ab.VARIANTS if n != "bc"])
-def test_kwargs_bind_to_the_real_stage_functions(name):
-    pk, fk = _kwargs(name)
-    if pk is not None:
-        inspect.signature(pretrain).bind(["d"], "out", "vae", **pk)
-    inspect.signature(finetune).bind(["d"], "out", **fk)
 
 
 # each ablation variant's row in the report's CALVIN table (evaluation.report.CALVIN_ABLATIONS):
@@ -207,13 +199,13 @@ class _Fakes:
         (Path(out) / "train_result.json").write_text(json.dumps({"seconds": seconds}))
         return Path(out)
 
-    def pretrain(self, data, out, vae, **kw):
-        w = kw["window"]
-        self.calls.append(("pretrain", (w.history, w.future, w.interval), kw["seed"]))
+    def pretrain(self, data, out, cfg, vae):
+        w = cfg.window
+        self.calls.append(("pretrain", (w.history, w.future, w.interval), cfg.seed))
         return self._done(out, 100.0)
 
-    def finetune(self, data, out, **kw):
-        self.calls.append(("finetune", Path(out).parent.name, kw["seed"], kw.get("init")))
+    def finetune(self, data, out, cfg, init=None, vae=None):
+        self.calls.append(("finetune", Path(out).parent.name, cfg.seed, init))
         return self._done(out, 50.0)
 
     def train_bc(self, data, out, **kw):
@@ -282,6 +274,7 @@ def test_ablate_cpu_reproduces_the_recorded_runs_profile_and_stage1_parametrisat
     recorded = json.loads((Path(__file__).resolve().parents[2] / "docs/results/ablate-cpu/results.json").read_text())
     prof = ab.ablate_profile("ablate-cpu")
     assert json.loads(json.dumps(asdict(prof))) == recorded["profile"]  # tuples read back as lists
-    kw = ab.pretrain_kwargs(ab.VARIANTS["vidman"], prof, 0)
-    assert kw["prediction_type"] == recorded["profile"]["stage1_prediction_type"]
-    assert kw["residual"] is recorded["profile"]["stage1_residual"]
+    cfg = ab.stage1_config(ab.VARIANTS["vidman"], prof, 0)
+    assert cfg.prediction_type == recorded["profile"]["stage1_prediction_type"]
+    assert cfg.residual is recorded["profile"]["stage1_residual"]
+    assert ab.stage1_config(ab.VARIANTS["vidman"], ab.ablate_profile("ablate"), 0).prediction_type == "v_prediction"  # tiny's

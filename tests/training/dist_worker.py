@@ -77,6 +77,7 @@ def stages(data: str, vae: str, out: str, report: str, grad_accum: str = "1", fs
 
     import vidman.training.stages as stages_mod
     from vidman.models.stdit import STDiT
+    from vidman.training.configs import Stage1Config, Stage2Config
     from vidman.training.stages import finetune, pretrain
 
     rank = int(os.environ["RANK"])
@@ -93,10 +94,10 @@ def stages(data: str, vae: str, out: str, report: str, grad_accum: str = "1", fs
         return result
 
     stages_mod.train = train_and_digest
-    s1 = pretrain([data], Path(out) / "s1", vae, "tiny", steps=2, batch_size=4, seed=1, progress=False, val_every=0,
-                  grad_accum=int(grad_accum), fsdp=fsdp == "1")
-    finetune([data], Path(out) / "s2", init=str(s1), steps=int(stage2_steps), batch_size=4, seed=1, progress=False, val_every=0,
-             wrist_cameras=("gripperPOV",), grad_accum=int(grad_accum), fsdp=fsdp == "1")
+    kw = dict(batch_size=4, seed=1, val_every=0, grad_accum=int(grad_accum), fsdp=fsdp == "1")
+    s1 = pretrain([data], Path(out) / "s1", Stage1Config.resolve("tiny", steps=2, **kw), vae=vae, progress=False)
+    finetune([data], Path(out) / "s2", Stage2Config.resolve("tiny", steps=int(stage2_steps), wrist_cameras=("gripperPOV",), **kw),
+             init=str(s1), progress=False)
     Path(report, f"{Path(out).name}-rank{rank}.json").write_text(json.dumps({"digest": digests, "writes": writes}))
 
 

@@ -94,13 +94,14 @@ def stage_runs(tmp_path_factory):
     """A tiny LeRobot dataset, a VAE trained 2 steps on it, and the stages trained on it by 2 DDP
     processes (the reference of the FSDP test): (dataset, vae, runs directory, reports directory)."""
     from vidman.pipelines.steps import train_vae_on_dataset
+    from vidman.training.configs import VAETrainConfig
 
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
 
     tmp = tmp_path_factory.mktemp("stages")
     root = write_tiny_dataset(tmp / "ds" / "tiny")
     vae = tmp / "vae"
-    train_vae_on_dataset(str(root), str(vae), None, 64, steps=2, batch_size=4, progress=False)
+    train_vae_on_dataset(str(root), str(vae), VAETrainConfig.resolve(steps=2, batch_size=4), progress=False)
     rep = tmp / "reports"
     rep.mkdir()
     torchrun("stages", root, vae, tmp / "ddp", rep)

@@ -8,6 +8,7 @@ from safetensors.torch import load_file
 from vidman.models.vidman import VidManPolicy
 from vidman.evaluation.runs import eval_offline, predict_video
 from vidman.pipelines.steps import train_vae_on_dataset
+from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 from vidman.training.stages import finetune, pretrain
 
 from tests.helpers.lerobot_fixtures import write_tiny_dataset
@@ -17,7 +18,7 @@ from tests.helpers.lerobot_fixtures import write_tiny_dataset
 def data(tmp_path_factory):
     root = write_tiny_dataset(tmp_path_factory.mktemp("ds") / "tiny")
     vae = tmp_path_factory.mktemp("vae") / "vae"
-    res = train_vae_on_dataset(str(root), str(vae), None, 64, steps=3, batch_size=4, progress=False)
+    res = train_vae_on_dataset(str(root), str(vae), VAETrainConfig.resolve(steps=3, batch_size=4), progress=False)
     assert res["psnr_val"] > 0
     assert (vae / "vidman_vae.json").exists() and (vae / "config.json").exists()  # ours and diffusers' config
     return root, vae
@@ -29,10 +30,11 @@ def _losses(run):
 
 def test_pretrain_resume_is_bit_identical_to_an_uninterrupted_run(data, tmp_path):
     root, vae = data
-    kw = dict(vae=str(vae), preset="tiny", batch_size=4, seed=3, ckpt_every=2, progress=False, val_every=0)
-    pretrain([str(root)], tmp_path / "a", steps=6, **kw)
-    pretrain([str(root)], tmp_path / "b", steps=4, **kw)  # the "killed" run: only its checkpoint survives
-    pretrain([str(root)], tmp_path / "b", steps=6, **kw)  # resumed from step 4
+    cfg = lambda steps: Stage1Config.resolve("tiny", steps=steps, batch_size=4, seed=3, ckpt_every=2, val_every=0)  # noqa: E731
+    kw = dict(vae=str(vae), progress=False)
+    pretrain([str(root)], tmp_path / "a", cfg(6), **kw)
+    pretrain([str(root)], tmp_path / "b", cfg(4), **kw)  # the "killed" run: only its checkpoint survives
+    pretrain([str(root)], tmp_path / "b", cfg(6), **kw)  # resumed from step 4
     a, b = load_file(tmp_path / "a" / "model" / "model.safetensors"), load_file(tmp_path / "b" / "model" / "model.safetensors")
     assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
     la, lb = _losses(tmp_path / "a"), _losses(tmp_path / "b")
@@ -45,7 +47,7 @@ def test_finetune_from_stage1_and_from_scratch_then_evaluate(data, tmp_path, mon
     import vidman.training.stages as stages
 
     root, vae = data
-    s1 = pretrain([str(root)], tmp_path / "s1", str(vae), "tiny", steps=2, batch_size=4, progress=False)
+    s1 = pretrain([str(root)], tmp_path / "s1", Stage1Config.resolve("tiny", steps=2, batch_size=4), vae=str(vae), progress=False)
     pred = predict_video(str(s1), str(root), samples=2, steps=2)
     assert (s1 / "video_pred" / "grid.png").exists() and pred["psnr_copy_last_frame"] is not None
     assert "not computed" in pred["fid"]
@@ -57,8 +59,8 @@ def test_finetune_from_stage1_and_from_scratch_then_evaluate(data, tmp_path, mon
 
     real_train = stages.train
     monkeypatch.setattr(stages, "train", recording_train)
-    s2 = finetune([str(root)], tmp_path / "s2", init=str(s1), steps=3, batch_size=4, wrist_cameras=("gripperPOV",),
-                  chunk=5, progress=False)
+    s2 = finetune([str(root)], tmp_path / "s2", Stage2Config.resolve(steps=3, batch_size=4, wrist_cameras=("gripperPOV",), chunk=5),
+                  init=str(s1), progress=False)
     monkeypatch.setattr(stages, "train", real_train)
     pol = VidManPolicy.from_pretrained(s2 / "model")
     assert pol.cfg.world.window.chunk == 5 and pol.metadata["image_size"] == 32
@@ -73,12 +75,10 @@ def test_finetune_from_stage1_and_from_scratch_then_evaluate(data, tmp_path, mon
     off = eval_offline(str(s2))
     assert {"mse", "xyz_accuracy", "angle_accuracy", "gripper_accuracy"} <= set(off)
     assert off["baseline_mean_action"]["mse"] >= 0 and (s2 / "offline_episode.npz").exists()
-    scratch = finetune([str(root)], tmp_path / "s0", vae=str(vae), steps=2, batch_size=4, progress=False)
+    scratch = finetune([str(root)], tmp_path / "s0", Stage2Config.resolve(steps=2, batch_size=4), vae=str(vae), progress=False)
     assert (scratch / "model" / "config.json").exists()
-    with pytest.raises(ValueError, match="must keep stage 1"):
-        from vidman.config import WindowConfig
-
-        finetune([str(root)], tmp_path / "bad", init=str(s1), window=WindowConfig(interval=2), steps=1, progress=False)
+    with pytest.raises(ValueError, match="must keep stage 1's m, n, s and cameras; interval=2 here, 3 in stage 1"):
+        finetune([str(root)], tmp_path / "bad", Stage2Config.resolve(interval=2, steps=1), init=str(s1), progress=False)
 
 
 def test_predict_video_scores_dynamics_apart_from_the_vae(data, tmp_path, monkeypatch):
@@ -89,8 +89,8 @@ def test_predict_video_scores_dynamics_apart_from_the_vae(data, tmp_path, monkey
     from vidman.models.world_model import VideoWorldModel
 
     root, vae = data
-    s1 = pretrain([str(root)], tmp_path / "s1", str(vae), "tiny", steps=2, batch_size=4, progress=False,
-                  prediction_type="v_prediction", residual=True)
+    cfg = Stage1Config.resolve("tiny", steps=2, batch_size=4, prediction_type="v_prediction", residual=True)
+    s1 = pretrain([str(root)], tmp_path / "s1", cfg, vae=str(vae), progress=False)
     world = json.loads((s1 / "run.json").read_text())["config"]["world"]
     assert world["prediction_type"] == "v_prediction" and world["residual"] and world["residual_scale"] > 0
 
@@ -110,13 +110,14 @@ def test_the_preset_token_grid_sets_the_patch_whatever_the_vae_downsampling(data
     """A 4x VAE gives the tiny preset 16x16 latents: patch 4 keeps its 4x4 token grid (and cost)."""
     root, _ = data
     vae4 = tmp_path / "vae4"
-    train_vae_on_dataset(str(root), str(vae4), None, 64, steps=1, batch_size=2, progress=False,
-                         block_out_channels=(8, 16, 32))
-    s1 = pretrain([str(root)], tmp_path / "s1", str(vae4), "tiny", steps=1, batch_size=2, progress=False, val_every=0)
+    train_vae_on_dataset(str(root), str(vae4), VAETrainConfig.resolve(steps=1, batch_size=2, block_out_channels=(8, 16, 32)),
+                         progress=False)
+    kw = dict(steps=1, batch_size=2, val_every=0)
+    s1 = pretrain([str(root)], tmp_path / "s1", Stage1Config.resolve("tiny", **kw), vae=str(vae4), progress=False)
     stdit = json.loads((s1 / "run.json").read_text())["config"]["world"]["stdit"]
     assert stdit["input_size"][1:] == [16, 16] and stdit["patch_size"] == [1, 4, 4]
-    s2 = finetune([str(root)], tmp_path / "s2", init=str(s1), steps=1, batch_size=2, wrist_cameras=("gripperPOV",),
-                  progress=False, val_every=0)
+    s2 = finetune([str(root)], tmp_path / "s2", Stage2Config.resolve(wrist_cameras=("gripperPOV",), **kw), init=str(s1),
+                  progress=False)
     pol = VidManPolicy.from_pretrained(s2 / "model")
     assert pol.cfg.wrist_patch == 4  # wrist tokens follow the backbone's patch: 16 of them, as with an 8x VAE
 
@@ -133,28 +134,26 @@ def test_a_latent_grid_the_token_grid_does_not_divide_is_refused():
 @pytest.mark.parametrize("kw, needle", [({"steps": 0}, "steps must be a positive integer"),
                                          ({"steps": -3}, "steps must be a positive integer"),
                                          ({"batch_size": 0}, "batch_size must be a positive integer")])
-def test_zero_or_negative_steps_and_batch_are_errors_not_the_preset(data, tmp_path, kw, needle):
-    root, vae = data
-    for stage in (lambda: pretrain([str(root)], tmp_path / "a", str(vae), progress=False, **kw),
-                  lambda: finetune([str(root)], tmp_path / "b", vae=str(vae), progress=False, **kw)):
+def test_zero_or_negative_steps_and_batch_are_errors_not_the_preset(kw, needle):
+    for cls in (Stage1Config, Stage2Config):  # refused when the config is built, before any work
         with pytest.raises(ValueError, match=needle):
-            stage()
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # refused before any work
+            cls.resolve("tiny", **kw)
 
 
 def test_a_run_directory_refuses_other_settings(data, tmp_path):
     root, vae = data
-    kw = dict(vae=str(vae), preset="tiny", batch_size=4, ckpt_every=2, progress=False, val_every=0)
-    run = pretrain([str(root)], tmp_path / "s1", steps=2, **kw)
+    cfg = lambda preset="tiny", **k: Stage1Config.resolve(preset, **{"batch_size": 4, "ckpt_every": 2, "val_every": 0, **k})  # noqa: E731
+    kw = dict(vae=str(vae), progress=False)
+    run = pretrain([str(root)], tmp_path / "s1", cfg(steps=2), **kw)
     before = (run / "run.json").read_text(), (run / "model" / "model.safetensors").read_bytes()
     with pytest.raises(ValueError, match=r"config.train.seed=0 there, 1 now|train.seed=0 there, 1 now"):
-        pretrain([str(root)], run, steps=2, seed=1, **kw)
+        pretrain([str(root)], run, cfg(steps=2, seed=1), **kw)
     with pytest.raises(ValueError, match="already taken 2 steps"):  # would export step 2's model as step 1's
-        pretrain([str(root)], run, steps=1, **kw)
+        pretrain([str(root)], run, cfg(steps=1), **kw)
     with pytest.raises(ValueError, match=r"config.preset='tiny' there, 'small' now"):
-        pretrain([str(root)], run, steps=2, **{**kw, "preset": "small"})
+        pretrain([str(root)], run, cfg("small", steps=2), **kw)
     assert ((run / "run.json").read_text(), (run / "model" / "model.safetensors").read_bytes()) == before
-    pretrain([str(root)], run, steps=3, **kw)  # a longer run whose past schedule is unchanged (constant lr)
+    pretrain([str(root)], run, cfg(steps=3), **kw)  # a longer run whose past schedule is unchanged (constant lr)
     assert json.loads((run / "run.json").read_text())["config"]["train"]["steps"] == 3
 
 
@@ -163,8 +162,8 @@ def test_a_kept_checkpoint_evaluates_as_a_run(data, tmp_path):
     from vidman.pipelines.steps import checkpoint_run
 
     root, vae = data
-    s2 = finetune([str(root)], tmp_path / "s2", vae=str(vae), steps=4, batch_size=4, ckpt_every=2, keep_checkpoints=10,
-                  progress=False)
+    s2 = finetune([str(root)], tmp_path / "s2", Stage2Config.resolve(steps=4, batch_size=4, ckpt_every=2, keep_checkpoints=10),
+                  vae=str(vae), progress=False)
     run2 = checkpoint_run(s2, 2)
     ema2 = load_file(s2 / "checkpoints" / "step-0000002" / "ema.safetensors")
     got = load_file(run2 / "model" / "model.safetensors")
@@ -184,8 +183,8 @@ def test_learning_curves_from_kept_checkpoints(data, tmp_path):
     from vidman.pipelines.curves import learning_curves, wallclock
 
     root, vae = data
-    runs = [("scratch", finetune([str(root)], tmp_path / f"s{seed}", vae=str(vae), steps=4, batch_size=4, seed=seed,
-                                 ckpt_every=2, keep_checkpoints=10, progress=False)) for seed in (0, 1)]
+    cfg = lambda seed: Stage2Config.resolve(steps=4, batch_size=4, seed=seed, ckpt_every=2, keep_checkpoints=10)  # noqa: E731
+    runs = [("scratch", finetune([str(root)], tmp_path / f"s{seed}", cfg(seed), vae=str(vae), progress=False)) for seed in (0, 1)]
     res = learning_curves(runs, tmp_path / "curves", closed_loop=False)
     pts = res["curves"]["scratch"]
     assert [p["step"] for p in pts] == [2, 4] and all(p["seeds"] == 2 for p in pts)

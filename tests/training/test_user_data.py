@@ -17,6 +17,8 @@ from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import WindowSource
 from vidman.models.vae import FrameTokenizer, VAEConfig
+from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
+
 FIXTURES = Path(__file__).parents[1] / "fixtures" / "lerobot"
 WRIST = FIXTURES / "v30_image_wrist"
 BIMANUAL = FIXTURES / "v30_bimanual_nostate"
@@ -99,7 +101,7 @@ def vae(tmp_path_factory):
     from vidman.pipelines.steps import train_vae_on_dataset
 
     out = tmp_path_factory.mktemp("vae") / "vae"
-    train_vae_on_dataset(str(WRIST), str(out), None, 64, steps=2, batch_size=4, progress=False)  # video + PNG frames
+    train_vae_on_dataset(str(WRIST), str(out), VAETrainConfig.resolve(steps=2, batch_size=4), progress=False)  # video + PNG frames
     return str(out)
 
 
@@ -109,9 +111,10 @@ def test_stage1_and_stage2_on_a_non_square_image_feature_dataset(vae, tmp_path):
     from vidman.training.stages import finetune, pretrain
 
     w = WindowConfig(cameras=("image",), interval=2)
-    s1 = pretrain([str(WRIST)], tmp_path / "s1", vae, "tiny", steps=2, batch_size=4, window=w, progress=False)
-    s2 = finetune([str(WRIST)], tmp_path / "s2", init=str(s1), steps=2, batch_size=4, wrist_cameras=("wrist",),
-                  chunk=4, progress=False)
+    s1 = pretrain([str(WRIST)], tmp_path / "s1", Stage1Config.resolve("tiny", steps=2, batch_size=4, window=w), vae=vae,
+                  progress=False)
+    s2 = finetune([str(WRIST)], tmp_path / "s2", Stage2Config.resolve(steps=2, batch_size=4, wrist_cameras=("wrist",), chunk=4),
+                  init=str(s1), progress=False)
     pol = VidManPolicy.from_pretrained(s2 / "model")
     meta = pol.metadata
     assert meta["image_size"] == [48, 64] and meta["state_dim"] == 8 and meta["action_dim"] == 7 and meta["fps"] == 10
@@ -130,8 +133,8 @@ def test_stage2_without_proprioception(vae, tmp_path):
     from vidman.training.stages import finetune
 
     # BIMANUAL's 32x48 top camera and 32x32 wrist: the VAE is WRIST's (a VAE is not tied to one dataset)
-    s2 = finetune([str(BIMANUAL)], tmp_path / "s2", vae=vae, steps=2, batch_size=4, progress=False, chunk=4,
-                  window=WindowConfig(cameras=("observation.images.top",)), wrist_cameras=("left_wrist",))
+    s2 = finetune([str(BIMANUAL)], tmp_path / "s2", Stage2Config.resolve(steps=2, batch_size=4, chunk=4, cameras=("observation.images.top",),
+                  wrist_cameras=("left_wrist",)), vae=vae, progress=False)
     pol = VidManPolicy.from_pretrained(s2 / "model")
     assert pol.cfg.state_dim == 0 and pol.net.proprio_embed is None and "observation.state" not in pol.normalizer.modes
     assert pol.metadata["image_size"] == {"observation.images.top": [32, 48], "left_wrist": 32}
@@ -201,12 +204,11 @@ def test_pretrain_with_weights_records_them(vae, tmp_path):
     from vidman.training.stages import pretrain
 
     data = [str(WRIST), str(FIXTURES / "v21_image_wrist")]  # one v3.0 and one v2.1 dataset, both 10 fps
-    s1 = pretrain(data, tmp_path / "s1", vae, "tiny", steps=1, batch_size=4, progress=False,
-                  window=WindowConfig(cameras=("image",), interval=2), weights=[0.25, 0.75])
+    cfg = Stage1Config.resolve("tiny", steps=1, batch_size=4, window=WindowConfig(cameras=("image",), interval=2))
+    s1 = pretrain(data, tmp_path / "s1", cfg, vae=vae, progress=False, weights=[0.25, 0.75])
     assert json.loads((s1 / "run.json").read_text())["weights"] == [0.25, 0.75]
     with pytest.raises(ValueError, match="weights"):  # resuming with other weights is refused, naming them
-        pretrain(data, s1, vae, "tiny", steps=1, batch_size=4, progress=False,
-                 window=WindowConfig(cameras=("image",), interval=2), weights=[0.5, 0.5])
+        pretrain(data, s1, cfg, vae=vae, progress=False, weights=[0.5, 0.5])
 
 
 def test_an_action_of_unsupported_dtype_names_the_file_and_the_key(tok, tmp_path):
@@ -233,9 +235,9 @@ def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43, 30, 35))  # action[1] = frame index: 0..42
     small = write_tiny_dataset(tmp_path / "small", lengths=(6, 5, 7))  # 0..6
     vae = tmp_path / "vae"
-    train_vae_on_dataset(str(big), str(vae), None, 64, steps=1, batch_size=4, progress=False)
-    run = finetune([str(big), str(small)], tmp_path / "s2", vae=str(vae), steps=1, batch_size=4, chunk=4,
-                   progress=False, weights=[0.5, 0.5], window=WindowConfig(cameras=("corner",)), val_every=2,
+    train_vae_on_dataset(str(big), str(vae), VAETrainConfig.resolve(steps=1, batch_size=4), progress=False)
+    cfg = Stage2Config.resolve(steps=1, batch_size=4, chunk=4, cameras=("corner",), val_every=2)
+    run = finetune([str(big), str(small)], tmp_path / "s2", cfg, vae=str(vae), progress=False, weights=[0.5, 0.5],
                    grippers=[None, {"index": 3, "open": -1.0, "closed": 1.0}])
     norm = VidManPolicy.from_pretrained(run / "model").normalizer
     assert sorted(norm.modes) == ["action", "action@1", "observation.state", "observation.state@1"]

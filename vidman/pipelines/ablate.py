@@ -37,6 +37,7 @@ import numpy as np
 from vidman.config import WindowConfig
 from vidman.pipelines.quickstart import MT10_EXTRA, PROFILES, Phases, Profile, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
 from vidman.evaluation.runs import eval_metaworld, eval_offline
+from vidman.training.configs import Stage1Config, Stage2Config
 from vidman.training.stages import finetune, pretrain
 
 # -- profiles ------------------------------------------------------------------------------------
@@ -86,7 +87,7 @@ class Variant:
     name: str  # run folder under OUT/runs and the --variants name
     kind: str = "two_stage"  # "two_stage" (stage 1 -> stage 2), "stage2_only" (no video pretraining), "bc"
     window: tuple[int, int, int] = (2, 2, 3)  # (m, n, s); a non-default window gets its own stage-1 run
-    finetune: dict = field(default_factory=dict)  # extra stage-2 kwargs: variant, future_input, freeze_backbone
+    finetune: dict = field(default_factory=dict)  # Stage2Config settings it changes: variant, future_input, freeze_backbone
     closed_loop: bool = True  # False: the policy cannot act without ground-truth future frames
 
     def __post_init__(self) -> None:
@@ -176,26 +177,27 @@ def run_dir(out: Path, name: str, seed: int) -> Path:
     return Path(out) / "runs" / name / f"seed{seed}"
 
 
-def pretrain_kwargs(v: Variant, prof: Profile, seed: int) -> dict | None:
-    """Keyword arguments of ``pretrain`` (besides data, out, vae) for the variant; None = no stage 1."""
+def stage1_config(v: Variant, prof: Profile, seed: int) -> Stage1Config | None:
+    """The variant's stage 1; None = no stage 1."""
     if v.kind != "two_stage":
         return None
-    return dict(preset=prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=seed,
-                window=window_of(v, prof), ckpt_every=250, prediction_type=prof.stage1_prediction_type,
-                residual=prof.stage1_residual)
+    return Stage1Config.resolve(prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=seed,
+                                window=window_of(v, prof), ckpt_every=250, prediction_type=prof.stage1_prediction_type,
+                                residual=prof.stage1_residual)
 
 
-def finetune_kwargs(v: Variant, prof: Profile, seed: int, stage1: Path | None, vae: Path) -> dict | None:
-    """Keyword arguments of ``finetune`` (besides data, out) for the variant; None = not a VidMan run.
-
-    Stage 2 only trains for stage 1 + stage 2 steps, so both arms take the same optimizer steps."""
+def stage2_config(v: Variant, prof: Profile, seed: int) -> Stage2Config | None:
+    """The variant's stage 2; None = not a VidMan run. Stage 2 only trains for stage 1 + stage 2 steps,
+    so both arms take the same optimizer steps; from a stage-1 run the window is stage 1's."""
     if v.kind == "bc":
         return None
-    kw = dict(preset=prof.preset, batch_size=prof.batch_size, seed=seed, wrist_cameras=prof.wrist_cameras,
-              ckpt_every=CKPT_EVERY, keep_checkpoints=KEEP_CHECKPOINTS, **v.finetune)
+    kw = dict(batch_size=prof.batch_size, seed=seed, wrist_cameras=prof.wrist_cameras, ckpt_every=CKPT_EVERY,
+              keep_checkpoints=KEEP_CHECKPOINTS, **v.finetune)
     if v.kind == "stage2_only":
-        return {**kw, "vae": str(vae), "window": window_of(v, prof), "steps": prof.stage1_steps + prof.stage2_steps}
-    return {**kw, "init": str(stage1), "steps": prof.stage2_steps}
+        m, n, s = v.window
+        return Stage2Config.resolve(prof.preset, steps=prof.stage1_steps + prof.stage2_steps, history=m, future=n,
+                                    interval=s, cameras=prof.cameras, **kw)
+    return Stage2Config.resolve(prof.preset, steps=prof.stage2_steps, **kw)
 
 
 # -- running -------------------------------------------------------------------------------------
@@ -224,13 +226,13 @@ def _train_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phas
         return {"run": str(run), "seconds": _train_seconds(run)}
     seconds = 0.0
     s1 = None
-    pkw = pretrain_kwargs(v, prof, seed)
-    if pkw is not None:
+    s1_cfg = stage1_config(v, prof, seed)
+    if s1_cfg is not None:
         s1 = stage1_dir(out, v, seed)
         m, n, s = v.window
-        phases.run(f"stage 1 m{m}n{n}s{s}/seed{seed}", lambda: str(pretrain(video_data, s1, str(vae), **pkw)), console)
+        phases.run(f"stage 1 m{m}n{n}s{s}/seed{seed}", lambda: str(pretrain(video_data, s1, s1_cfg, vae=str(vae))), console)
         seconds += _train_seconds(s1)
-    finetune([target], run, **finetune_kwargs(v, prof, seed, s1, vae))
+    finetune([target], run, stage2_config(v, prof, seed), **({"init": str(s1)} if s1 else {"vae": str(vae)}))
     return {"run": str(run), "seconds": seconds + _train_seconds(run)}
 
 

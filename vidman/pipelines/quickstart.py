@@ -19,7 +19,9 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from vidman.config import WindowConfig
 from vidman.io import atomic_write_text
+from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 
 
 @dataclass
@@ -35,9 +37,9 @@ class Profile:
     size: int = 64  # rendered frame size (the tiny preset's image size)
     cameras: tuple[str, ...] = ("corner",)  # video cameras (stage 1 and 2)
     wrist_cameras: tuple[str, ...] = ("gripperPOV",)  # stage-2-only cameras
-    vae_steps: int = 2000  # VAE training steps (held-out PSNR at 64 px: 26.4 dB after 800, 29.2 after 2000, 30.8 after 4000)
-    vae_batch_size: int = 16  # VAE batch (small: the VAE's full-resolution convolutions dominate its cost)
-    vae_lr: float = 2e-3  # VAE AdamW peak LR
+    vae_steps: int = VAETrainConfig.steps  # VAE training steps (VAETrainConfig: the one default of every entry point)
+    vae_batch_size: int = VAETrainConfig.batch_size  # VAE batch
+    vae_lr: float = VAETrainConfig.lr  # VAE AdamW peak LR
     batch_size: int = 32  # per-step batch
     max_steps: int = 300  # episode step limit (closed loop and collection)
     seed: int = 0  # one seed for data, training and evaluation
@@ -115,6 +117,24 @@ def write_profile(out: Path, budget: str, prof: Profile) -> None:
     atomic_write_text(path, json.dumps(now, indent=2))
 
 
+def vae_config(prof: Profile) -> VAETrainConfig:
+    """The VAE a profile trains on its target demos' frames."""
+    return VAETrainConfig.resolve(image_size=prof.size, steps=prof.vae_steps, batch_size=prof.vae_batch_size,
+                                  lr=prof.vae_lr, seed=prof.seed)
+
+
+def stage_configs(prof: Profile) -> dict:
+    """The quickstart's runs: stage 1, stage 2 from it, and the from-scratch baseline (stage 2 for the
+    same total optimizer steps)."""
+    s2 = dict(batch_size=prof.batch_size, seed=prof.seed, wrist_cameras=prof.wrist_cameras, ckpt_every=250)
+    return {"stage1": Stage1Config.resolve(prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=prof.seed,
+                                           window=WindowConfig(cameras=prof.cameras), ckpt_every=250,
+                                           prediction_type=prof.stage1_prediction_type, residual=prof.stage1_residual),
+            "stage2": Stage2Config.resolve(prof.preset, steps=prof.stage2_steps, **s2),
+            "stage2_scratch": Stage2Config.resolve(prof.preset, steps=prof.stage1_steps + prof.stage2_steps,
+                                                   cameras=prof.cameras, **s2)}
+
+
 def prepare_data(out: Path, prof: Profile, phases: Phases, console, workers: int = 2):
     """Phases shared by quickstart and ablate: target demos, extra pretraining videos, the VAE.
 
@@ -132,15 +152,13 @@ def prepare_data(out: Path, prof: Profile, phases: Phases, console, workers: int
         phases.run("collect pretraining videos", lambda: collect_metaworld(
             extra, prof.pretrain_episodes_per_task, prof.cameras, prof.size, prof.seed + 1, pre, workers=workers,
             max_steps=prof.max_steps), console)
-    phases.run("train VAE", lambda: train_vae_on_dataset(str(tgt), str(out / "vae"), None, prof.size, prof.vae_steps,
-                                                         prof.vae_batch_size, prof.seed, lr=prof.vae_lr), console)
+    phases.run("train VAE", lambda: train_vae_on_dataset(str(tgt), str(out / "vae"), vae_config(prof)), console)
     return targets, tgt, [str(tgt)] + ([str(pre)] if extra else [])
 
 
 def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: int = 2, baseline: bool = False) -> dict:
     from rich.console import Console
 
-    from vidman.config import WindowConfig
     from vidman.evaluation.report import build_report
     from vidman.evaluation.runs import eval_metaworld, eval_offline, predict_video
     from vidman.training.stages import finetune, pretrain
@@ -152,19 +170,16 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
     write_profile(out, budget, prof)
     phases = Phases(out)
     t_start = time.time()
-    window = WindowConfig(cameras=prof.cameras)
+    cfgs = stage_configs(prof)
     targets, tgt, video_data = prepare_data(out, prof, phases, console, workers)
     phases.run("stage 1: video pretraining", lambda: str(pretrain(
-        video_data, out / "stage1", str(out / "vae"), prof.preset, prof.stage1_steps, prof.batch_size, prof.seed,
-        window, ckpt_every=250, prediction_type=prof.stage1_prediction_type, residual=prof.stage1_residual)), console)
-    s2 = dict(preset=prof.preset, batch_size=prof.batch_size, seed=prof.seed, wrist_cameras=prof.wrist_cameras, ckpt_every=250)
+        video_data, out / "stage1", cfgs["stage1"], vae=str(out / "vae"))), console)
     phases.run("stage 2: action fine-tuning", lambda: str(finetune(
-        [str(tgt)], out / "stage2", init=str(out / "stage1"), steps=prof.stage2_steps, **s2)), console)
+        [str(tgt)], out / "stage2", cfgs["stage2"], init=str(out / "stage1"))), console)
     runs = {"VidMan (two-stage)": out / "stage2"}
     if baseline:
         phases.run("baseline: no video pretraining", lambda: str(finetune(
-            [str(tgt)], out / "stage2_scratch", vae=str(out / "vae"), steps=prof.stage1_steps + prof.stage2_steps,
-            window=window, **s2)), console)
+            [str(tgt)], out / "stage2_scratch", cfgs["stage2_scratch"], vae=str(out / "vae"))), console)
         runs["no video pretraining"] = out / "stage2_scratch"
     phases.run("video prediction", lambda: predict_video(str(out / "stage1"), str(tgt), seed=prof.seed), console)
     for label, run in runs.items():

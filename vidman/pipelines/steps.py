@@ -12,6 +12,7 @@ from vidman.data.frames import resize_frames
 from vidman.data.lerobot import LeRobotMeta, iter_frames
 from vidman.evaluation.runs import read_run
 from vidman.io import save_json
+from vidman.training.configs import VAETrainConfig
 
 
 def checkpoint_run(run_dir: str | Path, step: int) -> Path:
@@ -56,34 +57,34 @@ def checkpoint_run(run_dir: str | Path, step: int) -> Path:
     return out
 
 
-def train_vae_on_dataset(data: str, out: str, cameras=None, image_size: int = 64, steps: int = 1500,
-                         batch_size: int = 32, seed: int = 0, max_frames: int = 20000, progress: bool = True,
-                         lr: float = 1e-3, latent_channels: int = 4,
-                         block_out_channels: tuple[int, ...] | None = None) -> dict:
-    """Train the small offline VAE on (a subsample of) a dataset's camera frames.
+def train_vae_on_dataset(data: str, out: str, cfg: VAETrainConfig | None = None, *, progress: bool = True) -> dict:
+    """Train the small offline VAE (``cfg``: ``VAETrainConfig.resolve(...)``, default the quickstart's)
+    on (a subsample of) a dataset's camera frames.
 
     ``latent_channels`` and ``block_out_channels`` (encoder widths; their count sets the downsampling)
     shape the VAE: more latent channels keep the 8x8 latent grid (so the STDiT's token count), and
-    wider blocks cost more per step. (16 latent channels for 900 steps gave no clear PSNR gain here.)"""
+    wider blocks cost more per step."""
     from vidman.models.vae import VAEConfig
     from vidman.training.vae import train_vae
 
+    cfg = cfg or VAETrainConfig()
     meta = LeRobotMeta.load(data)
-    keys = [meta.camera_key(c) for c in cameras] if cameras else meta.rgb_camera_keys
+    keys = [meta.camera_key(c) for c in cfg.cameras] if cfg.cameras else meta.rgb_camera_keys
     if not keys:
         raise ValueError(f"{data}: no camera features (video or image) to train a VAE on")
     frames = []
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(cfg.seed)
     for key in keys:
         n = meta.total_frames
-        take = np.sort(rng.choice(n, size=min(n, max_frames // len(keys)), replace=False))
+        take = np.sort(rng.choice(n, size=min(n, cfg.max_frames // len(keys)), replace=False))
         start = 0
         for _, f in iter_frames(meta, key):  # one episode at a time; keep only the sampled frames
             sel = take[(take >= start) & (take < start + len(f))] - start
             start += len(f)
             if len(sel):
-                x = resize_frames(torch.from_numpy(f[sel]), image_size)  # (n, 3, S, S) in [0, 1]
+                x = resize_frames(torch.from_numpy(f[sel]), cfg.image_size)  # (n, 3, S, S) in [0, 1]
                 frames.append((x.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy())
-    cfg = VAEConfig(image_size=image_size, latent_channels=latent_channels,
-                    **({"block_out_channels": tuple(block_out_channels)} if block_out_channels else {}))
-    return train_vae(np.concatenate(frames), cfg, out, steps=steps, batch_size=batch_size, lr=lr, seed=seed, progress=progress)
+    vae = VAEConfig(image_size=cfg.image_size, latent_channels=cfg.latent_channels,
+                    **({"block_out_channels": cfg.block_out_channels} if cfg.block_out_channels else {}))
+    return train_vae(np.concatenate(frames), vae, out, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
+                     seed=cfg.seed, progress=progress)

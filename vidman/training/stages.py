@@ -21,8 +21,9 @@ from vidman.data.windows import WindowSource
 from vidman.io import load_safetensors, save_json
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor, load_world_model, save_world_model
+from vidman.training.configs import Stage1Config, Stage2Config
 from vidman.training.presets import run_preset
-from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first, positive_or,
+from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first,
                                      refuse_other_settings, train, wait_for_everyone)
 
 NORMALIZATION = {"action": "min_max", "observation.state": "mean_std"}  # head diffuses in [-1, 1]
@@ -107,48 +108,37 @@ def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
 
 # -- stage 1 -------------------------------------------------------------------------------------
 
-def pretrain(data: list[str], out: str, vae: str, preset: str = "tiny", steps: int | None = None,
-             batch_size: int | None = None, seed: int = 0, window: WindowConfig | None = None,
-             loss_frames: str = "future", text_path: str | None = None, val_every: int = 5,
-             ckpt_every: int = 500, progress: bool = True, prediction_type: str | None = None,
-             residual: bool | None = None, weights: list[float] | None = None,
-             camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32",
-             grad_accum: int | None = None, compile: bool = False, fsdp: bool = False) -> Path:
-    """Stage 1: video diffusion pretraining. Writes RUN_DIR/model (EMA weights + VAE + config).
+def pretrain(data: list[str], out: str | Path, cfg: Stage1Config, *, vae: str, progress: bool = True,
+             weights: list[float] | None = None, camera_maps: list[dict[str, str]] | None = None) -> Path:
+    """Stage 1: video diffusion pretraining (``cfg``: ``Stage1Config.resolve(preset, ...)``) on the frames
+    of ``data`` through the VAE ``vae``. Writes RUN_DIR/model (EMA weights + VAE + config).
 
-    ``prediction_type``: "epsilon" (the paper), "v_prediction" or "sample"; ``residual``: diffuse the
-    change from the last history frame, scaled to unit variance over the training windows
-    (``WorldModelConfig``); None takes the preset's. ``weights``: per-dataset sampling weights
-    (``WindowSource``); None samples frames uniformly across the datasets. ``camera_maps``: each
-    dataset's camera for each camera role (``encode_datasets``), from a mixture file.
-    ``latent_dtype`` "float16" halves the on-disk latent cache. ``grad_accum`` micro-batches per step
-    (default: the preset's) reach a global ``batch_size`` on fewer GPUs; ``compile`` runs the model
-    under torch.compile; ``fsdp`` shards it over the processes (``TrainConfig.fsdp``)."""
+    ``weights``: per-dataset sampling weights (``WindowSource``); None samples frames uniformly
+    across the datasets. ``camera_maps``: each dataset's camera for each camera role
+    (``encode_datasets``), from a mixture file."""
     from vidman.models.vae import FrameTokenizer
 
     out = Path(out)
-    p = run_preset(preset)
-    steps, batch_size = positive_or(steps, p.stage1_steps, "steps"), positive_or(batch_size, p.batch_size, "batch_size")
-    window = window or WindowConfig()
+    p = run_preset(cfg.preset)
+    window = cfg.window
     tokenizer = FrameTokenizer.from_pretrained(vae)
-    text, text_cfg = _text_encoder(p.text_encoder, text_path)
+    text, text_cfg = _text_encoder(p.text_encoder, cfg.text_encoder_path)
     with main_process_first():  # the main process fills the latent cache, the others read it
         encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False,
-                                  camera_maps=camera_maps, latent_dtype=latent_dtype)
-    train_eps, val_eps = split_episodes(encoded, val_every)
-    prediction_type = p.prediction_type if prediction_type is None else prediction_type
-    residual = p.residual if residual is None else residual
-    wcfg = _world_config(window, p, tokenizer, text, loss_frames, prediction_type)
+                                  camera_maps=camera_maps, latent_dtype=cfg.latent_dtype)
+    train_eps, val_eps = split_episodes(encoded, cfg.val_every)
+    wcfg = _world_config(window, p, tokenizer, text, cfg.loss_frames, cfg.prediction_type)
     source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False, weights=weights)
-    if residual:
-        wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, seed))
-    tcfg = TrainConfig(steps=steps or p.stage1_steps, batch_size=batch_size or p.batch_size, lr=p.stage1_lr,
-                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, fsdp=fsdp,
-                       ema_decay=p.ema_decay, progress=progress)
-    write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": preset,
+    if cfg.residual:
+        wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, cfg.seed))
+    tcfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, ckpt_every=cfg.ckpt_every,
+                       grad_accum=cfg.grad_accum, compile=cfg.compile, fsdp=cfg.fsdp, ema_decay=cfg.ema_decay,
+                       progress=progress)
+    write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": cfg.preset,
                                    "text": to_dict(text_cfg), "image_size": p.image_size}, data,
-                   vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(), **_mixture_fields(weights, camera_maps, latent_dtype))
-    torch.manual_seed(seed)
+                   vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(),
+                   **_mixture_fields(weights, camera_maps, cfg.latent_dtype))
+    torch.manual_seed(cfg.seed)
     model = VideoWorldModel(wcfg)
     result = train(model, source, tcfg, out, desc="stage 1: video pretraining")
     _ema_into(model, out)
@@ -204,61 +194,42 @@ def stage2_policy_config(p, wcfg: WorldModelConfig, state_dim: int, action_dim: 
         **policy_kw)
 
 
-def finetune(data: list[str], out: str, init: str | None = None, vae: str | None = None, preset: str = "tiny",
-             steps: int | None = None, batch_size: int | None = None, seed: int = 0,
-             window: WindowConfig | None = None, variant: str = "adapter", future_input: str = "noise",
-             freeze_backbone: bool = False, gate_init: float | None = None, chunk: int | None = None,
-             wrist_cameras: tuple[str, ...] | None = None, text_path: str | None = None, val_every: int = 5,
-             head_prediction: str = "sample", ckpt_every: int = 500, progress: bool = True,
-             schedule: str | None = None, head_state: bool = True, keep_checkpoints: int = 2,
-             wrist_history: bool = False, weights: list[float] | None = None,
-             camera_maps: list[dict[str, str]] | None = None, latent_dtype: str = "float32",
-             grippers: list[dict | None] | None = None, grad_accum: int | None = None,
-             compile: bool = False, fsdp: bool = False) -> Path:
-    """Stage 2: action fine-tuning from a stage-1 run (``init``) or from scratch (``vae`` given).
+def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str | Path | None = None,
+             vae: str | None = None, progress: bool = True, weights: list[float] | None = None,
+             camera_maps: list[dict[str, str]] | None = None, grippers: list[dict | None] | None = None) -> Path:
+    """Stage 2: action fine-tuning (``cfg``: ``Stage2Config.resolve(preset, ...)``) from a stage-1 run
+    (``init``) or from scratch (``vae`` given).
 
-    ``gate_init`` and ``schedule`` (the LR after warm-up) default to the preset's; ``head_state``
-    also feeds the proprioception to the action head as a token (the released code's design);
-    ``keep_checkpoints`` > 2 keeps more checkpoints, e.g. for learning curves; ``grad_accum``,
-    ``compile`` and ``fsdp`` as for ``pretrain``. ``weights``: per-dataset sampling weights (``WindowSource``;
-    None samples frames uniformly), and then each dataset is normalised with its own statistics;
-    ``camera_maps``: each dataset's camera for each camera role, from a mixture file;
-    ``latent_dtype`` "float16" halves the on-disk latent cache; ``grippers``: each dataset's gripper
-    convention in a mixture (``per_dataset_stats``)."""
+    ``weights``: per-dataset sampling weights (``WindowSource``; None samples frames uniformly), and
+    then each dataset is normalised with its own statistics; ``camera_maps``: each dataset's camera
+    for each camera role, from a mixture file; ``grippers``: each dataset's gripper convention in a
+    mixture (``per_dataset_stats``)."""
     from vidman.models.vae import FrameTokenizer
     from vidman.models.vidman import VidManNet, VidManPolicy
 
     out = Path(out)
-    p = run_preset(preset)
-    steps, batch_size = positive_or(steps, p.stage2_steps, "steps"), positive_or(batch_size, p.batch_size, "batch_size")
+    p = run_preset(cfg.preset)
     if init:
         world, tokenizer, text_cfg, image_size = load_world_model(init)
         from vidman.models.text import TextEncoder
 
         text = TextEncoder(text_cfg)
-        base = world.cfg.window
-        if window is not None and (window.history, window.future, window.interval, window.cameras) != (
-                base.history, base.future, base.interval, base.cameras):
-            raise ValueError(f"stage-2 window {window} must keep stage 1's m, n, s and cameras ({base})")
-        window = dataclasses.replace(window or base, wrist_cameras=tuple(wrist_cameras if wrist_cameras is not None else (window or base).wrist_cameras),
-                                     chunk=chunk or (window or base).chunk)
+        window = cfg.window_on(world.cfg.window, from_stage1=True)
         # stage 2 trains with the preset's dropout, whatever stage 1 used
         wcfg = dataclasses.replace(world.cfg, window=window, stdit=dataclasses.replace(world.cfg.stdit, dropout=p.dropout))
     else:
         if not vae:
             raise ValueError("finetune without --init (no video pretraining) needs --vae")
         tokenizer = FrameTokenizer.from_pretrained(vae)
-        text, text_cfg = _text_encoder(p.text_encoder, text_path)
-        window = window or WindowConfig()
-        window = dataclasses.replace(window, chunk=chunk or window.chunk,
-                                     wrist_cameras=tuple(wrist_cameras if wrist_cameras is not None else window.wrist_cameras))
+        text, text_cfg = _text_encoder(p.text_encoder, cfg.text_encoder_path)
+        window = cfg.window_on(WindowConfig(), from_stage1=False)
         image_size = p.image_size
         wcfg = _world_config(window, p, tokenizer, text, "future")
         world = None
     with main_process_first():  # the main process fills the latent cache, the others read it
         encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
-                                  camera_maps=camera_maps, latent_dtype=latent_dtype)
-    train_eps, val_eps = split_episodes(encoded, val_every)
+                                  camera_maps=camera_maps, latent_dtype=cfg.latent_dtype)
+    train_eps, val_eps = split_episodes(encoded, cfg.val_every)
     train_frames = encoded.frames_of(train_eps)
     modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}  # no state: actions only
     if weights and len(data) > 1:  # a weighted mixture: each dataset normalised with its own statistics
@@ -268,27 +239,25 @@ def finetune(data: list[str], out: str, init: str | None = None, vae: str | None
         stats = action_stats(encoded, train_frames)
     normalizer = Normalizer(stats, modes)
     pcfg = stage2_policy_config(p, wcfg, encoded.state.shape[1], encoded.action.shape[1], image_size,
-                                head_prediction=head_prediction, gate_init=gate_init, head_state=head_state,
-                                variant=variant, future_input=future_input, freeze_backbone=freeze_backbone,
-                                wrist_history=wrist_history)
-    tcfg = TrainConfig(steps=steps or p.stage2_steps, batch_size=batch_size or p.batch_size, lr=p.stage2_lr,
-                       schedule=schedule or p.stage2_schedule,
-                       warmup_steps=min(p.warmup_steps, max((steps or p.stage2_steps) // 10, 1)),
-                       seed=seed, ckpt_every=ckpt_every, grad_accum=positive_or(grad_accum, p.grad_accum, "grad_accum"), compile=compile, fsdp=fsdp,
-                       ema_decay=p.ema_decay, progress=progress, keep_checkpoints=keep_checkpoints)
-    write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": preset,
+                                head_prediction=cfg.head_prediction, gate_init=cfg.gate_init, head_state=cfg.head_state,
+                                variant=cfg.variant, future_input=cfg.future_input, freeze_backbone=cfg.freeze_backbone,
+                                wrist_history=cfg.wrist_history)
+    tcfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, schedule=cfg.schedule, warmup_steps=cfg.warmup,
+                       seed=cfg.seed, ckpt_every=cfg.ckpt_every, grad_accum=cfg.grad_accum, compile=cfg.compile, fsdp=cfg.fsdp,
+                       ema_decay=cfg.ema_decay, progress=progress, keep_checkpoints=cfg.keep_checkpoints)
+    write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": cfg.preset,
                                    "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist(),
-                   **_mixture_fields(weights, camera_maps, latent_dtype), **({"grippers": grippers} if grippers else {}))
-    torch.manual_seed(seed)
+                   **_mixture_fields(weights, camera_maps, cfg.latent_dtype), **({"grippers": grippers} if grippers else {}))
+    torch.manual_seed(cfg.seed)
     net = VidManNet(pcfg)
     if world is not None:
         net.world.load_state_dict(world.state_dict())
-    source = WindowSource(encoded, window, frames=train_frames, normalizer=normalizer, wrist_history=wrist_history,
+    source = WindowSource(encoded, window, frames=train_frames, normalizer=normalizer, wrist_history=cfg.wrist_history,
                           weights=weights)
     result = train(net, source, tcfg, out, params=net.trainable_parameters(), desc="stage 2: action fine-tuning")
     _ema_into(net, out)
     text_cache = {t: (encoded.text[i], encoded.text_mask[i]) for i, t in enumerate(encoded.tasks)}
-    policy = VidManPolicy(net, tokenizer, normalizer, text_cache, text_cfg, seed=seed)
+    policy = VidManPolicy(net, tokenizer, normalizer, text_cache, text_cfg, seed=cfg.seed)
     policy.fps = encoded.fps
     policy.input_image_size = _input_image_size(encoded.frame_sizes, (*window.cameras, *window.wrist_cameras))
     if is_main_process():

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from vidman.io import atomic_dir
 from vidman.models.vae import FrameTokenizer, VAEConfig, build_vae
+from vidman.training.configs import VAETrainConfig
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -39,9 +40,9 @@ def train_vae(
     frames: np.ndarray,
     cfg: VAEConfig,
     out_dir: str | Path,
-    steps: int = 1000,
-    batch_size: int = 32,
-    lr: float = 1e-3,
+    steps: int = VAETrainConfig.steps,
+    batch_size: int = VAETrainConfig.batch_size,
+    lr: float = VAETrainConfig.lr,
     kl_weight: float = 1e-6,
     seed: int = 0,
     val_fraction: float = 0.1,
@@ -49,7 +50,8 @@ def train_vae(
     recon_loss: str = "mse",
     progress: bool = True,
 ) -> dict:
-    """Train on uint8 (N, H, W, 3) frames; returns {psnr, psnr_val, scaling_factor, ...}."""
+    """Train on uint8 (N, H, W, 3) frames; returns {psnr, psnr_val, scaling_factor, ...}. The step,
+    batch and LR defaults are ``VAETrainConfig``'s (the quickstart's), as every entry point's."""
     if cfg.pretrained is not None:
         raise ValueError(f"train_vae builds a VAE from scratch; VAEConfig.pretrained={cfg.pretrained!r} must be None")
     frames = np.asarray(frames)
