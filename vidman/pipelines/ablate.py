@@ -35,48 +35,11 @@ from pathlib import Path
 import numpy as np
 
 from vidman.config import WindowConfig
-from vidman.pipelines.quickstart import MT10_EXTRA, PROFILES, Phases, Profile, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
 from vidman.evaluation.runs import eval_metaworld, eval_offline
+from vidman.pipelines.profiles import ABLATE_PROFILES, Profile, ablate_profile  # noqa: F401  (re-exported)
+from vidman.pipelines.quickstart import Phases, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
 from vidman.training.configs import Stage1Config, Stage2Config
 from vidman.training.stages import finetune, pretrain
-
-# -- profiles ------------------------------------------------------------------------------------
-
-ABLATE_PROFILES: dict[str, Profile] = {
-    # The default: hard target tasks with reliable scripted experts (docs/METHOD.md section 7), 10 demos
-    # each (8 train, 2 held out), stage 1 also on videos of every other MT50 task. Several hours on 2 CPU cores.
-    "ablate": Profile(tasks=["pick-place-v3", "push-v3", "peg-insert-side-v3", "door-open-v3"], pretrain_tasks=["mt50"],
-                      demos_per_task=10, pretrain_episodes_per_task=5, stage1_steps=3000, stage2_steps=2000,
-                      eval_episodes=10, vae_steps=1500, max_steps=300),
-    # ~3.5 hours of one CPU core (212 min recorded; OMP_NUM_THREADS=1 --workers 1, two processes on
-    # disjoint --variants halve the wall time): every variant at a small budget on the
-    # quickstart's data (same tasks, demos and videos, so a quickstart run's collection phases can be
-    # reused; the VAE is the 800-step one of the recorded run, 26.4 dB, not the quickstart's 2000-step one).
-    # Short stage 1 (300 steps) and stage 2 (400 steps), 5 held-out episodes per task: a smoke-level
-    # estimate of each axis, not a replication (docs/results/README.md). Stage 1 is the paper's
-    # epsilon-prediction, as in the recorded run.
-    "ablate-cpu": Profile(tasks=["door-open-v3", "drawer-open-v3", "push-v3"], pretrain_tasks=MT10_EXTRA,
-                          demos_per_task=15, pretrain_episodes_per_task=8, stage1_steps=300, stage2_steps=400,
-                          eval_episodes=5, vae_steps=800, stage1_prediction_type="epsilon", stage1_residual=False),
-    # Minutes: proves the wiring end to end, numbers mean nothing.
-    "ablate-smoke": Profile(tasks=["drawer-close-v3"], pretrain_tasks=["drawer-open-v3"], demos_per_task=5,
-                            pretrain_episodes_per_task=2, stage1_steps=20, stage2_steps=20, eval_episodes=2,
-                            vae_steps=30, batch_size=8, max_steps=120),
-    # A GPU: MT10 targets in the low-data regime, all of MT50 as video, the small preset at 128 px.
-    "ablate-gpu": Profile(tasks=["mt10"], pretrain_tasks=["mt50"], demos_per_task=10, pretrain_episodes_per_task=25,
-                          stage1_steps=30000, stage2_steps=20000, eval_episodes=25, preset="small", size=128,
-                          batch_size=64, max_steps=500),
-}
-
-
-def ablate_profile(name: str) -> Profile:
-    """An ablation profile by name (the quickstart's profiles are accepted too)."""
-    if name in ABLATE_PROFILES:
-        return ABLATE_PROFILES[name]
-    if name in PROFILES:
-        return PROFILES[name]
-    raise ValueError(f"unknown budget {name!r}; choose one of {sorted(ABLATE_PROFILES) + sorted(PROFILES)}")
-
 
 # -- the variant table ---------------------------------------------------------------------------
 
