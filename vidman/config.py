@@ -11,6 +11,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from vidman.errors import InvalidInput
+
 
 @dataclass
 class WindowConfig:
@@ -28,11 +30,11 @@ class WindowConfig:
     def __post_init__(self) -> None:
         for name in ("history", "interval", "chunk"):
             if getattr(self, name) < 1:
-                raise ValueError(f"WindowConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise InvalidInput(f"WindowConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.future < 0:
-            raise ValueError(f"WindowConfig.future must be >= 0, got {self.future}")
+            raise InvalidInput(f"WindowConfig.future must be >= 0, got {self.future}")
         if not self.cameras:
-            raise ValueError("WindowConfig.cameras must name at least one camera")
+            raise InvalidInput("WindowConfig.cameras must name at least one camera")
         self.cameras = tuple(self.cameras)
         self.wrist_cameras = tuple(self.wrist_cameras)
 
@@ -70,7 +72,7 @@ def from_dict(cls: type, d: dict) -> Any:
     names = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(d) - set(names)
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
+        raise InvalidInput(f"unknown {cls.__name__} keys: {sorted(unknown)}")
     kwargs = {}
     hints = _resolved_hints(cls)
     for k, v in d.items():

@@ -10,6 +10,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+from vidman.errors import InvalidInput, MissingInput
+
 
 @contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
@@ -85,13 +87,13 @@ def read_model_config(directory: str | Path, fmt: str, what: str) -> dict:
     """``directory/config.json`` of a saved model, checked to be of format ``fmt``."""
     cfg_file = Path(directory) / "config.json"
     if not cfg_file.exists():
-        raise FileNotFoundError(f"{cfg_file}: not a {what} directory (no config.json)")
+        raise MissingInput(f"{cfg_file}: not a {what} directory (no config.json)")
     try:
         meta = json.loads(cfg_file.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{cfg_file}: not valid JSON ({e})") from None
+        raise InvalidInput(f"{cfg_file}: not valid JSON ({e})") from None
     if meta.get("format") != fmt:
-        raise ValueError(f"{cfg_file}: format {meta.get('format')!r} is not {fmt!r} (a {what})")
+        raise InvalidInput(f"{cfg_file}: format {meta.get('format')!r} is not {fmt!r} (a {what})")
     return meta
 
 
@@ -101,9 +103,9 @@ def read_json(path: str | Path) -> dict:
     try:
         obj = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: cannot read JSON ({type(e).__name__}: {e})") from None
+        raise InvalidInput(f"{path}: cannot read JSON ({type(e).__name__}: {e})") from None
     if not isinstance(obj, dict):
-        raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
+        raise InvalidInput(f"{path}: expected a JSON object, got {type(obj).__name__}")
     return obj
 
 
@@ -114,8 +116,8 @@ def load_safetensors(path: str | Path, device: str = "cpu") -> dict:
 
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such weights file")
+        raise MissingInput(f"{path}: no such weights file")
     try:
         return load_file(str(path), device=device)
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
-        raise ValueError(f"{path}: not a readable safetensors file (truncated or corrupt?): {type(e).__name__}: {e}") from None
+        raise InvalidInput(f"{path}: not a readable safetensors file (truncated or corrupt?): {type(e).__name__}: {e}") from None

@@ -12,6 +12,8 @@ import os
 import re
 from pathlib import Path
 
+from vidman.errors import MissingInput
+
 HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+(@[\w./-]+)?$")
 
 
@@ -27,7 +29,7 @@ def resolve_dataset(spec: str) -> Path:
     path = Path(spec)
     if path.exists() or not HUB_ID.match(spec):
         if not path.exists():
-            raise FileNotFoundError(f"{spec}: no such dataset directory (nor a hub id such as lerobot/pusht[@rev])")
+            raise MissingInput(f"{spec}: no such dataset directory (nor a hub id such as lerobot/pusht[@rev])")
         return path
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
@@ -40,12 +42,12 @@ def resolve_dataset(spec: str) -> Path:
                                       local_files_only=offline))
     except LocalEntryNotFoundError:
         how = "HF_HUB_OFFLINE is set" if offline else "the hub is unreachable or has no such dataset"
-        raise FileNotFoundError(
+        raise MissingInput(
             f"{spec}: no such local directory, and not in the local hub cache {cache} while {how}; on a machine with network run "
             f"`huggingface-cli download --repo-type dataset {repo}{' --revision ' + revision if revision else ''}` "
             f"with HF_HUB_CACHE={cache} (or copy the dataset directory here and pass its path)") from None
     except HfHubHTTPError as e:  # no such repo or revision, gated, ...: one line, not a traceback
-        raise FileNotFoundError(f"{spec}: no such local directory, and the hub refused it: "
+        raise MissingInput(f"{spec}: no such local directory, and the hub refused it: "
                                 f"{type(e).__name__}: {str(e).splitlines()[0]}") from None
 
 

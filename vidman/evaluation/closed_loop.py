@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from vidman.errors import InvalidInput, MissingInput
 from vidman.io import atomic_write_text
 from vidman.sim.metaworld import DIFFICULTY, MT50, resolve_tasks, split_configs
 from vidman.sim.rollout import EpisodeResult, run_episodes
@@ -59,9 +60,9 @@ def heldout_configs(tasks: list[str], episodes_per_task: int, seed: int,
     for t in tasks:
         cfgs = meta.get("eval_configs", {}).get(t)
         if cfgs is None:
-            raise ValueError(f"{where}: no eval_configs for task {t!r} (collected: {sorted(meta.get('eval_configs', {}))})")
+            raise InvalidInput(f"{where}: no eval_configs for task {t!r} (collected: {sorted(meta.get('eval_configs', {}))})")
         if len(cfgs) < episodes_per_task:
-            raise ValueError(f"{where}: task {t!r} holds {len(cfgs)} eval_configs, {episodes_per_task} requested")
+            raise InvalidInput(f"{where}: task {t!r} holds {len(cfgs)} eval_configs, {episodes_per_task} requested")
         out[t] = [(int(c[0]), int(c[1])) for c in cfgs[:episodes_per_task]]
     return out
 
@@ -75,9 +76,9 @@ def _load_meta(src: str | Path | dict) -> tuple[dict, str]:
     try:
         return json.loads(path.read_text()), str(path)
     except FileNotFoundError:
-        raise FileNotFoundError(f"collection metadata {path} not found") from None
+        raise MissingInput(f"collection metadata {path} not found") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON: {e}") from None
+        raise InvalidInput(f"{path} is not valid JSON: {e}") from None
 
 
 # ------------------------------------------------------------------------- evaluation
@@ -98,7 +99,7 @@ def evaluate_metaworld(
     collection_meta: a dataset root, its vidman_collection.json, or the loaded dict."""
     tasks = resolve_tasks(tasks)
     if episodes_per_task < 1:
-        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+        raise InvalidInput(f"episodes_per_task must be >= 1, got {episodes_per_task}")
     out_dir = Path(out_dir)
     configs = heldout_configs(tasks, episodes_per_task, seed, collection_meta)
     results = run_episodes(make_policy, tasks, configs, cameras=tuple(cameras), size=size, max_steps=max_steps,

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from vidman.evaluation import plots
+from vidman.errors import InvalidInput, MissingInput
 
 # The paper's and published reference numbers (docs/METHOD.md sections 2 and 7), shown beside ours.
 METAWORLD_REFERENCE = {  # MT50, image-based, 50 scripted demos per task: average success
@@ -104,7 +105,7 @@ def _load_json(path: Path) -> Any | None:
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: malformed JSON ({e})") from e
+        raise InvalidInput(f"{path}: malformed JSON ({e})") from e
 
 
 def _resolve_run(ref: str | None, run_dir: Path) -> Path | None:
@@ -124,7 +125,7 @@ def _decode_video(path: Path, max_frames: int = 400) -> np.ndarray:
     with av.open(str(path)) as container:
         frames = [f.to_ndarray(format="rgb24") for _, f in zip(range(max_frames), container.decode(video=0))]
     if not frames:
-        raise ValueError(f"{path}: no video frames")
+        raise InvalidInput(f"{path}: no video frames")
     return np.stack(frames)
 
 
@@ -235,7 +236,7 @@ def _eval_section(runs: dict[str, Path], out_dir: Path, max_videos: int, max_vid
     present = {lb: ev for lb, d in runs.items() if (ev := _load_json(d / "eval" / "eval.json")) is not None}
     for label, ev in present.items():
         if not isinstance(ev, dict) or not isinstance(ev.get("tasks"), dict):
-            raise ValueError(f"{runs[label] / 'eval' / 'eval.json'}: missing the 'tasks' mapping")
+            raise InvalidInput(f"{runs[label] / 'eval' / 'eval.json'}: missing the 'tasks' mapping")
     ours = present.get("this run")
     body = ""
     if ours is None:
@@ -343,7 +344,7 @@ def _offline_section(runs: dict[str, Path], out_dir: Path) -> str:
         with np.load(npz_path, allow_pickle=False) as z:
             for k in ("gt", "pred"):
                 if k not in z:
-                    raise ValueError(f"{npz_path}: missing array {k!r} (has {sorted(z.files)})")
+                    raise InvalidInput(f"{npz_path}: missing array {k!r} (has {sorted(z.files)})")
             names = [str(n) for n in z["dim_names"]] if "dim_names" in z else None
             png = plots.plot_action_dims(z["gt"], z["pred"], names, out_dir / "action_dims.png")
         body += "<h3>Predicted vs true actions</h3>" + _img(png, "first action of each predicted chunk vs ground truth, per dimension")
@@ -370,7 +371,7 @@ def _video_pred_section(run_dir: Path) -> str:
     if metrics is not None:
         model, base = metrics.get("model"), metrics.get("copy_last_frame")
         if not isinstance(model, dict):
-            raise ValueError(f"{vp / 'metrics.json'}: missing the 'model' metrics object")
+            raise InvalidInput(f"{vp / 'metrics.json'}: missing the 'model' metrics object")
         rows = [["model", _fmt(model.get("psnr_mean"), digits=2), _fmt(model.get("ssim_mean"))]]
         extra = [("anchored", "model, history-anchored (real last frame + decoded change)"),
                  ("copy_last_frame", "copy last frame (baseline)"),
@@ -439,13 +440,13 @@ def build_report(
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise FileNotFoundError(f"run directory not found: {run_dir}")
+        raise MissingInput(f"run directory not found: {run_dir}")
     runs = {"this run": run_dir}
     for label, d in (compare or {}).items():
         if label == "this run":
-            raise ValueError("compare label 'this run' is reserved for the reported run")
+            raise InvalidInput("compare label 'this run' is reserved for the reported run")
         if not Path(d).is_dir():
-            raise FileNotFoundError(f"comparison run {label!r} directory not found: {d}")
+            raise MissingInput(f"comparison run {label!r} directory not found: {d}")
         runs[label] = Path(d)
     out = Path(out_dir) if out_dir is not None else run_dir / "report"
     out.mkdir(parents=True, exist_ok=True)

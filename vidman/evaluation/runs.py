@@ -21,6 +21,7 @@ from vidman.data.latents import encode_datasets
 from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import normalize_by_dataset
 from vidman.data.windows import WindowSource
+from vidman.errors import InvalidInput, MissingInput
 from vidman.evaluation.closed_loop import evaluate_metaworld
 from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
                                        offline_metrics, save_offline)
@@ -32,7 +33,7 @@ def read_run(run_dir: str | Path) -> dict:
     """RUN_DIR/run.json; a directory without one is not a run."""
     path = Path(run_dir) / "run.json"
     if not path.exists():
-        raise FileNotFoundError(f"{path}: not a vidman run directory (no run.json)")
+        raise MissingInput(f"{path}: not a vidman run directory (no run.json)")
     return json.loads(path.read_text())
 
 
@@ -65,7 +66,7 @@ def _window_starts(data, episodes: np.ndarray, count: int, span: int) -> np.ndar
         if hi >= lo:
             cand.append(np.linspace(lo, hi, num=3).round().astype(int))
     if not cand:
-        raise ValueError("no held-out window fits inside the chosen episodes; choose longer episodes")
+        raise InvalidInput("no held-out window fits inside the chosen episodes; choose longer episodes")
     cand = np.unique(np.concatenate(cand))
     return cand[np.linspace(0, len(cand) - 1, num=min(count, len(cand))).round().astype(int)]
 
@@ -92,7 +93,7 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     eps = np.asarray(episodes)
     unknown = sorted(set(eps.tolist()) - set(present.tolist()))
     if unknown:
-        raise ValueError(f"{data}: no episodes {unknown}; it has episodes 0..{present[-1]}")
+        raise InvalidInput(f"{data}: no episodes {unknown}; it has episodes 0..{present[-1]}")
     offs = w.frame_offsets
     cur = _window_starts(encoded, eps, samples, (-offs[0], offs[-1]))
     source = WindowSource(encoded, w, frames=cur, with_actions=False)
@@ -218,7 +219,7 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
     policy = load_policy(Path(run_dir) / "model", seed=seed)
     eps = np.asarray(episodes if episodes is not None else run.get("val_episodes") or [])
     if len(eps) == 0:
-        raise ValueError(f"{run_dir}: no held-out episodes recorded; pass --episodes")
+        raise InvalidInput(f"{run_dir}: no held-out episodes recorded; pass --episodes")
     encoded, source = HELD_OUT_WINDOWS[policy.policy_type](policy, run, data or run["data"], eps)
     frames = source.frames
     train_frames = np.setdiff1d(np.arange(len(encoded)), frames)
@@ -253,13 +254,13 @@ def eval_metaworld(run_dir: str | None, tasks=None, episodes_per_task: int = 10,
     """Closed-loop success of a run's policy (VidMan or BC; in-process, or behind ``server``) on held-out
     configurations; writes OUT (default RUN_DIR/eval)/eval.json."""
     if run_dir is None and (server is None or out is None):
-        raise ValueError("give RUN_DIR, or --server together with --out and --tasks")
+        raise InvalidInput("give RUN_DIR, or --server together with --out and --tasks")
     run = read_run(run_dir) if run_dir else {"data": []}
     data_root = run["data"][0] if run["data"] else None
     collection = json.loads((Path(data_root) / "meta" / "vidman_collection.json").read_text()) if data_root else {}
     if tasks is None:
         if not collection:
-            raise ValueError("--tasks is required when the run's dataset has no Meta-World collection record")
+            raise InvalidInput("--tasks is required when the run's dataset has no Meta-World collection record")
         tasks = ",".join(collection["tasks"])
     if server:
         from vidman.serving.client import make_client

@@ -41,6 +41,7 @@ from torch import nn
 
 from vidman.config import from_dict, to_dict
 from vidman.data.normalize import Normalizer, require_finite
+from vidman.errors import MissingInput
 from vidman.io import atomic_dir, load_safetensors, read_json, read_model_config
 from vidman.models.action_queue import ActionQueue
 from vidman.models.text import InstructionCache
@@ -327,7 +328,7 @@ def model_dir(path: str | Path) -> Path:
     path = Path(path)
     found = path / "model" if (path / "model").is_dir() else path
     if not found.is_dir():
-        raise FileNotFoundError(f"no model directory at {path}/model (nor is {path} one)")
+        raise MissingInput(f"no model directory at {path}/model (nor is {path} one)")
     return found
 
 

@@ -22,6 +22,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
+from vidman.errors import InvalidInput, MissingInput
 from vidman.io import atomic_file, atomic_write_text
 
 ENCODERS = ("minilm", "clip", "t5")
@@ -49,7 +50,7 @@ class TextConfig:
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
-            raise ValueError(f"TextConfig.encoder must be one of {ENCODERS}, got {self.encoder!r}")
+            raise InvalidInput(f"TextConfig.encoder must be one of {ENCODERS}, got {self.encoder!r}")
         if self.max_length is None:
             self.max_length = _DEFAULT_MAX_LENGTH[self.encoder]
         if self.max_length < 1:
@@ -77,7 +78,7 @@ class TextEncoder:
             self.model = cls.from_pretrained(path, **kw).to(cfg.device).eval().requires_grad_(False)
         except (OSError, ValueError) as e:
             hint = "" if cfg.allow_download else " (downloads are off: set allow_download=True or pass a local dir)"
-            raise FileNotFoundError(f"cannot load {cfg.encoder} text encoder from {path!r}{hint}: {e}") from e
+            raise MissingInput(f"cannot load {cfg.encoder} text encoder from {path!r}{hint}: {e}") from e
         self._identity: str | None = None
 
     @property

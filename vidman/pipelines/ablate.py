@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from vidman.config import WindowConfig
+from vidman.errors import InvalidInput, MissingInput
 from vidman.evaluation.runs import eval_metaworld, eval_offline
 from vidman.pipelines.profiles import ABLATE_PROFILES, Profile, ablate_profile  # noqa: F401  (re-exported)
 from vidman.pipelines.quickstart import Phases, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
@@ -55,9 +56,9 @@ class Variant:
 
     def __post_init__(self) -> None:
         if self.kind not in ("two_stage", "stage2_only", "bc"):
-            raise ValueError(f"Variant {self.name!r}: kind must be two_stage|stage2_only|bc, got {self.kind!r}")
+            raise InvalidInput(f"Variant {self.name!r}: kind must be two_stage|stage2_only|bc, got {self.kind!r}")
         if len(self.window) != 3 or min(self.window[0], self.window[2]) < 1 or self.window[1] < 0:
-            raise ValueError(f"Variant {self.name!r}: window must be (m>=1, n>=0, s>=1), got {self.window}")
+            raise InvalidInput(f"Variant {self.name!r}: window must be (m>=1, n>=0, s>=1), got {self.window}")
 
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in [
@@ -117,10 +118,10 @@ def resolve_variants(names: list[str] | str | None) -> list[str]:
         key = n.strip().replace("-", "_")
         key = ALIASES.get(key, key)
         if key not in VARIANTS:
-            raise ValueError(f"unknown ablation variant {n!r}; valid names: {', '.join(valid)}")
+            raise InvalidInput(f"unknown ablation variant {n!r}; valid names: {', '.join(valid)}")
         chosen.add(key)
     if not chosen:
-        raise ValueError(f"no ablation variant given; valid names: {', '.join(valid)}")
+        raise InvalidInput(f"no ablation variant given; valid names: {', '.join(valid)}")
     if "bc" in chosen:
         chosen.add("vidman")  # the BC baseline's wall-clock budget is VidMan's
     return [n for n in VARIANTS if n in chosen]
@@ -168,7 +169,7 @@ def stage2_config(v: Variant, prof: Profile, seed: int) -> Stage2Config | None:
 def _train_seconds(run: Path) -> float:
     path = Path(run) / "train_result.json"
     if not path.exists():
-        raise FileNotFoundError(f"{path}: the run has no train_result.json; did its training finish?")
+        raise MissingInput(f"{path}: the run has no train_result.json; did its training finish?")
     return float(json.loads(path.read_text())["seconds"])
 
 
@@ -224,7 +225,7 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
 
     names = resolve_variants(variants)
     if seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {seeds}")
+        raise InvalidInput(f"--seeds must be >= 1, got {seeds}")
     prof = ablate_profile(budget)
     console = Console()
     out = Path(out)

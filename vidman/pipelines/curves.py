@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vidman.errors import MissingInput
 from vidman.io import save_json
 from vidman.evaluation.runs import eval_metaworld, eval_offline
 from vidman.pipelines.steps import checkpoint_run
@@ -94,7 +95,7 @@ def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: b
         run_dir = Path(run_dir)
         steps = kept_steps(run_dir)
         if not steps:
-            raise FileNotFoundError(f"{run_dir}: no kept checkpoints to draw a curve from")
+            raise MissingInput(f"{run_dir}: no kept checkpoints to draw a curve from")
         steps = sorted(set(steps[every - 1 :: every]) | {steps[-1]})
         if points is not None and len(steps) > points:
             steps = sorted(closed_loop_steps(steps, points - 1))  # the last and N-1 evenly spaced others

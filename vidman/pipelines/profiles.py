@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from vidman.errors import InvalidInput
 from vidman.training.configs import VAETrainConfig
 
 
@@ -60,7 +61,7 @@ PROFILES: dict[str, Profile] = {
 
 def profile(name: str) -> Profile:
     if name not in PROFILES:
-        raise ValueError(f"unknown budget {name!r}; choose one of {sorted(PROFILES)}")
+        raise InvalidInput(f"unknown budget {name!r}; choose one of {sorted(PROFILES)}")
     return PROFILES[name]
 
 
@@ -99,4 +100,4 @@ def ablate_profile(name: str) -> Profile:
         return ABLATE_PROFILES[name]
     if name in PROFILES:
         return PROFILES[name]
-    raise ValueError(f"unknown budget {name!r}; choose one of {sorted(ABLATE_PROFILES) + sorted(PROFILES)}")
+    raise InvalidInput(f"unknown budget {name!r}; choose one of {sorted(ABLATE_PROFILES) + sorted(PROFILES)}")

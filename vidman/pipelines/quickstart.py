@@ -20,6 +20,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from vidman.config import WindowConfig
+from vidman.errors import InvalidInput
 from vidman.io import atomic_write_text
 from vidman.pipelines.profiles import MT10_EXTRA, PROFILES, Profile, profile  # noqa: F401  (re-exported)
 from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
@@ -60,7 +61,7 @@ def write_profile(out: Path, budget: str, prof: Profile) -> None:
         before = json.loads(path.read_text())
         changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
         if changed:
-            raise ValueError(f"{out} holds a run with other settings ({path}): "
+            raise InvalidInput(f"{out} holds a run with other settings ({path}): "
                              + ", ".join(f"{k}={before.get(k)!r} there, {now.get(k)!r} now" for k in changed)
                              + "; use a new --out directory (or delete that one)")
     atomic_write_text(path, json.dumps(now, indent=2))

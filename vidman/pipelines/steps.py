@@ -10,6 +10,7 @@ import torch
 
 from vidman.data.frames import resize_frames
 from vidman.data.lerobot import LeRobotMeta, iter_frames
+from vidman.errors import InvalidInput, MissingInput
 from vidman.evaluation.runs import read_run
 from vidman.io import save_json
 from vidman.training.configs import VAETrainConfig
@@ -29,7 +30,7 @@ def checkpoint_run(run_dir: str | Path, step: int) -> Path:
     ckpt = run_dir / "checkpoints" / f"step-{int(step):07d}"
     if not (ckpt / "state.json").exists():
         kept = [int(c.name.split("-")[1]) for c in checkpoints(run_dir)]
-        raise FileNotFoundError(f"{ckpt}: no such checkpoint; kept steps: {kept or 'none'} "
+        raise MissingInput(f"{ckpt}: no such checkpoint; kept steps: {kept or 'none'} "
                                 "(train with --keep-checkpoints N to keep more)")
     out = run_dir / "curve" / ckpt.name
     if (out / "model" / "model.safetensors").exists():
@@ -42,7 +43,7 @@ def checkpoint_run(run_dir: str | Path, step: int) -> Path:
     prefix = next((p for p in ("", "net.") if all(p + k in weights for k in export)), None)
     if prefix is None:
         missing = sorted(k for k in export if k not in weights and "net." + k not in weights)[:5]
-        raise ValueError(f"{ckpt}: its weights do not match the export in {run_dir / 'model'} (missing {missing})")
+        raise InvalidInput(f"{ckpt}: its weights do not match the export in {run_dir / 'model'} (missing {missing})")
     out.mkdir(parents=True, exist_ok=True)
     with atomic_dir(out / "model") as tmp:
         for f in (run_dir / "model").iterdir():
@@ -71,7 +72,7 @@ def train_vae_on_dataset(data: str, out: str, cfg: VAETrainConfig | None = None,
     meta = LeRobotMeta.load(data)
     keys = [meta.camera_key(c) for c in cfg.cameras] if cfg.cameras else meta.rgb_camera_keys
     if not keys:
-        raise ValueError(f"{data}: no camera features (video or image) to train a VAE on")
+        raise InvalidInput(f"{data}: no camera features (video or image) to train a VAE on")
     frames = []
     rng = np.random.default_rng(cfg.seed)
     for key in keys:

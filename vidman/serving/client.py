@@ -15,12 +15,14 @@ import numpy as np
 import websockets
 from websockets.sync.client import ClientConnection, connect
 
+from vidman.errors import UserError
 from vidman.models.action_queue import ActionQueue
 from vidman.serving.protocol import Packer, unpackb
 
 
-class ServerError(RuntimeError):
-    """The server refused a request (its text frame is the message) or went away."""
+class ServerError(UserError, RuntimeError):
+    """The server refused a request (its text frame is the message) or went away (a user error to the CLI:
+    a wrong address or API key, a server that is down)."""
 
 
 class RemoteHistory:

@@ -45,6 +45,7 @@ from websockets.asyncio.server import Request, Response, ServerConnection
 from websockets.asyncio.server import serve as ws_serve
 
 import vidman
+from vidman.errors import InvalidInput
 from vidman.serving.protocol import (
     CONTROL_KEYS,
     ObservationError,
@@ -81,27 +82,27 @@ class ServerConfig:
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
-            raise ValueError(f"ServerConfig.port must be in [0, 65535], got {self.port}")
+            raise InvalidInput(f"ServerConfig.port must be in [0, 65535], got {self.port}")
         if self.max_message_bytes < 1:
-            raise ValueError(f"ServerConfig.max_message_bytes must be >= 1, got {self.max_message_bytes}")
+            raise InvalidInput(f"ServerConfig.max_message_bytes must be >= 1, got {self.max_message_bytes}")
         if self.hard_limit_factor < 1:
-            raise ValueError(f"ServerConfig.hard_limit_factor must be >= 1, got {self.hard_limit_factor}")
+            raise InvalidInput(f"ServerConfig.hard_limit_factor must be >= 1, got {self.hard_limit_factor}")
         if self.max_batch < 1:
-            raise ValueError(f"ServerConfig.max_batch must be >= 1, got {self.max_batch}")
+            raise InvalidInput(f"ServerConfig.max_batch must be >= 1, got {self.max_batch}")
         if self.drain_timeout_s < 0:
-            raise ValueError(f"ServerConfig.drain_timeout_s must be >= 0, got {self.drain_timeout_s}")
+            raise InvalidInput(f"ServerConfig.drain_timeout_s must be >= 0, got {self.drain_timeout_s}")
         if self.api_key is not None and not self.api_key:
-            raise ValueError("ServerConfig.api_key must be a non-empty string or None, got ''")
+            raise InvalidInput("ServerConfig.api_key must be a non-empty string or None, got ''")
         if self.n_action_steps is not None and self.n_action_steps < 1:
-            raise ValueError(f"ServerConfig.n_action_steps must be >= 1, got {self.n_action_steps}")
+            raise InvalidInput(f"ServerConfig.n_action_steps must be >= 1, got {self.n_action_steps}")
         if not is_loopback(self.host) and self.api_key is None and not self.insecure:
-            raise ValueError(f"refusing to serve on {self.host!r}, which other machines can reach, without an API key: "
+            raise InvalidInput(f"refusing to serve on {self.host!r}, which other machines can reach, without an API key: "
                              "pass --api-key KEY (or set VIDMAN_API_KEY, which keeps the key out of `ps`), or --insecure "
                              "to let anyone on the network drive the robot")
         if not self.state_range >= 0:
-            raise ValueError(f"ServerConfig.state_range must be >= 0, got {self.state_range}")
+            raise InvalidInput(f"ServerConfig.state_range must be >= 0, got {self.state_range}")
         if self.out_of_range not in ("warn", "error"):
-            raise ValueError(f"ServerConfig.out_of_range must be 'warn' or 'error', got {self.out_of_range!r}")
+            raise InvalidInput(f"ServerConfig.out_of_range must be 'warn' or 'error', got {self.out_of_range!r}")
 
 
 def is_loopback(host: str) -> bool:

@@ -22,6 +22,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede th
 
 import numpy as np
 
+from vidman.errors import InvalidInput
+
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 # MuJoCo renders these with the world upside down; img[::-1, ::-1] makes the table sit at the bottom.
 ROTATED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
@@ -124,15 +126,15 @@ def resolve_tasks(spec: str | list[str]) -> list[str]:
     else:
         names = list(spec)
     if not names:
-        raise ValueError(f"no Meta-World task in {spec!r}")
+        raise InvalidInput(f"no Meta-World task in {spec!r}")
     for name in names:
         if name not in INSTRUCTIONS:
             close = difflib.get_close_matches(name, MT50, n=3, cutoff=0.5)
             if not close and f"{name}-v3" in INSTRUCTIONS:
                 close = [f"{name}-v3"]
-            raise ValueError(f"unknown Meta-World task {name!r}; close matches: {close or 'none'}")
+            raise InvalidInput(f"unknown Meta-World task {name!r}; close matches: {close or 'none'}")
     if len(set(names)) != len(names):
-        raise ValueError(f"duplicate task in {names}")
+        raise InvalidInput(f"duplicate task in {names}")
     return names
 
 
@@ -190,11 +192,11 @@ class MetaWorldEnv:
         """Raise ValueError naming an unknown camera, an odd/small image size or a bad horizon."""
         bad = [c for c in cameras if c not in CAMERAS]
         if bad or not cameras or isinstance(cameras, str):
-            raise ValueError(f"unknown camera(s) {bad or cameras!r}; Meta-World cameras: {list(CAMERAS)}")
+            raise InvalidInput(f"unknown camera(s) {bad or cameras!r}; Meta-World cameras: {list(CAMERAS)}")
         if size < 8 or size % 2:
-            raise ValueError(f"image size must be even and >= 8 (H.264 yuv420p), got {size}")
+            raise InvalidInput(f"image size must be even and >= 8 (H.264 yuv420p), got {size}")
         if not 1 <= max_steps <= 500:
-            raise ValueError(f"max_steps must be in [1, 500] (Meta-World's horizon), got {max_steps}")
+            raise InvalidInput(f"max_steps must be in [1, 500] (Meta-World's horizon), got {max_steps}")
 
     # ---------------------------------------------------------------- construction
     def _make(self, config_seed: int):

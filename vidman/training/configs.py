@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 from vidman.config import WindowConfig
+from vidman.errors import InvalidInput
 from vidman.training.presets import run_preset
 
 
@@ -22,7 +23,7 @@ def _check_positive(cfg, names) -> None:
     for name in names:
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name} must be a positive integer (or unset for the preset's), got {v!r}")
+            raise InvalidInput(f"{name} must be a positive integer (or unset for the preset's), got {v!r}")
 
 
 class _Resolvable:
@@ -64,7 +65,7 @@ class VAETrainConfig(_Resolvable):
     def __post_init__(self) -> None:
         _check_positive(self, ("image_size", "steps", "batch_size", "latent_channels", "max_frames"))
         if not self.lr > 0:
-            raise ValueError(f"VAETrainConfig.lr must be > 0, got {self.lr!r}")
+            raise InvalidInput(f"VAETrainConfig.lr must be > 0, got {self.lr!r}")
         if self.block_out_channels is not None:
             self.block_out_channels = tuple(self.block_out_channels)
         if self.cameras is not None:
@@ -100,7 +101,7 @@ class Stage1Config(_Resolvable):
     def __post_init__(self) -> None:
         _check_positive(self, ("steps", "batch_size", "grad_accum", "ckpt_every"))
         if not isinstance(self.window, WindowConfig):
-            raise ValueError(f"Stage1Config.window must be a WindowConfig, got {self.window!r}")
+            raise InvalidInput(f"Stage1Config.window must be a WindowConfig, got {self.window!r}")
 
 
 WINDOW_FIELDS = ("history", "future", "interval", "chunk", "cameras", "wrist_cameras")
@@ -167,7 +168,7 @@ class Stage2Config(_Resolvable):
         if from_stage1:
             differ = {k: (given[k], getattr(base, k)) for k in STAGE1_WINDOW if k in given and given[k] != getattr(base, k)}
             if differ:
-                raise ValueError("the stage-2 window must keep stage 1's m, n, s and cameras; "
+                raise InvalidInput("the stage-2 window must keep stage 1's m, n, s and cameras; "
                                  + ", ".join(f"{k}={v!r} here, {b!r} in stage 1" for k, (v, b) in differ.items())
                                  + f" (stage 1: {base})")
         return dataclasses.replace(base, **given)

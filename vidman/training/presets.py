@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from vidman.errors import InvalidInput
+
 
 @dataclass
 class RunPreset:
@@ -60,5 +62,5 @@ PRESETS: dict[str, RunPreset] = {
 
 def run_preset(name: str) -> RunPreset:
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+        raise InvalidInput(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]

@@ -18,6 +18,7 @@ from vidman.config import WindowConfig, to_dict
 from vidman.data.latents import encode_datasets, split_episodes
 from vidman.data.normalize import Normalizer, action_stats, per_dataset_stats
 from vidman.data.windows import WindowSource
+from vidman.errors import InvalidInput
 from vidman.io import load_safetensors, save_json
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor, load_world_model, save_world_model
@@ -66,7 +67,7 @@ def _patch_for(preset, h: int, w: int) -> tuple[int, int, int]:
         return STDIT_PRESETS[preset.stdit].patch_size
     g = preset.token_grid
     if h % g or w % g:
-        raise ValueError(f"the VAE's {h}x{w} latents do not divide into the preset's {g}x{g} token grid "
+        raise InvalidInput(f"the VAE's {h}x{w} latents do not divide into the preset's {g}x{g} token grid "
                          f"(RunPreset.token_grid); use a VAE whose latent side is a multiple of {g}")
     return (1, h // g, w // g)
 
@@ -159,7 +160,7 @@ def _residual_scale(wcfg: WorldModelConfig, source, seed: int, windows: int = 51
     keep = ~batch["video_is_pad"][:, fut]  # (B, T_future): padded frames repeat the episode's last frame
     std = res.permute(0, 2, 1, 3, 4)[keep].std().item() if keep.any() else 0.0
     if not std > 0:
-        raise ValueError("residual diffusion: the training windows' future frames never differ from the last history "
+        raise InvalidInput("residual diffusion: the training windows' future frames never differ from the last history "
                          "frame (static video?); train without --residual")
     return 1.0 / std
 
@@ -219,7 +220,7 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
         wcfg = dataclasses.replace(world.cfg, window=window, stdit=dataclasses.replace(world.cfg.stdit, dropout=p.dropout))
     else:
         if not vae:
-            raise ValueError("finetune without --init (no video pretraining) needs --vae")
+            raise InvalidInput("finetune without --init (no video pretraining) needs --vae")
         tokenizer = FrameTokenizer.from_pretrained(vae)
         text, text_cfg = _text_encoder(p.text_encoder, cfg.text_encoder_path)
         window = cfg.window_on(WindowConfig(), from_stage1=False)

@@ -45,6 +45,7 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
+from vidman.errors import InvalidInput
 from vidman.io import atomic_dir, load_safetensors, read_json
 
 
@@ -72,14 +73,14 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.schedule not in ("constant", "inverse_sqrt", "cosine"):
-            raise ValueError(f"TrainConfig.schedule must be constant|inverse_sqrt|cosine, got {self.schedule!r}")
+            raise InvalidInput(f"TrainConfig.schedule must be constant|inverse_sqrt|cosine, got {self.schedule!r}")
         if self.mixed_precision not in ("auto", "no", "bf16"):
-            raise ValueError(f"TrainConfig.mixed_precision must be auto|no|bf16, got {self.mixed_precision!r}")
+            raise InvalidInput(f"TrainConfig.mixed_precision must be auto|no|bf16, got {self.mixed_precision!r}")
         for name in ("steps", "batch_size", "grad_accum", "log_every", "ckpt_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise InvalidInput(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.batch_size % self.grad_accum:
-            raise ValueError(f"TrainConfig.batch_size {self.batch_size} is not a multiple of grad_accum {self.grad_accum}")
+            raise InvalidInput(f"TrainConfig.batch_size {self.batch_size} is not a multiple of grad_accum {self.grad_accum}")
         self.betas = tuple(self.betas)
 
 
@@ -88,7 +89,7 @@ def positive_or(value: int | None, default: int, name: str) -> int:
     if value is None:
         return default
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer (or unset for the preset's), got {value!r}")
+        raise InvalidInput(f"{name} must be a positive integer (or unset for the preset's), got {value!r}")
     return int(value)
 
 
@@ -128,7 +129,7 @@ def step_indices(n: int, batch_size: int, seed: int, step: int, micro: int = 0, 
     ``weights`` (n,) probabilities: the global batch is a weighted draw, cut into the same shards."""
     shards = processes * grad_accum
     if batch_size % shards:
-        raise ValueError(f"batch_size {batch_size} (the global batch) does not split into {processes} processes x "
+        raise InvalidInput(f"batch_size {batch_size} (the global batch) does not split into {processes} processes x "
                          f"{grad_accum} micro-batches; pick a multiple of {shards}")
     rng = np.random.default_rng([seed, step, 0, 0])
     everything = rng.integers(0, n, size=batch_size) if weights is None else rng.choice(n, size=batch_size, p=weights)
@@ -418,17 +419,17 @@ def load_checkpoint(ckpt: Path) -> dict:
     ckpt = Path(ckpt)
     state = read_json(ckpt / "state.json")
     if not isinstance(state.get("step"), int):
-        raise ValueError(f"{ckpt / 'state.json'}: no integer 'step'")
+        raise InvalidInput(f"{ckpt / 'state.json'}: no integer 'step'")
     if not (ckpt / "optimizer.safetensors").exists():
         why = (" (it has an optimizer.pt pickle from an older vidman, which is never loaded: unpickling a file can "
                "run code)") if (ckpt / "optimizer.pt").exists() else ""
-        raise ValueError(f"{ckpt}: no optimizer.safetensors{why}")
+        raise InvalidInput(f"{ckpt}: no optimizer.safetensors{why}")
     structure = read_json(ckpt / "optimizer.json")
     try:
         trainer_state = _join(structure, load_safetensors(ckpt / "optimizer.safetensors"))
         trainer_state["optimizer"], trainer_state["scheduler"], trainer_state["rng"]
     except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise ValueError(f"{ckpt / 'optimizer.json'} does not match {ckpt / 'optimizer.safetensors'} "
+        raise InvalidInput(f"{ckpt / 'optimizer.json'} does not match {ckpt / 'optimizer.safetensors'} "
                          f"({type(e).__name__}: {e})") from None
     ema = load_safetensors(ckpt / "ema.safetensors") if (ckpt / "ema.safetensors").exists() else None
     return {"state": state, "model": load_safetensors(ckpt / "model.safetensors"), "ema": ema, **trainer_state}
@@ -451,7 +452,7 @@ def resume_checkpoint(run_dir: Path) -> tuple[Path | None, dict | None]:
             print(f"resuming from {ckpt}, the newest checkpoint that loads", file=sys.stderr)
         return ckpt, loaded
     if failures:
-        raise ValueError(f"no checkpoint under {Path(run_dir) / 'checkpoints'} loads: " + "; ".join(failures)
+        raise InvalidInput(f"no checkpoint under {Path(run_dir) / 'checkpoints'} loads: " + "; ".join(failures)
                          + ". Delete them to start this run over, or use a new --out directory")
     return None, None
 
@@ -506,7 +507,7 @@ def refuse_other_settings(run_dir: Path, record: dict, ignore: tuple[str, ...] =
         taken = read_json(ckpt / "state.json").get("step", 0) if ckpt else 0
         lines += schedule_conflicts(train_before, TrainConfig(**train_now), taken)
     if lines:
-        raise ValueError(f"{run_dir} holds a run with other settings ({path}): " + "; ".join(lines)
+        raise InvalidInput(f"{run_dir} holds a run with other settings ({path}): " + "; ".join(lines)
                          + "; use a new --out directory (or delete that one)")
 
 
@@ -571,7 +572,7 @@ def train(
         start = loaded["state"]["step"]
         conflicts = schedule_conflicts(loaded["state"].get("config", {}), cfg, start)
         if conflicts:
-            raise ValueError(f"{ckpt} was trained with other settings: " + "; ".join(conflicts)
+            raise InvalidInput(f"{ckpt} was trained with other settings: " + "; ".join(conflicts)
                              + "; use a new --out directory (or delete that one)")
         if acc.is_main_process:
             for why in _not_bit_identical(loaded["state"], processes, mp, cfg.mixed_precision, fsdp):

@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from vidman.errors import InvalidInput
 from vidman.io import atomic_file, atomic_write_text
 
 
@@ -45,8 +46,9 @@ DEFAULT_FEATURES = {
 VISUAL_DTYPES = ("video", "image")
 
 
-class DatasetError(ValueError):
-    """A dataset on disk (or a request to it) is invalid; the message names the file, key or value."""
+class DatasetError(InvalidInput):
+    """A dataset on disk (or a request to it) is invalid; the message names the file, key or value (a
+    ValueError, and a user error to the CLI)."""
 
 
 def _atomic_write_json(path: Path, obj: Any) -> None:
