@@ -1,6 +1,114 @@
+"""The ``vidman`` command line: the README's examples parse to the intended configs, every option
+has help, bad values fail with one clear line, and only user errors are turned into that line."""
+import argparse
+import re
+import shlex
+from pathlib import Path
+
 import pytest
 
-from vidman.cli import build_parser
+from vidman import cli
+from vidman.cli import build_parser, config_of
+from vidman.errors import InvalidInput
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def readme_commands() -> list[str]:
+    """The `vidman ...` lines of the README's ```bash blocks, comments dropped."""
+    blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), re.S)
+    return [line.split("  #")[0].strip() for b in blocks for line in b.splitlines() if line.startswith("vidman ")]
+
+
+# What each README example means: its handler and the settings it resolves to (the rest are defaults).
+README_EXPECTED = {
+    "vidman train-vae --data Q/data/target --out vae4k --steps 4000":
+        ("_cmd_train_vae", {"steps": 4000, "batch_size": 16, "lr": 2e-3, "image_size": 64}),
+    "vidman pretrain --data Q/data/target Q/data/pretrain --vae vae4k --preset tiny --steps 1000 --out s1":
+        ("_cmd_pretrain", {"preset": "tiny", "steps": 1000, "batch_size": 32, "lr": 3e-4, "prediction_type": "v_prediction",
+                           "residual": True, "window": {"history": 2, "future": 2, "interval": 3, "cameras": ("corner",)}}),
+    "vidman predict-video s1 --data Q/data/target --samples 24 --steps 1 --out s1/video_pred_mean":
+        ("_cmd_predict_video", {"samples": 24, "steps": 1, "out": "s1/video_pred_mean"}),
+    "vidman predict-video s1 --data Q/data/target --samples 24 --steps 50":
+        ("_cmd_predict_video", {"samples": 24, "steps": 50, "out": None}),
+    "vidman dataset info DS": ("_cmd_dataset_info", {"root": "DS"}),
+    "vidman train-vae --data DS": ("_cmd_train_vae", {"steps": 2000, "cameras": None, "out": None}),
+    "vidman pretrain --data DS --out s1 --cameras image --interval 2":
+        ("_cmd_pretrain", {"steps": 1500, "window": {"history": 2, "interval": 2, "cameras": ("image",), "chunk": 10}}),
+    "vidman finetune --data DS --out s2 --init s1 --wrist-cameras wrist --chunk 4":
+        ("_cmd_finetune", {"steps": 1500, "lr": 3e-4, "schedule": "constant", "gate_init": 6.0, "chunk": 4,
+                           "wrist_cameras": ("wrist",), "history": None, "interval": None, "cameras": None, "init": "s1"}),
+    "vidman eval offline s2": ("_cmd_eval_offline", {"run_dir": "s2", "seed": 0}),
+    "vidman serve s2": ("_cmd_serve", {"run_dir": "s2", "host": "127.0.0.1", "port": 8000}),
+}
+
+
+def test_the_readme_has_the_examples_this_test_knows():
+    assert readme_commands() == list(README_EXPECTED), "a README example changed: say here what it should resolve to"
+
+
+@pytest.mark.parametrize("line", list(README_EXPECTED))
+def test_each_readme_example_parses_to_its_handler_and_settings(line):
+    func, want = README_EXPECTED[line]
+    a = build_parser().parse_args(shlex.split(line)[1:])
+    assert a.func is getattr(cli, func)
+    cfg = config_of(a) if a.cmd in ("pretrain", "finetune", "train-vae") else None
+    for key, value in want.items():
+        if key == "window":
+            assert {k: getattr(cfg.window, k) for k in value} == value
+        else:
+            got = getattr(cfg, key) if cfg is not None and hasattr(cfg, key) else getattr(a, key)
+            assert got == value, (key, got)
+
+
+def _subparsers(p: argparse.ArgumentParser, path=()):
+    subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield path, p
+    for s in subs:
+        for name, child in s.choices.items():
+            yield from _subparsers(child, (*path, name))
+
+
+SUBCOMMANDS = [path for path, _ in _subparsers(build_parser())]
+
+
+def test_every_subcommand_is_listed_and_dispatches():
+    assert {" ".join(p) for p in SUBCOMMANDS} == {
+        "quickstart", "ablate", "dataset info", "collect metaworld", "train-vae", "pretrain", "finetune", "predict-video",
+        "eval metaworld", "eval offline", "curves", "report", "serve"}
+    for path, p in _subparsers(build_parser()):
+        assert callable(p.get_default("func")), path
+
+
+@pytest.mark.parametrize("path", SUBCOMMANDS, ids=" ".join)
+def test_help_of_every_subcommand_explains_every_option_and_shows_defaults(path, capsys):
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args([*path, "--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    p = dict(_subparsers(build_parser()))[path]
+    for action in p._actions:
+        if action.help == argparse.SUPPRESS or isinstance(action, argparse._HelpAction):
+            continue
+        assert action.help, f"vidman {' '.join(path)}: {action.option_strings or action.dest} has no help"
+        name = action.option_strings[0] if action.option_strings else action.dest
+        assert name in text
+        shown = p.formatter_class(prog="vidman")._get_help_string(action)
+        if action.option_strings and action.default not in (None, False):
+            assert "default" in shown, f"vidman {' '.join(path)} {name}: the default ({action.default!r}) is not shown"
+        if action.default is None and action.option_strings:  # what "not given" means is said in words
+            assert "default" in shown or "required" in shown or action.required, f"vidman {' '.join(path)} {name}"
+
+
+def test_preset_and_budget_take_only_known_names(capsys):
+    for argv, needle in ((["pretrain", "--data", "d", "--out", "o", "--preset", "huge"], "invalid choice: 'huge'"),
+                         (["quickstart", "--budget", "ablate"], "invalid choice: 'ablate'"),
+                         (["ablate", "--budget", "nope"], "invalid choice: 'nope'")):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(argv)
+        assert needle in capsys.readouterr().err
+    assert build_parser().parse_args(["ablate", "--budget", "quick"]).budget == "quick"  # the quickstart's are accepted
 
 
 @pytest.mark.parametrize("cmd", ["pretrain", "finetune"])
@@ -11,3 +119,63 @@ def test_zero_and_negative_counts_are_errors_and_unset_is_none(cmd, flag, value,
     assert f"argument {flag}: must be a positive integer" in capsys.readouterr().err
     a = build_parser().parse_args([cmd, "--data", "d", "--out", "o"])
     assert a.steps is None and a.batch_size is None
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train-vae", "--data", "d", "--block-out", "8,x"], "expected comma-separated channel widths such as 8,16,32,64, got '8,x'"),
+    (["train-vae", "--data", "d", "--lr", "fast"], "argument --lr: invalid float value: 'fast'"),
+    (["finetune", "--data", "d", "--out", "o", "--variant", "big"], "argument --variant: invalid choice: 'big'"),
+    (["eval", "metaworld", "--episodes-per-task", "0"], "argument --episodes-per-task: must be a positive integer"),
+])
+def test_bad_values_are_one_clear_line_from_the_parser(argv, needle, capsys):
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args(argv)
+    assert e.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_training_settings_resolve_once_with_the_presets_values():
+    a = build_parser().parse_args(["finetune", "--data", "d", "--out", "o", "--preset", "paper", "--gate-init", "0"])
+    cfg = config_of(a)
+    assert (cfg.steps, cfg.lr, cfg.schedule, cfg.warmup_steps, cfg.warmup, cfg.gate_init) == (300_000, 1e-4, "inverse_sqrt", 1000, 1000, 0.0)
+    cfg = config_of(build_parser().parse_args(["pretrain", "--data", "d", "--out", "o", "--preset", "paper", "--residual"]))
+    assert (cfg.prediction_type, cfg.residual, cfg.lr, cfg.batch_size) == ("epsilon", True, 2e-5, 384)
+    with pytest.raises(TypeError, match="Stage2Config has no setting"):
+        cli.Stage2Config.resolve("tiny", stepz=3)
+
+
+def test_the_frame_size_is_image_size_everywhere_and_size_still_works(capsys):
+    ap = build_parser()
+    assert ap.parse_args(["collect", "metaworld", "--out", "o", "--image-size", "64"]).image_size == 64
+    assert ap.parse_args(["collect", "metaworld", "--out", "o"]).image_size == 128
+    assert ap.parse_args(["collect", "metaworld", "--out", "o", "--size", "32"]).image_size == 32
+    assert "--size is deprecated; use --image-size" in capsys.readouterr().err
+    assert ap.parse_args(["train-vae", "--data", "d", "--image-size", "32"]).image_size == 32
+    with pytest.raises(SystemExit):
+        ap.parse_args(["collect", "metaworld", "--help"])
+    assert "--size" not in capsys.readouterr().out.replace("--image-size", "")  # hidden
+
+
+def test_main_turns_user_errors_into_one_line_and_keeps_the_traceback_of_bugs(monkeypatch, tmp_path, capsys):
+    from vidman.evaluation import report
+
+    assert cli.main(["pretrain", "--data", f"{tmp_path}:0.5", str(tmp_path), "--out", "o"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --data: give a weight to every dataset or to none") and len(err.splitlines()) == 2
+    assert cli.main(["report", str(tmp_path / "nope")]) == 2
+    assert "run directory not found" in capsys.readouterr().err
+
+    def bug(*a, **k):
+        raise KeyError("a library bug")
+
+    monkeypatch.setattr(report, "build_report", bug)
+    with pytest.raises(KeyError, match="a library bug"):
+        cli.main(["report", str(tmp_path)])
+
+    def user(*a, **k):
+        raise InvalidInput("bad.json: no 'tasks'")
+
+    monkeypatch.setattr(report, "build_report", user)
+    assert cli.main(["report", str(tmp_path)]) == 2
+    monkeypatch.setenv("VIDMAN_DEBUG", "1")
+    with pytest.raises(InvalidInput):
+        cli.main(["report", str(tmp_path)])

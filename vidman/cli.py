@@ -1,16 +1,27 @@
 """The ``vidman`` command: argument parsing only; every subcommand calls one library function.
 
 argparse rather than a typed-config CLI library: the subcommands are few and flat, and the
-library-side functions carry the typed configs.
+library-side functions carry the typed configs (``training.configs``). Each subcommand's parser
+names its handler with ``set_defaults(func=...)``; a training handler builds its config with
+``config_of`` (the config's ``resolve``: an unset flag takes the preset's value) and calls the stage.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 from pathlib import Path
+
+from vidman.config import WindowConfig
+from vidman.errors import InvalidInput, MissingInput, UserError
+from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES
+from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
+from vidman.training.presets import PRESETS
+
+API_KEY_ENV = "VIDMAN_API_KEY"
 
 
 def _csv(s: str) -> tuple[str, ...]:
@@ -48,56 +59,14 @@ def _ints(s: str) -> list[int]:
     return out
 
 
-def _window_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("window (m history, n future frames every s steps, h-step chunk)")
-    g.add_argument("--history", type=int, default=None, help="m history frames (default 2)")
-    g.add_argument("--future", type=int, default=None, help="n future frames (default 2)")
-    g.add_argument("--interval", type=int, default=None, help="s frame interval, in frames of the dataset (default 3)")
-    g.add_argument("--chunk", type=int, default=None, help="h action-chunk length (default 10)")
-    g.add_argument("--cameras", type=_csv, default=None,
-                   help="cameras the video model sees, comma list of full keys or short names (default corner; "
-                        "`vidman dataset info DATA` lists them)")
-
-
-def _window(a, keys=("history", "future", "interval", "chunk", "cameras")) -> "object | None":
-    from vidman.config import WindowConfig
-
-    given = {k: getattr(a, k) for k in keys if getattr(a, k, None) is not None}
-    return WindowConfig(**given) if given else None
-
-
-def _train_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="tiny", help="tiny | small | paper (default tiny)")
-    p.add_argument("--steps", type=_positive, default=None, help="optimizer steps (overrides the preset)")
-    p.add_argument("--batch-size", type=_positive, default=None, help="global batch of an optimizer step, split over the processes (overrides the preset)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ckpt-every", type=_positive, default=500, help="steps between checkpoints")
-    p.add_argument("--text-encoder-path", default=None, help="local path / hub id of a CLIP or T5 text encoder")
-    p.add_argument("--val-every", type=int, default=5, help="hold out every k-th episode per task (0: none)")
-    p.add_argument("--latent-dtype", default="float32", choices=["float32", "float16"],
-                   help="latent cache on disk (float16 halves it; batches are float32 either way)")
-    p.add_argument("--grad-accum", type=_positive, default=None,
-                   help="micro-batches per step: each process runs batch-size / (processes x grad-accum) at once")
-    p.add_argument("--compile", action="store_true", help="train under torch.compile")
-    p.add_argument("--fsdp", action="store_true",
-                   help="multi-process runs: shard weights, gradients, optimizer state and EMA over the processes "
-                        "(FSDP2, one unit per STDiT block) instead of copying them; checkpoints are unchanged")
-    _config_arg(p)
-
-
 def _vae_home(spec: str, root: str) -> Path:
     """Where train-vae puts a dataset's VAE by default: DATA/vae, or for a hub id (whose snapshot
     huggingface_hub owns) $VIDMAN_CACHE/vae/<org>--<name>."""
     if Path(spec).exists():
         return Path(root) / "vae"
     from vidman.data.latents import cache_root
+
     return cache_root() / "vae" / spec.split("@")[0].replace("/", "--")
-
-
-def _config_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None,
-                   help="JSON file of this command's option defaults, or a name under configs/ (e.g. paper/stage1); "
-                        "flags given on the command line win")
 
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"  # in a source checkout
@@ -110,10 +79,10 @@ def load_config(name_or_path: str) -> dict:
         path = CONFIG_DIR / (name_or_path if name_or_path.endswith(".json") else f"{name_or_path}.json")
     if not path.exists():
         names = sorted(str(q.relative_to(CONFIG_DIR).with_suffix("")) for q in CONFIG_DIR.rglob("*.json")) if CONFIG_DIR.is_dir() else []
-        raise FileNotFoundError(f"--config {name_or_path}: no such file, nor a config name (known: {names})")
+        raise MissingInput(f"--config {name_or_path}: no such file, nor a config name (known: {names})")
     cfg = json.loads(path.read_text())
     if not isinstance(cfg, dict) or not isinstance(cfg.get("args"), dict):
-        raise ValueError(f"{path}: a config is a JSON object with an \"args\" object of option names and values")
+        raise InvalidInput(f"{path}: a config is a JSON object with an \"args\" object of option names and values")
     return {k.replace("-", "_"): v for k, v in cfg["args"].items()}
 
 
@@ -138,194 +107,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     known = {x.dest for x in sub._actions} - {"help", "config"}
     unknown = sorted(set(cfg) - known)
     if unknown:
-        raise ValueError(f"--config {a.config}: unknown option(s) {unknown} for `vidman {a.cmd}`")
+        raise InvalidInput(f"--config {a.config}: unknown option(s) {unknown} for `vidman {a.cmd}`")
     sub.set_defaults(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
     return ap.parse_args(argv)
-
-
-def _default_vae(a) -> str:
-    if a.vae:
-        return a.vae
-    guess = _vae_home(a.data_specs[0], a.data[0])
-    if not (guess / "vidman_vae.json").exists() and not (guess / "config.json").exists():
-        sys.exit(f"error: no VAE at {guess}. Run `vidman train-vae --data {a.data[0]}` first, or pass --vae DIR "
-                 "(a vidman VAE dir or a diffusers AutoencoderKL dir such as sd-vae-ft-ema).")
-    return str(guess)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="vidman", description="VidMan: robot policies from video diffusion models")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-
-    p = sub.add_parser("quickstart", help="collect -> VAE -> stage 1 -> stage 2 -> eval -> report, on a CPU")
-    p.add_argument("--out", default="vidman_quickstart", help="output directory (re-run to resume)")
-    p.add_argument("--budget", default="quick", help="profile: smoke | quick (default, ~30 min CPU) | full | gpu")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--baseline", action="store_true",
-                   help="also train and evaluate the no-video-pretraining variant for the same total steps")
-
-    p = sub.add_parser("ablate", help="the paper's ablation table at a small budget")
-    p.add_argument("--out", default="vidman_ablate")
-    p.add_argument("--budget", default="ablate", help="profile (default ablate)")
-    p.add_argument("--variants", type=_csv, default=None, help="comma list of variant names (default: all)")
-    p.add_argument("--seeds", type=int, default=1, help="repeat each variant with this many seeds")
-    p.add_argument("--first-seed", type=int, default=0,
-                   help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
-    p.add_argument("--workers", type=int, default=2)
-
-    ds = sub.add_parser("dataset", help="dataset tools").add_subparsers(dest="dcmd", required=True)
-    p = ds.add_parser("info", help="print episodes, frames, fps, features, tasks and stats")
-    p.add_argument("root")
-
-    col = sub.add_parser("collect", help="collect scripted-expert demonstrations").add_subparsers(dest="ccmd", required=True)
-    p = col.add_parser("metaworld", help="Meta-World scripted experts -> LeRobot v3.0 dataset")
-    p.add_argument("--tasks", default="mt10", help="mt10 | mt50 | comma list of task names")
-    p.add_argument("--episodes-per-task", type=int, default=25)
-    p.add_argument("--cameras", type=_csv, default=("corner", "gripperPOV"))
-    p.add_argument("--size", type=int, default=128)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--max-steps", type=int, default=500)
-
-    p = sub.add_parser("train-vae", help="train a small AutoencoderKL on a dataset's frames")
-    p.add_argument("--data", required=True)
-    p.add_argument("--out", default=None, help="default: DATA/vae")
-    p.add_argument("--cameras", type=_csv, default=None, help="cameras whose frames to train on (default all)")
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--steps", type=_positive, default=2000,
-                   help="held-out PSNR on the quickstart's 64 px frames: 26.4 dB after 800, 29.2 after 2000, 30.8 after 4000")
-    p.add_argument("--batch-size", type=_positive, default=16)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--latent-channels", type=int, default=4, help="latent channels (more keep the same 8x8 grid)")
-    p.add_argument("--block-out", type=_widths, default=None,
-                   help="encoder widths, e.g. 8,16,32,64 (the default; n widths = 2^(n-1) downsampling); "
-                        "8,16,32 gives 4x, 16x16 latents at 64 px, and stage 1 then uses patch 4 to keep the "
-                        "preset's token grid")
-
-    data_help = ("datasets: local dirs or hub ids (org/name[@revision]), each optionally :WEIGHT, e.g. "
-                 "A:0.6 B:0.4 (the probability of drawing each dataset; default: frames uniformly); or one "
-                 'mixture file MIX.json: {"datasets": [{"data": A, "weight": 0.6, "cameras": {"primary": KEY}}]}')
-    p = sub.add_parser("pretrain", help="stage 1: video diffusion pretraining")
-    p.add_argument("--data", nargs="+", required=True, help=data_help)
-    p.add_argument("--out", required=True)
-    p.add_argument("--vae", default=None, help="VAE dir (default DATA/vae from `vidman train-vae`)")
-    p.add_argument("--loss-frames", default="future", choices=["future", "all"])
-    p.add_argument("--prediction-type", default=None, choices=["epsilon", "v_prediction", "sample"],
-                   help="what the STDiT predicts (default: the preset's; epsilon is the paper's)")
-    p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=None,
-                   help="diffuse each future frame's change from the last history frame (default: the preset's)")
-    _train_args(p)
-    _window_args(p)
-
-    p = sub.add_parser("finetune", help="stage 2: action fine-tuning (from --init, or from scratch)")
-    p.add_argument("--data", nargs="+", required=True, help=data_help)
-    p.add_argument("--out", required=True)
-    p.add_argument("--init", default=None, help="stage-1 RUN_DIR (omit for 'no video pretraining')")
-    p.add_argument("--vae", default=None, help="VAE dir when training from scratch (default DATA/vae)")
-    p.add_argument("--variant", default="adapter", choices=["adapter", "no_adapter", "cotrain"])
-    p.add_argument("--future-input", default="noise", choices=["noise", "zeros", "clean"])
-    p.add_argument("--freeze-backbone", action="store_true")
-    p.add_argument("--gate-init", type=float, default=None,
-                   help="adapter gate init (default: the preset's, 6 = open as the released code; 0 = Flamingo's closed gate)")
-    p.add_argument("--schedule", default=None, choices=["constant", "inverse_sqrt", "cosine"],
-                   help="stage-2 LR after warm-up (default: the preset's; tiny/small constant, paper inverse_sqrt)")
-    p.add_argument("--head-state", action=argparse.BooleanOptionalAction, default=True,
-                   help="feed proprioception to the action head as a token, besides the adapters (released code)")
-    p.add_argument("--wrist-history", action="store_true",
-                   help="wrist-camera tokens of the m history frames too, not only of the current frame")
-    p.add_argument("--keep-checkpoints", type=_positive, default=2,
-                   help="checkpoints to keep (more for learning curves: `vidman eval ... --checkpoint STEP`)")
-    p.add_argument("--wrist-cameras", type=_csv, default=None, help="extra stage-2 cameras (full keys or short names), e.g. gripperPOV")
-    p.add_argument("--head-prediction", default="sample", choices=["sample", "epsilon"])
-    _train_args(p)
-    _window_args(p)
-
-    p = sub.add_parser("predict-video", help="sample future frames with a stage-1 run; PNG grid + PSNR/SSIM")
-    p.add_argument("run_dir")
-    p.add_argument("--data", required=True)
-    p.add_argument("--episodes", type=_ints, default=None, help="episode indices, e.g. 0,4,8-9 (default: held-out)")
-    p.add_argument("--samples", type=int, default=8, help="windows to predict")
-    p.add_argument("--steps", type=int, default=50, help="DDIM steps")
-    p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="default RUN_DIR/video_pred")
-    p.add_argument("--fid-weights", default=None, help="TorchScript Inception feature extractor for FID")
-    p.add_argument("--fvd-weights", default=None, help="TorchScript I3D feature extractor for FVD")
-
-    ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="ecmd", required=True)
-    p = ev.add_parser("metaworld", help="closed-loop success on held-out Meta-World configurations")
-    p.add_argument("run_dir", nargs="?", default=None)
-    p.add_argument("--tasks", default=None, help="default: the tasks the policy was trained on")
-    p.add_argument("--episodes-per-task", type=int, default=10)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--max-steps", type=int, default=500)
-    p.add_argument("--videos-per-task", type=int, default=2)
-    p.add_argument("--server", default=None, help="ws://host:port: evaluate the policy behind a vidman/openpi server")
-    p.add_argument("--api-key", default=os.environ.get("VIDMAN_API_KEY"),
-                   help="the server's API key (default $VIDMAN_API_KEY, which keeps it out of `ps`)")
-    p.add_argument("--out", default=None, help="default RUN_DIR/eval")
-    p.add_argument("--checkpoint", type=int, default=None,
-                   help="evaluate the kept checkpoint of this step (its EMA weights) instead of the final model; "
-                        "results go to RUN_DIR/curve/step-XXXXXXX")
-    p = ev.add_parser("offline", help="Octo's offline action metrics on held-out episodes")
-    p.add_argument("run_dir")
-    p.add_argument("--data", nargs="+", default=None, help="default: the run's data")
-    p.add_argument("--episodes", type=_ints, default=None, help="default: the run's held-out episodes")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--checkpoint", type=int, default=None, help="as for `eval metaworld`")
-    _config_arg(p)
-
-    p = sub.add_parser("curves", help="learning curves from kept checkpoints: success and offline xyz accuracy "
-                                      "against steps and wall-clock")
-    p.add_argument("runs", nargs="+", help="LABEL=RUN_DIR (stage-2 or BC runs); runs sharing a label are averaged")
-    p.add_argument("--out", required=True, help="directory for curves.json and curves.png")
-    p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=True,
-                   help="also score closed-loop success at each checkpoint (the expensive part)")
-    p.add_argument("--episodes-per-task", type=int, default=10)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--max-steps", type=int, default=300)
-    p.add_argument("--every", type=int, default=1, help="score every N-th kept checkpoint (the last always)")
-    p.add_argument("--points", type=int, default=None, help="at most N evenly spaced checkpoints per run (the last included)")
-    p.add_argument("--closed-loop-points", type=int, default=None,
-                   help="closed loop only at the last checkpoint and K evenly spaced others (default: all)")
-
-    p = sub.add_parser("report", help="one self-contained HTML page for a run")
-    p.add_argument("run_dir")
-    p.add_argument("--compare", nargs="*", default=(), help="LABEL=RUN_DIR runs to show beside it")
-    p.add_argument("--curves", default=None, help="a `vidman curves --out` directory to show as learning curves")
-
-    p = sub.add_parser("serve", help="openpi-compatible websocket policy server")
-    p.add_argument("run_dir")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--api-key", default=os.environ.get("VIDMAN_API_KEY"),
-                   help="require 'Authorization: Api-Key KEY' (default $VIDMAN_API_KEY, which keeps it out of `ps`)")
-    p.add_argument("--insecure", action="store_true",
-                   help="allow a non-loopback --host without an API key (anyone on the network can drive the robot)")
-    p.add_argument("--state-range", type=float, default=10.0,
-                   help="states beyond this multiple of the training statistics are out of range (0: no check)")
-    p.add_argument("--out-of-range", default="warn", choices=["warn", "error"],
-                   help="an out-of-range state: 'warnings' in the reply, or a failed request")
-    return ap
-
-
-def main(argv: list[str] | None = None) -> int:
-    try:
-        a = parse_args(argv)
-        return _run(a)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError, RuntimeError) as e:
-        if os.environ.get("VIDMAN_DEBUG"):
-            raise
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"error: {type(e).__name__}: {msg}\n(set VIDMAN_DEBUG=1 for the traceback)", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: completed phases and the last checkpoint are kept; run the same command again to resume",
-              file=sys.stderr)
-        return 130
 
 
 def _data_specs(specs: list[str]) -> tuple[list[str], list[float] | None]:
@@ -345,7 +129,7 @@ def _data_specs(specs: list[str]) -> tuple[list[str], list[float] | None]:
     if all(w is None for w in weights):
         return roots, None
     if any(w is None for w in weights):
-        raise ValueError(f"--data: give a weight to every dataset or to none (DIR:0.6 DIR2:0.4), got {specs}")
+        raise InvalidInput(f"--data: give a weight to every dataset or to none (DIR:0.6 DIR2:0.4), got {specs}")
     return roots, weights
 
 
@@ -359,123 +143,471 @@ def _mixture_file(path: str) -> tuple[list[str], list[str], list[float] | None, 
         maps = [dict(e.get("cameras") or {}) for e in entries]
         grippers = [dict(e["gripper"]) if e.get("gripper") else None for e in entries]
     except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
-        raise ValueError(f"{path}: a mixture file is {{\"datasets\": [{{\"data\": DIR, \"weight\": W, \"cameras\": "
+        raise InvalidInput(f"{path}: a mixture file is {{\"datasets\": [{{\"data\": DIR, \"weight\": W, \"cameras\": "
                          f"{{ROLE: KEY}}}}, ...]}} ({type(e).__name__}: {e})") from None
     if any(w is None for w in weights) and not all(w is None for w in weights):
-        raise ValueError(f"{path}: give a weight to every dataset or to none")
+        raise InvalidInput(f"{path}: give a weight to every dataset or to none")
     roots, _ = _data_specs(specs)
     if any(grippers) and weights[0] is None:
-        raise ValueError(f"{path}: gripper conventions apply to a weighted mixture (each dataset its own statistics)")
+        raise InvalidInput(f"{path}: gripper conventions apply to a weighted mixture (each dataset its own statistics)")
     return specs, roots, (None if weights[0] is None else [float(w) for w in weights]), maps, grippers
 
 
-def _run(a) -> int:
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows "(default: X)" after an option's help, except where there is nothing to show (None,
+    False, a positional) or the help already says what the default is."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in text or not action.option_strings:
+            return text
+        shown = ",".join(action.default) if isinstance(action.default, (tuple, list)) else action.default
+        return f"{text} (default: {shown})".replace("%", "%%")
+
+
+def _default(cls, name: str):
+    """The default of ``cls``'s field ``name``: argparse shows the library's value, written once."""
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
+class _Deprecated(argparse.Action):
+    """A hidden old spelling of an option: it still works, and says which name to use."""
+
+    def __init__(self, option_strings, dest, new: str, **kw):
+        self.new = new
+        super().__init__(option_strings, dest, help=argparse.SUPPRESS, default=argparse.SUPPRESS, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"warning: {option_string} is deprecated; use {self.new}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
+def _image_size_arg(p, default: int, what: str) -> None:
+    p.add_argument("--image-size", type=_positive, default=default, help=what)
+    p.add_argument("--size", dest="image_size", type=_positive, action=_Deprecated, new="--image-size")
+
+
+def _seed_arg(p, what: str = "seed of data order, noise and initialisation") -> None:
+    p.add_argument("--seed", type=int, default=0, help=what)
+
+
+def _workers_arg(p) -> None:
+    p.add_argument("--workers", type=_positive, default=2, help="parallel simulator processes")
+
+
+def _config_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None,
+                   help="JSON file of this command's option defaults, or a name under configs/ (e.g. paper/stage1); "
+                        "flags given on the command line win")
+
+
+def _window_args(p: argparse.ArgumentParser, stage2: bool) -> None:
+    keep = "; with --init: stage 1's, and m, n, s and cameras must be stage 1's" if stage2 else ""
+    g = p.add_argument_group("window (m history, n future frames every s steps, h-step chunk)")
+    w = WindowConfig()
+    g.add_argument("--history", type=_positive, default=None, help=f"m history frames (default: {w.history}{keep})")
+    g.add_argument("--future", type=int, default=None, help=f"n future frames (default: {w.future}{keep})")
+    g.add_argument("--interval", type=_positive, default=None,
+                   help=f"s frame interval, in frames of the dataset (default: {w.interval}{keep})")
+    g.add_argument("--chunk", type=_positive, default=None,
+                   help=f"h action-chunk length (default: {w.chunk}" + ("; with --init: stage 1's)" if stage2 else ")"))
+    g.add_argument("--cameras", type=_csv, default=None,
+                   help=f"cameras the video model sees, comma list of full keys or short names (default: "
+                        f"{','.join(w.cameras)}{keep}; `vidman dataset info DATA` lists them)")
+
+
+def _train_args(p: argparse.ArgumentParser, cls) -> None:
+    """Options every stage takes; those whose default is the preset's are None until ``resolve``."""
+    stage = "stage1" if cls is Stage1Config else "stage2"
+    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS),
+                   help="model size, image size, text encoder and optimisation (training/presets.py)")
+    p.add_argument("--steps", type=_positive, default=None, help=f"optimizer steps (default: the preset's {stage}_steps)")
+    p.add_argument("--batch-size", type=_positive, default=None,
+                   help="global batch of an optimizer step, split over the processes (default: the preset's)")
+    p.add_argument("--grad-accum", type=_positive, default=None,
+                   help="micro-batches per step: each process runs batch-size / (processes x grad-accum) at once "
+                        "(default: the preset's)")
+    _seed_arg(p)
+    p.add_argument("--ckpt-every", type=_positive, default=_default(cls, "ckpt_every"), help="steps between checkpoints")
+    p.add_argument("--text-encoder-path", default=None,
+                   help="local path / hub id of the preset's CLIP or T5 text encoder (default: its hub id)")
+    p.add_argument("--val-every", type=int, default=_default(cls, "val_every"),
+                   help="hold out every k-th episode per task (0: none)")
+    p.add_argument("--latent-dtype", default=_default(cls, "latent_dtype"), choices=["float32", "float16"],
+                   help="latent cache on disk (float16 halves it; batches are float32 either way)")
+    p.add_argument("--compile", action="store_true", help="train under torch.compile")
+    p.add_argument("--fsdp", action="store_true",
+                   help="multi-process runs: shard weights, gradients, optimizer state and EMA over the processes "
+                        "(FSDP2, one unit per STDiT block) instead of copying them; checkpoints are unchanged")
+    _config_arg(p)
+
+
+DATA_HELP = ("datasets: local dirs or hub ids (org/name[@revision]), each optionally :WEIGHT, e.g. "
+             "A:0.6 B:0.4 (the probability of drawing each dataset; default: frames uniformly); or one "
+             'mixture file MIX.json: {"datasets": [{"data": A, "weight": 0.6, "cameras": {"primary": KEY}}]}')
+
+
+def config_of(a: argparse.Namespace):
+    """The typed config a training subcommand's parsed flags resolve to (no file is read): the flags
+    named like the config's fields, None (not given) taking the preset's value or the default."""
+    cls = {"pretrain": Stage1Config, "finetune": Stage2Config, "train-vae": VAETrainConfig}[a.cmd]
+    given = {f.name: getattr(a, f.name) for f in dataclasses.fields(cls) if f.name != "preset" and hasattr(a, f.name)}
+    if cls is Stage1Config:
+        window = {k: getattr(a, k) for k in ("history", "future", "interval", "chunk", "cameras") if getattr(a, k) is not None}
+        given["window"] = WindowConfig(**window) if window else None
+    return cls.resolve(a.preset, **given) if cls is not VAETrainConfig else cls.resolve(**given)
+
+
+def _resolve_data(a, mixtures: bool = False):
+    """``--data`` as local roots (``a.data``; the specs as given stay in ``a.data_specs``), with a
+    mixture's (weights, camera maps, grippers), each None for plain datasets."""
     weights, maps, grippers = None, None, None
-    if getattr(a, "data", None) is not None:
-        a.data_specs = a.data if isinstance(a.data, list) else [a.data]
-        if len(a.data_specs) == 1 and a.data_specs[0].endswith(".json") and Path(a.data_specs[0]).is_file():
-            if a.cmd not in ("pretrain", "finetune"):
-                raise ValueError(f"a mixture file is for pretrain and finetune; {a.cmd} takes a dataset")
-            a.data_specs, roots, weights, maps, grippers = _mixture_file(a.data_specs[0])
-        else:
-            roots, weights = _data_specs(a.data_specs)
-            if weights is not None:  # the specs as given, without their weights
-                a.data_specs = [x.rpartition(":")[0] for x in a.data_specs]
-        if weights is not None and a.cmd not in ("pretrain", "finetune"):
-            raise ValueError(f"--data weights are for pretrain and finetune; {a.cmd} takes plain datasets")
-        a.data = roots if isinstance(a.data, list) else roots[0]
-    if a.cmd == "dataset":
-        from vidman.data.hub import resolve_dataset
-        from vidman.data.info import dataset_info
+    a.data_specs = a.data if isinstance(a.data, list) else [a.data]
+    if len(a.data_specs) == 1 and a.data_specs[0].endswith(".json") and Path(a.data_specs[0]).is_file():
+        if not mixtures:
+            raise InvalidInput(f"a mixture file is for pretrain and finetune; {a.cmd} takes a dataset")
+        a.data_specs, roots, weights, maps, grippers = _mixture_file(a.data_specs[0])
+    else:
+        roots, weights = _data_specs(a.data_specs)
+        if weights is not None:  # the specs as given, without their weights
+            a.data_specs = [x.rpartition(":")[0] for x in a.data_specs]
+    if weights is not None and not mixtures:
+        raise InvalidInput(f"--data weights are for pretrain and finetune; {a.cmd} takes plain datasets")
+    a.data = roots if isinstance(a.data, list) else roots[0]
+    return weights, maps, (grippers if grippers and any(grippers) else None)
 
-        print(dataset_info(resolve_dataset(a.root)))
-    elif a.cmd == "collect":
-        from vidman.sim.collect import collect_metaworld
-        from vidman.sim.metaworld import resolve_tasks
 
-        summary = collect_metaworld(resolve_tasks(a.tasks), a.episodes_per_task, a.cameras, a.size, a.seed, a.out,
-                                    workers=a.workers, max_steps=a.max_steps)
-        print(json.dumps(summary, indent=2, default=str))
-    elif a.cmd == "train-vae":
-        from vidman.pipelines.steps import train_vae_on_dataset
-        from vidman.training.configs import VAETrainConfig
+def _default_vae(a) -> str:
+    if a.vae:
+        return a.vae
+    guess = _vae_home(a.data_specs[0], a.data[0])
+    if not (guess / "vidman_vae.json").exists() and not (guess / "config.json").exists():
+        raise MissingInput(f"no VAE at {guess}. Run `vidman train-vae --data {a.data[0]}` first, or pass --vae DIR "
+                           "(a vidman VAE dir or a diffusers AutoencoderKL dir such as sd-vae-ft-ema).")
+    return str(guess)
 
-        cfg = VAETrainConfig.resolve(image_size=a.image_size, steps=a.steps, batch_size=a.batch_size, lr=a.lr, seed=a.seed,
-                                     latent_channels=a.latent_channels, block_out_channels=a.block_out, cameras=a.cameras)
-        print(json.dumps(train_vae_on_dataset(a.data, a.out or str(_vae_home(a.data_specs[0], a.data)), cfg), indent=2))
-    elif a.cmd == "pretrain":
-        from vidman.training.configs import Stage1Config
-        from vidman.training.stages import pretrain
 
-        cfg = Stage1Config.resolve(a.preset, steps=a.steps, batch_size=a.batch_size, seed=a.seed, window=_window(a),
-                                   loss_frames=a.loss_frames, text_encoder_path=a.text_encoder_path, val_every=a.val_every,
-                                   ckpt_every=a.ckpt_every, prediction_type=a.prediction_type, residual=a.residual,
-                                   latent_dtype=a.latent_dtype, grad_accum=a.grad_accum, compile=a.compile, fsdp=a.fsdp)
-        pretrain(a.data, a.out, cfg, vae=_default_vae(a), weights=weights, camera_maps=maps)
-        print(f"stage-1 model: {Path(a.out) / 'model'}")
-    elif a.cmd == "finetune":
-        from vidman.training.configs import Stage2Config
-        from vidman.training.stages import finetune
+def _api_key(a) -> str | None:
+    """--api-key, else $VIDMAN_API_KEY (read when the command runs, so it shows neither in `ps` nor in --help)."""
+    return a.api_key or os.environ.get(API_KEY_ENV) or None
 
-        cfg = Stage2Config.resolve(a.preset, **{k: getattr(a, k) for k in (
-            "steps", "batch_size", "seed", "history", "future", "interval", "chunk", "cameras", "wrist_cameras", "variant",
-            "future_input", "freeze_backbone", "gate_init", "text_encoder_path", "val_every", "head_prediction", "ckpt_every",
-            "schedule", "head_state", "keep_checkpoints", "wrist_history", "latent_dtype", "grad_accum", "compile", "fsdp")})
-        finetune(a.data, a.out, cfg, init=a.init, vae=None if a.init else _default_vae(a), weights=weights, camera_maps=maps,
-                 grippers=grippers if grippers and any(grippers) else None)
-        print(f"policy: {Path(a.out) / 'model'}")
-    elif a.cmd == "predict-video":
-        from vidman.evaluation.runs import predict_video
 
-        print(json.dumps(predict_video(a.run_dir, a.data, a.episodes, a.samples, a.steps, a.guidance, a.seed, a.out,
-                                       a.fid_weights, a.fvd_weights), indent=2))
-    elif a.cmd == "eval" and a.ecmd == "metaworld":
-        from vidman.evaluation.runs import eval_metaworld
-        from vidman.pipelines.steps import checkpoint_run
+def _print_json(x) -> None:
+    print(json.dumps(x, indent=2, default=str))
 
-        if a.checkpoint is not None:
-            a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
-        res = eval_metaworld(a.run_dir, a.tasks, a.episodes_per_task, a.seed, a.workers, a.max_steps,
-                             a.videos_per_task, a.server, a.api_key, a.out)
-        print(json.dumps({"tasks": res["tasks"], "mean_success": res["mean_success"], **({"groups": res["groups"]} if "groups" in res else {})}, indent=2))
-    elif a.cmd == "eval" and a.ecmd == "offline":
-        from vidman.evaluation.runs import eval_offline
-        from vidman.pipelines.steps import checkpoint_run
 
-        if a.checkpoint is not None:
-            a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
-        print(json.dumps(eval_offline(a.run_dir, a.data, a.episodes, a.seed), indent=2))
-    elif a.cmd == "curves":
-        from vidman.pipelines.curves import learning_curves
+# -- handlers: each calls one library function ---------------------------------------------------
 
-        runs = []
-        for r in a.runs:
-            if "=" not in r:
-                raise ValueError(f"curves: {r!r} is not LABEL=RUN_DIR")
-            runs.append(tuple(r.split("=", 1)))
-        res = learning_curves(runs, a.out, a.closed_loop, a.episodes_per_task, a.workers, a.max_steps, a.every,
-                              a.closed_loop_points, a.points)
-        print(json.dumps(res["curves"], indent=2))
-        print(f"figure: {Path(a.out) / 'curves.png'}")
-    elif a.cmd == "report":
-        from vidman.evaluation.report import build_report
+def _cmd_dataset_info(a) -> None:
+    from vidman.data.hub import resolve_dataset
+    from vidman.data.info import dataset_info
 
-        compare = dict(c.split("=", 1) for c in a.compare) if a.compare else None
-        print(build_report(a.run_dir, compare=compare, curves=a.curves))
-    elif a.cmd == "serve":
-        from vidman.serving.server import serve
+    print(dataset_info(resolve_dataset(a.root)))
 
-        serve(a.run_dir, host=a.host, port=a.port, api_key=a.api_key, insecure=a.insecure, state_range=a.state_range,
-              out_of_range=a.out_of_range)
-    elif a.cmd == "quickstart":
-        from vidman.pipelines.quickstart import quickstart
 
-        quickstart(a.out, a.budget, workers=a.workers, baseline=a.baseline)
-    elif a.cmd == "ablate":
-        from vidman.pipelines.ablate import ablate
+def _cmd_collect_metaworld(a) -> None:
+    from vidman.sim.collect import collect_metaworld
+    from vidman.sim.metaworld import resolve_tasks
 
-        ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers, first_seed=a.first_seed)
-    return 0
+    _print_json(collect_metaworld(resolve_tasks(a.tasks), a.episodes_per_task, a.cameras, a.image_size, a.seed, a.out,
+                                  workers=a.workers, max_steps=a.max_steps))
+
+
+def _cmd_train_vae(a) -> None:
+    from vidman.pipelines.steps import train_vae_on_dataset
+
+    cfg = config_of(a)
+    _resolve_data(a)
+    _print_json(train_vae_on_dataset(a.data, a.out or str(_vae_home(a.data_specs[0], a.data)), cfg))
+
+
+def _cmd_pretrain(a) -> None:
+    from vidman.training.stages import pretrain
+
+    cfg = config_of(a)
+    weights, maps, _ = _resolve_data(a, mixtures=True)
+    pretrain(a.data, a.out, cfg, vae=_default_vae(a), weights=weights, camera_maps=maps)
+    print(f"stage-1 model: {Path(a.out) / 'model'}")
+
+
+def _cmd_finetune(a) -> None:
+    from vidman.training.stages import finetune
+
+    cfg = config_of(a)
+    weights, maps, grippers = _resolve_data(a, mixtures=True)
+    finetune(a.data, a.out, cfg, init=a.init, vae=None if a.init else _default_vae(a), weights=weights,
+             camera_maps=maps, grippers=grippers)
+    print(f"policy: {Path(a.out) / 'model'}")
+
+
+def _cmd_predict_video(a) -> None:
+    from vidman.evaluation.runs import predict_video
+
+    _resolve_data(a)
+    _print_json(predict_video(a.run_dir, a.data, a.episodes, a.samples, a.steps, a.guidance, a.seed, a.out,
+                              a.fid_weights, a.fvd_weights))
+
+
+def _cmd_eval_metaworld(a) -> None:
+    from vidman.evaluation.runs import eval_metaworld
+    from vidman.pipelines.steps import checkpoint_run
+
+    if a.checkpoint is not None:
+        a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
+    res = eval_metaworld(a.run_dir, a.tasks, a.episodes_per_task, a.seed, a.workers, a.max_steps,
+                         a.videos_per_task, a.server, _api_key(a), a.out)
+    _print_json({"tasks": res["tasks"], "mean_success": res["mean_success"], **({"groups": res["groups"]} if "groups" in res else {})})
+
+
+def _cmd_eval_offline(a) -> None:
+    from vidman.evaluation.runs import eval_offline
+    from vidman.pipelines.steps import checkpoint_run
+
+    if a.data is not None:
+        _resolve_data(a)
+    if a.checkpoint is not None:
+        a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
+    _print_json(eval_offline(a.run_dir, a.data, a.episodes, a.seed))
+
+
+def _labelled(pairs, what: str) -> list[tuple[str, str]]:
+    out = []
+    for r in pairs:
+        if "=" not in r:
+            raise InvalidInput(f"{what}: {r!r} is not LABEL=RUN_DIR")
+        out.append(tuple(r.split("=", 1)))
+    return out
+
+
+def _cmd_curves(a) -> None:
+    from vidman.pipelines.curves import learning_curves
+
+    res = learning_curves(_labelled(a.runs, "curves"), a.out, a.closed_loop, a.episodes_per_task, a.workers,
+                          a.max_steps, a.every, a.closed_loop_points, a.points)
+    _print_json(res["curves"])
+    print(f"figure: {Path(a.out) / 'curves.png'}")
+
+
+def _cmd_report(a) -> None:
+    from vidman.evaluation.report import build_report
+
+    compare = dict(_labelled(a.compare, "--compare")) if a.compare else None
+    print(build_report(a.run_dir, compare=compare, curves=a.curves))
+
+
+def _cmd_serve(a) -> None:
+    from vidman.serving.server import serve
+
+    serve(a.run_dir, host=a.host, port=a.port, api_key=_api_key(a), insecure=a.insecure, state_range=a.state_range,
+          out_of_range=a.out_of_range)
+
+
+def _cmd_quickstart(a) -> None:
+    from vidman.pipelines.quickstart import quickstart
+
+    quickstart(a.out, a.budget, workers=a.workers, baseline=a.baseline)
+
+
+def _cmd_ablate(a) -> None:
+    from vidman.pipelines.ablate import ablate
+
+    ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers, first_seed=a.first_seed)
+
+
+# -- the parser ----------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="vidman", description="VidMan: robot policies from video diffusion models",
+                                 formatter_class=_Help)
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    def command(parent, name: str, func, help: str) -> argparse.ArgumentParser:
+        p = parent.add_parser(name, help=help, description=help, formatter_class=_Help)
+        p.set_defaults(func=func)
+        return p
+
+    p = command(sub, "quickstart", _cmd_quickstart, "collect -> VAE -> stage 1 -> stage 2 -> eval -> report, on a CPU")
+    p.add_argument("--out", default="vidman_quickstart", help="output directory (re-run to resume)")
+    p.add_argument("--budget", default="quick", choices=sorted(PROFILES),
+                   help="profile (pipelines/profiles.py): smoke (minutes), quick (~30 min CPU), full (hours), gpu")
+    _workers_arg(p)
+    p.add_argument("--baseline", action="store_true",
+                   help="also train and evaluate the no-video-pretraining variant for the same total steps")
+
+    p = command(sub, "ablate", _cmd_ablate, "the paper's ablation table at a small budget")
+    p.add_argument("--out", default="vidman_ablate", help="output directory (re-run to resume)")
+    p.add_argument("--budget", default="ablate", choices=sorted(ABLATE_PROFILES) + sorted(PROFILES),
+                   help="profile (pipelines/profiles.py; the quickstart's are accepted too)")
+    p.add_argument("--variants", type=_csv, default=None, help="comma list of variant names (default: all)")
+    p.add_argument("--seeds", type=_positive, default=1, help="repeat each variant with this many seeds")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
+    _workers_arg(p)
+
+    ds = sub.add_parser("dataset", help="dataset tools", formatter_class=_Help).add_subparsers(
+        dest="dcmd", required=True, metavar="TOOL")
+    p = command(ds, "info", _cmd_dataset_info, "print episodes, frames, fps, features, tasks and stats")
+    p.add_argument("root", help="dataset directory or hub id (org/name[@revision])")
+
+    col = sub.add_parser("collect", help="collect scripted-expert demonstrations", formatter_class=_Help).add_subparsers(
+        dest="ccmd", required=True, metavar="SOURCE")
+    p = command(col, "metaworld", _cmd_collect_metaworld, "Meta-World scripted experts -> LeRobot v3.0 dataset")
+    p.add_argument("--tasks", default="mt10", help="mt10 | mt50 | easy | medium | hard | comma list of task names")
+    p.add_argument("--episodes-per-task", type=_positive, default=25, help="demonstrations per task")
+    p.add_argument("--cameras", type=_csv, default=("corner", "gripperPOV"), help="comma list of Meta-World cameras")
+    _image_size_arg(p, 128, "rendered frame size in pixels (square)")
+    _seed_arg(p, "seed of the task configurations and the expert's noise")
+    p.add_argument("--out", required=True, help="dataset directory to write (required)")
+    _workers_arg(p)
+    p.add_argument("--max-steps", type=_positive, default=500, help="episode step limit")
+
+    p = command(sub, "train-vae", _cmd_train_vae, "train a small AutoencoderKL on a dataset's frames")
+    p.add_argument("--data", required=True, help="dataset directory or hub id (required)")
+    p.add_argument("--out", default=None, help="VAE directory (default: DATA/vae; for a hub id $VIDMAN_CACHE/vae/ORG--NAME)")
+    p.add_argument("--cameras", type=_csv, default=None, help="cameras whose frames to train on (default: all)")
+    _image_size_arg(p, _default(VAETrainConfig, "image_size"), "frames are resized to this square size")
+    p.add_argument("--steps", type=_positive, default=_default(VAETrainConfig, "steps"),
+                   help="held-out PSNR on the quickstart's 64 px frames: 26.4 dB after 800, 29.2 after 2000, 30.8 after 4000")
+    p.add_argument("--batch-size", type=_positive, default=_default(VAETrainConfig, "batch_size"), help="frames per step")
+    p.add_argument("--lr", type=float, default=_default(VAETrainConfig, "lr"), help="AdamW peak learning rate")
+    _seed_arg(p, "seed of the frame subsample, initialisation and batches")
+    p.add_argument("--latent-channels", type=_positive, default=_default(VAETrainConfig, "latent_channels"),
+                   help="latent channels (more keep the same 8x8 grid)")
+    p.add_argument("--block-out", dest="block_out_channels", type=_widths, default=None,
+                   help="encoder widths (default: 8,16,32,64; n widths = 2^(n-1) downsampling); "
+                        "8,16,32 gives 4x, 16x16 latents at 64 px, and stage 1 then uses patch 4 to keep the "
+                        "preset's token grid")
+
+    p = command(sub, "pretrain", _cmd_pretrain, "stage 1: video diffusion pretraining")
+    p.add_argument("--data", nargs="+", required=True, help=DATA_HELP + " (required)")
+    p.add_argument("--out", required=True, help="run directory (required; re-run to resume)")
+    p.add_argument("--vae", default=None, help="VAE dir (default: DATA/vae from `vidman train-vae`)")
+    p.add_argument("--loss-frames", default=_default(Stage1Config, "loss_frames"), choices=["future", "all"],
+                   help="frames the diffusion loss covers (the paper: all of V_s)")
+    p.add_argument("--prediction-type", default=None, choices=["epsilon", "v_prediction", "sample"],
+                   help="what the STDiT predicts (default: the preset's; epsilon is the paper's)")
+    p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=None,
+                   help="diffuse each future frame's change from the last history frame (default: the preset's)")
+    _train_args(p, Stage1Config)
+    _window_args(p, stage2=False)
+
+    p = command(sub, "finetune", _cmd_finetune, "stage 2: action fine-tuning (from --init, or from scratch)")
+    p.add_argument("--data", nargs="+", required=True, help=DATA_HELP + " (required)")
+    p.add_argument("--out", required=True, help="run directory (required; re-run to resume)")
+    p.add_argument("--init", default=None, help="stage-1 RUN_DIR (default: none, 'no video pretraining')")
+    p.add_argument("--vae", default=None, help="VAE dir when training from scratch (default: DATA/vae)")
+    p.add_argument("--variant", default=_default(Stage2Config, "variant"), choices=["adapter", "no_adapter", "cotrain"],
+                   help="adapter (VidMan), no_adapter (action tokens before the blocks) or cotrain (video + action loss)")
+    p.add_argument("--future-input", default=_default(Stage2Config, "future_input"), choices=["noise", "zeros", "clean"],
+                   help="the future latents the backbone sees (clean: offline evaluation only)")
+    p.add_argument("--freeze-backbone", action="store_true", help="train only the adapters and the action head")
+    p.add_argument("--gate-init", type=float, default=None,
+                   help="adapter gate init (default: the preset's, 6 = open as the released code; 0 = Flamingo's closed gate)")
+    p.add_argument("--schedule", default=None, choices=["constant", "inverse_sqrt", "cosine"],
+                   help="stage-2 LR after warm-up (default: the preset's; tiny/small constant, paper inverse_sqrt)")
+    p.add_argument("--head-state", action=argparse.BooleanOptionalAction, default=_default(Stage2Config, "head_state"),
+                   help="feed proprioception to the action head as a token, besides the adapters (released code)")
+    p.add_argument("--wrist-history", action="store_true",
+                   help="wrist-camera tokens of the m history frames too, not only of the current frame")
+    p.add_argument("--keep-checkpoints", type=_positive, default=_default(Stage2Config, "keep_checkpoints"),
+                   help="checkpoints to keep (more for learning curves: `vidman eval ... --checkpoint STEP`)")
+    p.add_argument("--wrist-cameras", type=_csv, default=None,
+                   help="extra stage-2 cameras (full keys or short names), e.g. gripperPOV (default: none, or stage 1's)")
+    p.add_argument("--head-prediction", default=_default(Stage2Config, "head_prediction"), choices=["sample", "epsilon"],
+                   help="what the diffusion action head predicts")
+    _train_args(p, Stage2Config)
+    _window_args(p, stage2=True)
+
+    p = command(sub, "predict-video", _cmd_predict_video, "sample future frames with a stage-1 run; PNG grid + PSNR/SSIM")
+    p.add_argument("run_dir", help="stage-1 run directory")
+    p.add_argument("--data", required=True, help="dataset directory or hub id (required)")
+    p.add_argument("--episodes", type=_ints, default=None, help="episode indices, e.g. 0,4,8-9 (default: held-out)")
+    p.add_argument("--samples", type=_positive, default=8, help="windows to predict")
+    p.add_argument("--steps", type=_positive, default=50, help="DDIM steps")
+    p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale")
+    _seed_arg(p, "sampling seed")
+    p.add_argument("--out", default=None, help="output directory (default: RUN_DIR/video_pred)")
+    p.add_argument("--fid-weights", default=None, help="TorchScript Inception feature extractor for FID (default: no FID)")
+    p.add_argument("--fvd-weights", default=None, help="TorchScript I3D feature extractor for FVD (default: no FVD)")
+
+    ev = sub.add_parser("eval", help="evaluation", formatter_class=_Help).add_subparsers(
+        dest="ecmd", required=True, metavar="KIND")
+    p = command(ev, "metaworld", _cmd_eval_metaworld, "closed-loop success on held-out Meta-World configurations")
+    p.add_argument("run_dir", nargs="?", default=None, help="stage-2 run directory (optional with --server)")
+    p.add_argument("--tasks", default=None, help="default: the tasks the policy was trained on")
+    p.add_argument("--episodes-per-task", type=_positive, default=10, help="held-out episodes per task")
+    _seed_arg(p, "seed of the policy's sampling and the episodes")
+    _workers_arg(p)
+    p.add_argument("--max-steps", type=_positive, default=500, help="episode step limit")
+    p.add_argument("--videos-per-task", type=int, default=2, help="episodes per task saved as MP4")
+    p.add_argument("--server", default=None, help="ws://host:port: evaluate the policy behind a vidman/openpi server (default: RUN_DIR's policy in-process)")
+    p.add_argument("--api-key", default=None,
+                   help=f"the server's API key (default: ${API_KEY_ENV}, which keeps it out of `ps`)")
+    p.add_argument("--out", default=None, help="output directory (default: RUN_DIR/eval; required without RUN_DIR)")
+    p.add_argument("--checkpoint", type=int, default=None,
+                   help="evaluate the kept checkpoint of this step (its EMA weights) instead of the final model; "
+                        "results go to RUN_DIR/curve/step-XXXXXXX (default: the final model)")
+    p = command(ev, "offline", _cmd_eval_offline, "Octo's offline action metrics on held-out episodes")
+    p.add_argument("run_dir", help="stage-2 run directory (writes RUN_DIR/offline.json)")
+    p.add_argument("--data", nargs="+", default=None, help="datasets (default: the run's data)")
+    p.add_argument("--episodes", type=_ints, default=None, help="episode indices (default: the run's held-out episodes)")
+    _seed_arg(p, "seed of the policy's sampling")
+    p.add_argument("--checkpoint", type=int, default=None, help="evaluate the kept checkpoint of this step (its EMA weights; default: the final model)")
+    _config_arg(p)
+
+    p = command(sub, "curves", _cmd_curves, "learning curves from kept checkpoints: success and offline xyz accuracy "
+                                            "against steps and wall-clock")
+    p.add_argument("runs", nargs="+", help="LABEL=RUN_DIR (stage-2 or BC runs); runs sharing a label are averaged")
+    p.add_argument("--out", required=True, help="directory for curves.json and curves.png (required)")
+    p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=True,
+                   help="also score closed-loop success at each checkpoint (the expensive part)")
+    p.add_argument("--episodes-per-task", type=_positive, default=10, help="held-out episodes per task and checkpoint")
+    _workers_arg(p)
+    p.add_argument("--max-steps", type=_positive, default=300, help="episode step limit")
+    p.add_argument("--every", type=_positive, default=1, help="score every N-th kept checkpoint (the last always)")
+    p.add_argument("--points", type=_positive, default=None,
+                   help="at most N evenly spaced checkpoints per run, the last included (default: all)")
+    p.add_argument("--closed-loop-points", type=int, default=None,
+                   help="closed loop only at the last checkpoint and K evenly spaced others (default: all)")
+
+    p = command(sub, "report", _cmd_report, "one self-contained HTML page for a run")
+    p.add_argument("run_dir", help="run directory (writes RUN_DIR/report/index.html)")
+    p.add_argument("--compare", nargs="*", default=(), help="LABEL=RUN_DIR runs to show beside it (default: none)")
+    p.add_argument("--curves", default=None, help="a `vidman curves --out` directory to show as learning curves (default: none)")
+
+    p = command(sub, "serve", _cmd_serve, "openpi-compatible websocket policy server")
+    p.add_argument("run_dir", help="stage-2 run directory (or its model/ directory)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    p.add_argument("--port", type=int, default=8000, help="port to listen on (0: any free port)")
+    p.add_argument("--api-key", default=None,
+                   help=f"require 'Authorization: Api-Key KEY' (default: ${API_KEY_ENV}, which keeps it out of `ps`)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a non-loopback --host without an API key (anyone on the network can drive the robot)")
+    p.add_argument("--state-range", type=float, default=10.0,
+                   help="states beyond this multiple of the training statistics are out of range (0: no check)")
+    p.add_argument("--out-of-range", default="warn", choices=["warn", "error"],
+                   help="an out-of-range state: 'warnings' in the reply, or a failed request")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand. A user error (``vidman.errors.UserError``: a bad flag value, file, dataset
+    or run directory) is one line on stderr and status 2; any other exception is a bug and keeps its
+    traceback."""
+    try:
+        a = parse_args(argv)
+        a.func(a)
+        return 0
+    except UserError as e:
+        if os.environ.get("VIDMAN_DEBUG"):
+            raise
+        print(f"error: {e}\n(set VIDMAN_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: completed phases and the last checkpoint are kept; run the same command again to resume",
+              file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -342,14 +342,20 @@ def test_a_non_loopback_bind_needs_an_api_key_or_insecure(capsys):
     assert "WARNING: serving on 0.0.0.0 WITHOUT an API key" in capsys.readouterr().err
 
 
-def test_cli_reads_the_api_key_from_the_environment(monkeypatch):
-    from vidman.cli import build_parser
+def test_cli_reads_the_api_key_from_the_environment(monkeypatch, capsys):
+    from vidman.cli import _api_key, build_parser
 
     monkeypatch.setenv("VIDMAN_API_KEY", "from-env")
     ap = build_parser()
-    assert ap.parse_args(["serve", "run"]).api_key == "from-env"
-    assert ap.parse_args(["eval", "metaworld", "--server", "ws://h:1"]).api_key == "from-env"
+    assert _api_key(ap.parse_args(["serve", "run"])) == "from-env"
+    assert _api_key(ap.parse_args(["eval", "metaworld", "--server", "ws://h:1"])) == "from-env"
+    assert _api_key(ap.parse_args(["serve", "run", "--api-key", "flag"])) == "flag"  # the flag wins
     assert ap.parse_args(["serve", "run", "--host", "0.0.0.0", "--insecure"]).insecure
+    for cmd in (["serve"], ["eval", "metaworld"]):  # read when the command runs: --help does not show it
+        with pytest.raises(SystemExit):
+            ap.parse_args([*cmd, "--help"])
+        out = capsys.readouterr().out
+        assert "VIDMAN_API_KEY" in out and "from-env" not in out
 
 
 def test_a_step_going_backwards_starts_a_new_episode(server):

@@ -210,3 +210,24 @@ def test_closed_loop_points_pick_the_last_and_evenly_spaced_checkpoints():
     assert closed_loop_steps(steps, 1) == {500, 1200}
     assert closed_loop_steps(steps, 3) == {250, 500, 750, 1200}
     assert closed_loop_steps(steps, 10) == set(steps)
+
+
+def test_finetune_chunk_on_a_stage1_run_with_a_non_default_window(data, tmp_path, capsys):
+    """`vidman finetune --init RUN --chunk 5` (and the same with stage 1's cameras spelled out) keeps
+    stage 1's m, n, s: a window given in part used to take WindowConfig's defaults for the rest (s=3)
+    and then failed its own consistency check. A window that does differ is refused, naming the field."""
+    from vidman.cli import main
+    from vidman.config import WindowConfig
+
+    root, vae = data
+    s1 = pretrain([str(root)], tmp_path / "s1", Stage1Config.resolve(steps=1, batch_size=2, val_every=0,
+                                                                      window=WindowConfig(history=1, interval=2)),
+                  vae=str(vae), progress=False)
+    common = ["finetune", "--data", str(root), "--init", str(s1), "--steps", "1", "--batch-size", "2", "--val-every", "0"]
+    assert main([*common, "--out", str(tmp_path / "s2"), "--chunk", "5", "--cameras", "corner"]) == 0
+    w = VidManPolicy.from_pretrained(tmp_path / "s2" / "model").cfg.world.window
+    assert (w.history, w.future, w.interval, w.chunk, w.cameras) == (1, 2, 2, 5, ("corner",))
+    capsys.readouterr()
+    assert main([*common, "--out", str(tmp_path / "bad"), "--chunk", "5", "--interval", "3"]) == 2
+    assert "must keep stage 1's m, n, s and cameras; interval=3 here, 2 in stage 1" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -158,12 +158,12 @@ def test_stage2_without_proprioception(vae, tmp_path):
 
 def test_cli_finetune_chunk_alone_keeps_the_stage1_window():
     """`vidman finetune --init RUN --chunk 4` used to build a default window (corner, s=3) and was refused."""
-    from vidman.cli import _window, build_parser
+    from vidman.cli import build_parser, config_of
 
-    a = build_parser().parse_args(["finetune", "--data", "DS", "--out", "o", "--init", "s1", "--chunk", "4"])
-    assert _window(a, ("history", "future", "interval", "cameras")) is None and a.chunk == 4
-    a = build_parser().parse_args(["pretrain", "--data", "DS", "--out", "o", "--cameras", "observation.image,wrist"])
-    assert _window(a).cameras == ("observation.image", "wrist")
+    cfg = config_of(build_parser().parse_args(["finetune", "--data", "DS", "--out", "o", "--init", "s1", "--chunk", "4"]))
+    assert (cfg.history, cfg.future, cfg.interval, cfg.cameras, cfg.chunk) == (None, None, None, None, 4)
+    cfg = config_of(build_parser().parse_args(["pretrain", "--data", "DS", "--out", "o", "--cameras", "observation.image,wrist"]))
+    assert cfg.window.cameras == ("observation.image", "wrist")
 
 
 def test_a_v21_dataset_trains_on_the_same_latents_as_its_v30_conversion(tok):
