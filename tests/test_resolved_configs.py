@@ -70,6 +70,15 @@ class _Recorder:
         monkeypatch.setattr(train_vae_mod, "train_vae", self._train_vae)
         monkeypatch.setattr(stages, "pretrain", self._stop_at_run_json(real_pretrain))
         monkeypatch.setattr(stages, "finetune", self._stop_at_run_json(real_finetune))
+        from vidman.training import bc
+
+        monkeypatch.setattr(bc, "load_frame_data", self._load_frames)
+        monkeypatch.setattr(bc, "split_episodes", lambda enc, every: (np.arange(2), np.arange(2, 3)))
+        monkeypatch.setattr(bc, "action_stats", lambda *a, **k: {})
+        monkeypatch.setattr(bc, "Normalizer", lambda *a, **k: None)
+        monkeypatch.setattr(bc, "BCSource", lambda *a, **k: types.SimpleNamespace(text=torch.zeros(1, 32)))
+        monkeypatch.setattr(bc, "train", self._probe)
+        monkeypatch.setattr(bc, "train_bc", self._stop_at_run_json(bc.train_bc))
         self._encoded = None
 
     def rel(self, p) -> str:
@@ -92,6 +101,15 @@ class _Recorder:
                          "vae": self.rel(tokenizer.path)}
         return types.SimpleNamespace(frames_of=lambda eps: np.arange(4), has_state=True, state=torch.zeros(1, 4),
                                      action=torch.zeros(1, 4))
+
+    @staticmethod
+    def _probe(model, source, cfg, out, **kw):  # the timing probe of a wall-clock budget: 2 s
+        Path(out).mkdir(parents=True, exist_ok=True)
+        return {"seconds": 2.0}
+
+    def _load_frames(self, roots, cameras, image_size, text):
+        self._encoded = {"cameras": list(cameras), "image_size": image_size}
+        return types.SimpleNamespace(frames_of=lambda eps: np.arange(4), state=torch.zeros(1, 4), action=torch.zeros(1, 4))
 
     def _load_world(self, init):
         from vidman.config import from_dict
@@ -171,7 +189,7 @@ def test_quickstart_resolves_as_recorded(recorder, budget):
 
 @pytest.mark.parametrize("budget", ["ablate", "ablate-cpu", "ablate-smoke", "ablate-gpu"])
 def test_ablate_resolves_as_recorded(recorder, budget, monkeypatch):
-    """Every VidMan variant (the BC baseline trains on a wall-clock budget and is not a stage run)."""
+    """Every variant, the image BC baseline (on VidMan's wall-clock, here 2 s) included."""
     from vidman.pipelines import ablate
     from vidman.training import stages
 
@@ -183,8 +201,7 @@ def test_ablate_resolves_as_recorded(recorder, budget, monkeypatch):
         monkeypatch.setattr(ablate, name, getattr(runs, name))
     monkeypatch.setattr(ablate, "_train_seconds", lambda run: 1.0)
     monkeypatch.setattr(ablate, "write_results", lambda out, results: None)
-    variants = [v for v in ablate.VARIANTS if v != "bc"]
-    ablate.ablate(str(recorder.root / "a"), budget, variants, seeds=1, workers=1)
+    ablate.ablate(str(recorder.root / "a"), budget, None, seeds=1, workers=1)
     _golden(f"ablate/{budget}", recorder.records)
 
 
