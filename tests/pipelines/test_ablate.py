@@ -208,9 +208,9 @@ class _Fakes:
         self.calls.append(("finetune", Path(out).parent.name, cfg.seed, init))
         return self._done(out, 50.0)
 
-    def train_bc(self, data, out, **kw):
-        self.calls.append(("bc", kw["seconds"], kw["seed"]))
-        return self._done(out, kw["seconds"])
+    def train_bc(self, data, out, cfg):
+        self.calls.append(("bc", cfg.seconds, cfg.seed))
+        return self._done(out, cfg.seconds)
 
     def _offline(self, run):
         self.calls.append(("offline", Path(run).parent.name))

@@ -16,6 +16,7 @@ from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import episode_bounds
 from vidman.models import load_policy
 from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet
+from vidman.training.configs import BCTrainConfig
 from vidman.training.trainer import TrainConfig, train
 
 
@@ -88,4 +89,6 @@ def test_budget_steps():
     with pytest.raises(ValueError, match="positive times"):
         bcmod.budget_steps(0.0, 10.0)
     with pytest.raises(ValueError, match="exactly one of steps"):
-        bcmod.train_bc(["d"], "o", steps=10, seconds=5.0)
+        BCTrainConfig.resolve(steps=10, seconds=5.0)
+    with pytest.raises(ValueError, match="seconds must be > 0"):
+        BCTrainConfig.resolve(seconds=0.0)

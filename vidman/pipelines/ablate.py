@@ -39,7 +39,7 @@ from vidman.errors import InvalidInput, MissingInput
 from vidman.evaluation.runs import eval_metaworld, eval_offline
 from vidman.pipelines.profiles import ABLATE_PROFILES, Profile, ablate_profile  # noqa: F401  (re-exported)
 from vidman.pipelines.quickstart import Phases, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
-from vidman.training.configs import Stage1Config, Stage2Config
+from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config
 from vidman.training.stages import finetune, pretrain
 
 # -- the variant table ---------------------------------------------------------------------------
@@ -185,8 +185,9 @@ def _train_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phas
             raise RuntimeError(f"bc/seed{seed}: the vidman run of this seed must be trained first (its wall-clock is the budget)")
         m, n, s = v.window
         window = WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras, wrist_cameras=prof.wrist_cameras)
-        train_bc([target], run, window=window, image_size=prof.size, seconds=ref["seconds"], batch_size=prof.batch_size,
-                 seed=seed, ckpt_every=CKPT_EVERY, keep_checkpoints=KEEP_CHECKPOINTS)
+        train_bc([target], run, BCTrainConfig.resolve(window=window, image_size=prof.size, seconds=ref["seconds"],
+                                                      batch_size=prof.batch_size, seed=seed, ckpt_every=CKPT_EVERY,
+                                                      keep_checkpoints=KEEP_CHECKPOINTS))
         return {"run": str(run), "seconds": _train_seconds(run)}
     seconds = 0.0
     s1 = None

@@ -7,7 +7,7 @@ normalised proprioception, the mean-pooled instruction embedding and the normali
 It trains with the shared trainer (``vidman.training.trainer.train``), so checkpoints, resume,
 EMA and logging are VidMan's.
 
-"Same wall-clock budget": the shared trainer counts steps, not seconds. ``train_bc(seconds=...)``
+"Same wall-clock budget": the shared trainer counts steps, not seconds. ``BCTrainConfig(seconds=...)``
 times the first ``PROBE_STEPS`` steps (a real part of the run, checkpointed), sets
 ``steps = seconds / step_time``, records the choice in ``RUN_DIR/budget.json`` (so a resumed run
 keeps it) and continues from that checkpoint.
@@ -28,9 +28,11 @@ from vidman.data.latents import EncodedData, encode_datasets, split_episodes
 from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import window_indices
+from vidman.errors import InvalidInput
 from vidman.io import save_json
 from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet, pool_text, to_uint8
-from vidman.training.trainer import TrainConfig, positive_or, train
+from vidman.training.configs import BCTrainConfig
+from vidman.training.trainer import TrainConfig, train
 
 PROBE_STEPS = 20  # steps timed to turn a seconds budget into a step count
 NORMALIZATION = {"action": "mean_std", "observation.state": "mean_std"}  # MSE regression: standardised targets
@@ -114,39 +116,33 @@ def budget_steps(step_seconds: float, seconds: float, minimum: int = PROBE_STEPS
     return max(minimum, int(seconds / step_seconds))
 
 
-def train_bc(data: list[str], out: str | Path, window: WindowConfig | None = None, preset: str = "small",
-             image_size: int = 64, steps: int | None = None, seconds: float | None = None, batch_size: int = 32,
-             lr: float = 3e-4, seed: int = 0, text_encoder: str = "minilm", text_path: str | None = None,
-             val_every: int = 5, ckpt_every: int = 500, progress: bool = True, keep_checkpoints: int = 2) -> Path:
-    """Train the image BC baseline for ``steps`` steps or a wall-clock budget of ``seconds``.
+def train_bc(data: list[str], out: str | Path, cfg: BCTrainConfig, *, progress: bool = True) -> Path:
+    """Train the image BC baseline (``cfg``: ``BCTrainConfig.resolve(...)``) for ``cfg.steps`` steps or
+    a wall-clock budget of ``cfg.seconds``.
 
-    window: VidMan's window (m, s, chunk, cameras + wrist cameras); BC sees the m history frames of
+    The window is VidMan's (m, s, chunk, cameras + wrist cameras); BC sees the m history frames of
     every camera. Held-out episodes are chosen as VidMan's stage 2 chooses them (``val_every``).
     Writes RUN_DIR/run.json, train_result.json and the policy export RUN_DIR/model."""
     from vidman.training.stages import _ema_into, _text_encoder, write_run_json
 
-    if (steps is None) == (seconds is None):
-        raise ValueError(f"train_bc: give exactly one of steps ({steps}) or seconds ({seconds})")
-    steps = positive_or(steps, None, "steps")
-    if seconds is not None and not seconds > 0:
-        raise ValueError(f"train_bc: seconds must be > 0, got {seconds!r}")
-    if preset not in BC_PRESETS:
-        raise ValueError(f"unknown BC preset {preset!r}; choose one of {sorted(BC_PRESETS)}")
+    if cfg.model not in BC_PRESETS:
+        raise InvalidInput(f"unknown BC preset {cfg.model!r}; choose one of {sorted(BC_PRESETS)}")
     out = Path(out)
-    window = bc_window(window or WindowConfig(wrist_cameras=("gripperPOV",)))
-    text, text_cfg = _text_encoder(text_encoder, text_path)
+    window = bc_window(cfg.window)
+    image_size, seed, seconds = cfg.image_size, cfg.seed, cfg.seconds
+    text, text_cfg = _text_encoder(cfg.text_encoder, cfg.text_encoder_path)
     encoded = load_frame_data(data, window.cameras, image_size, text)
-    train_eps, val_eps = split_episodes(encoded, val_every)
+    train_eps, val_eps = split_episodes(encoded, cfg.val_every)
     train_frames = encoded.frames_of(train_eps)
     normalizer = Normalizer(action_stats(encoded, train_frames), NORMALIZATION)
     source = BCSource(encoded, window, normalizer, train_frames)
-    cfg = dataclasses.replace(BC_PRESETS[preset], image_size=image_size, cameras=len(window.cameras),
-                              history=window.history, state_dim=encoded.state.shape[1], text_dim=source.text.shape[1],
-                              action_dim=encoded.action.shape[1], chunk=window.chunk)
-    tcfg = TrainConfig(steps=steps or PROBE_STEPS, batch_size=batch_size, lr=lr, warmup_steps=PROBE_STEPS, seed=seed,
-                       ckpt_every=ckpt_every, progress=progress, keep_checkpoints=keep_checkpoints)
+    net_cfg = dataclasses.replace(BC_PRESETS[cfg.model], image_size=image_size, cameras=len(window.cameras),
+                                  history=window.history, state_dim=encoded.state.shape[1], text_dim=source.text.shape[1],
+                                  action_dim=encoded.action.shape[1], chunk=window.chunk)
+    tcfg = TrainConfig(steps=cfg.steps or PROBE_STEPS, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=PROBE_STEPS,
+                       seed=seed, ckpt_every=cfg.ckpt_every, progress=progress, keep_checkpoints=cfg.keep_checkpoints)
     torch.manual_seed(seed)
-    objective = BCObjective(BCPolicyNet(cfg))
+    objective = BCObjective(BCPolicyNet(net_cfg))
     probe_seconds = 0.0
     if seconds is not None:
         budget_file = out / "budget.json"
@@ -159,7 +155,7 @@ def train_bc(data: list[str], out: str | Path, window: WindowConfig | None = Non
             tcfg.steps = budget_steps(probe_seconds / PROBE_STEPS, seconds)
             save_json(budget_file, {"seconds": seconds, "probe_steps": PROBE_STEPS, "probe_seconds": probe_seconds,
                                     "step_seconds": probe_seconds / PROBE_STEPS, "steps": tcfg.steps})
-    write_run_json(out, "bc", {"bc": to_dict(cfg), "window": to_dict(window), "train": to_dict(tcfg), "preset": preset,
+    write_run_json(out, "bc", {"bc": to_dict(net_cfg), "window": to_dict(window), "train": to_dict(tcfg), "preset": cfg.model,
                                "image_size": image_size, "text": to_dict(text_cfg), "budget_seconds": seconds},
                    data, val_episodes=val_eps.tolist())
     result = train(objective, source, tcfg, out, desc="bc: image behaviour cloning")

@@ -27,6 +27,8 @@ def _check_positive(cfg, names) -> None:
 
 
 class _Resolvable:
+    # a RunPreset name is the "preset" field of the configs that have one (the stages); the VAE and
+    # BC configs have none
     FROM_PRESET: ClassVar[dict[str, str]] = {}  # field -> RunPreset attribute it defaults to
 
     @classmethod
@@ -174,6 +176,34 @@ class Stage2Config(_Resolvable):
         return dataclasses.replace(base, **given)
 
 
-def window_overrides(window: WindowConfig | None) -> dict:
-    """A whole WindowConfig as ``Stage2Config`` window fields (None: none set)."""
-    return {} if window is None else {k: getattr(window, k) for k in WINDOW_FIELDS}
+def _bc_default_window() -> WindowConfig:
+    return WindowConfig(wrist_cameras=("gripperPOV",))
+
+
+@dataclass
+class BCTrainConfig(_Resolvable):
+    """The image behaviour-cloning baseline (``training.bc.train_bc``), for a number of steps or a
+    wall-clock budget. It has no RunPreset: ``model`` names a ``models.bc.BC_PRESETS`` network."""
+
+    window: WindowConfig = field(default_factory=_bc_default_window)  # VidMan's: BC sees the m history frames of every camera
+    model: str = "small"  # BC_PRESETS name: the CNN's widths
+    image_size: int = 64  # frames are resized to this square size
+    steps: int | None = None  # optimizer steps; give exactly one of steps and seconds
+    seconds: float | None = None  # a wall-clock budget instead: steps = seconds / (a 20-step probe's time per step)
+    batch_size: int = 32  # frames per step
+    lr: float = 3e-4  # AdamW peak LR (20 warm-up steps, then constant)
+    seed: int = 0  # data order, augmentation and initialisation
+    text_encoder: str = "minilm"  # instruction encoder, pooled to one vector
+    text_encoder_path: str | None = None  # a local path / hub id of that encoder (None: its default)
+    val_every: int = 5  # hold out every k-th episode of each task, as VidMan's stage 2 does
+    ckpt_every: int = 500  # steps between checkpoints
+    keep_checkpoints: int = 2  # checkpoints kept (more for learning curves)
+
+    def __post_init__(self) -> None:
+        if (self.steps is None) == (self.seconds is None):
+            raise InvalidInput(f"BCTrainConfig: give exactly one of steps ({self.steps}) or seconds ({self.seconds})")
+        if self.steps is not None:
+            _check_positive(self, ("steps",))
+        if self.seconds is not None and not self.seconds > 0:
+            raise InvalidInput(f"BCTrainConfig.seconds must be > 0, got {self.seconds!r}")
+        _check_positive(self, ("image_size", "batch_size", "ckpt_every", "keep_checkpoints"))
