@@ -1,4 +1,5 @@
-"""Unit tests of ``vidman ablate`` (variant table, results table, resume); BC training is tests/training/test_bc.py.
+"""Unit tests of ``vidman ablate`` (variant table, resume); the result tables are tests/evaluation/test_tables.py,
+BC training is tests/training/test_bc.py.
 
 No real training of VidMan here: the heavy steps are replaced by fakes that write what the real
 ones write (train_result.json) and count their calls.
@@ -11,9 +12,9 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 import vidman.pipelines.ablate as ab
+import vidman.pipelines.ablation_axes as axes
 import vidman.training.bc as bcmod
 
 PROF = ab.ablate_profile("ablate")
@@ -70,42 +71,31 @@ def test_stage2_only_and_bc():
     assert not ab.VARIANTS["clean"].closed_loop and all(v.closed_loop for n, v in ab.VARIANTS.items() if n != "clean")
 
 
-# each ablation variant's row in the report's CALVIN table (evaluation.report.CALVIN_ABLATIONS):
-# (ablation, variant label, position in a "a / b / c" list or None)
-_REPORT_ROW = {"stage2_only": ("pretraining", "none", None), "cotrain": ("stage-2 loss", "co-train (video + action)", None),
-               "no_adapter": ("adapter", "none (tokens before blocks)", None), "frozen": ("adapter", "frozen VDT", None),
-               "interval1": ("frame interval", "1 / 2 / 3 / 4", 0), "interval2": ("frame interval", "1 / 2 / 3 / 4", 1),
-               "interval4": ("frame interval", "1 / 2 / 3 / 4", 3), "mn11": ("(m, n)", "(1,1) / (2,1) / (2,2)", 0),
-               "mn21": ("(m, n)", "(1,1) / (2,1) / (2,2)", 1)}
+def test_every_axis_row_names_a_variant_and_carries_its_paper_number():
+    """Each row of the table is a variant that ``ablate`` can train, and its paper number is the one
+    evaluation/paper.py holds for that setting (the one copy, checked against docs/METHOD.md in
+    tests/evaluation/test_paper.py)."""
+    from vidman.evaluation.paper import BRIDGE_FUTURE_INPUT, CALVIN_ABLATIONS
 
-
-def test_every_axis_row_names_a_variant_and_its_paper_number_agrees_with_the_report_and_method_page():
-    """The ablation table's paper numbers are written in ablate.AXES, in the report's CALVIN table and in
-    docs/METHOD.md: editing one copy without the others fails here."""
-    from pathlib import Path
-
-    from vidman.evaluation.report import CALVIN_ABLATIONS
-
-    for _, _, rows in ab.AXES:
-        for name, _, _ in rows:
-            assert name in ab.VARIANTS
-    report = {(a, v): str(n) for a, v, n in CALVIN_ABLATIONS}
-    method = (Path(__file__).resolve().parents[2] / "docs" / "METHOD.md").read_text()
-    method = " ".join(method.split())  # the page wraps its lines
-    checked = set()
-    for _, metric, rows in ab.AXES:
-        for name, _, num in rows:
-            if num == "-":
-                continue
-            assert num in method, f"{name}: {num} is not in docs/METHOD.md"
-            if metric == ab.CALVIN and name in _REPORT_ROW:
-                ablation, label, pos = _REPORT_ROW[name]
-                cell = report[(ablation, label)]
-                assert float(num) == float(cell if pos is None else cell.split(" / ")[pos]), (name, num, cell)
-                checked.add(name)
-            elif metric == ab.CALVIN:
-                assert float(num) == 3.42, name  # the reference configuration (VidMan's CALVIN avg len)
-    assert checked == set(_REPORT_ROW)  # every CALVIN ablation was compared
+    rows = {(axis, name): num for axis, _, entries in axes.AXES for name, _, num in entries}
+    assert {name for _, name in rows} == set(ab.VARIANTS)  # every variant has a row, every row a variant
+    calvin = CALVIN_ABLATIONS
+    expected = {("Training stages", "stage2_only"): calvin["pretraining"]["none"],
+                ("Stage-2 objective", "cotrain"): calvin["stage-2 loss"]["co-train (video + action)"],
+                ("Adapter", "no_adapter"): calvin["adapter"]["none (tokens before blocks)"],
+                ("Adapter", "frozen"): calvin["adapter"]["frozen VDT"],
+                ("Frame interval s", "interval1"): calvin["frame interval"]["1"],
+                ("Frame interval s", "interval2"): calvin["frame interval"]["2"],
+                ("Frame interval s", "interval4"): calvin["frame interval"]["4"],
+                ("History / future frames (m, n)", "mn11"): calvin["(m, n)"]["(1,1)"],
+                ("History / future frames (m, n)", "mn21"): calvin["(m, n)"]["(2,1)"]}
+    for key, value in expected.items():
+        assert float(rows[key]) == value, key
+    for axis, metric, _ in axes.AXES:
+        if metric == axes.CALVIN:  # the reference configuration is VidMan's CALVIN avg len
+            assert float(rows[(axis, "vidman")]) == 3.42, axis
+    for name, setting in (("vidman", "pure noise"), ("zeros", "zeros"), ("clean", "clean future latents")):
+        assert [float(x) for x in rows[("Stage-2 future input", name)].split(" / ")] == list(BRIDGE_FUTURE_INPUT[setting])
 
 
 def test_resolve_variants():
@@ -118,59 +108,6 @@ def test_resolve_variants():
         ab.resolve_variants([])
     with pytest.raises(ValueError, match="unknown budget 'nope'"):
         ab.ablate_profile("nope")
-
-
-# -- results table -------------------------------------------------------------------------------
-
-def _record(success, tasks, mse, seconds, closed=True):
-    return {"seconds": seconds, "offline": {"mse": mse, "xyz_accuracy": 0.5, "angle_accuracy": 0.25,
-                                            "gripper_accuracy": 0.9, "baseline_mean_action_mse": 2.0},
-            "closed_loop": {"mean_success": success, "tasks": tasks} if closed else None}
-
-
-def _fake_results():
-    records = {
-        "vidman": {0: _record(0.4, {"push-v3": 0.6, "pick-place-v3": 0.2}, 1.0, 600),
-                   1: _record(0.6, {"push-v3": 0.8, "pick-place-v3": 0.4}, 3.0, 720)},
-        "clean": {0: _record(None, {}, 0.5, 300, closed=False), 1: _record(None, {}, 0.7, 300, closed=False)},
-        "bc": {0: _record(0.1, {"push-v3": 0.2, "pick-place-v3": 0.0}, 2.0, 600)},
-    }
-    return {"budget": "ablate", "profile": ab.asdict(PROF), "tasks": ["push-v3", "pick-place-v3"], "pretrain_tasks": ["a"],
-            "seeds": [0, 1], "variants": ab.summarize(records), "runs": records, "command": "vidman ablate --seeds 2",
-            "argv": [], "machine": ab.machine_info(), "seconds": 1234.0}
-
-
-def test_summarize_mean_and_std_over_seeds():
-    s = _fake_results()["variants"]
-    assert s["vidman"]["success"] == pytest.approx((0.5, 0.1, 2))
-    assert s["vidman"]["tasks"]["push-v3"] == pytest.approx((0.7, 0.1, 2))
-    assert s["vidman"]["mse"] == pytest.approx((2.0, 1.0, 2))
-    assert s["clean"]["success"] is None and not s["clean"]["closed_loop"]
-    assert s["bc"]["seconds"] == (600.0, 0.0, 1)
-    assert ab.fmt(None) == "-" and ab.fmt((0.5, 0.1, 2)) == "0.50 ± 0.10" and ab.fmt((0.5, 0.1, 1)) == "0.50"
-    assert ab.fmt((0.255, 0.0, 1), 1, 100) == "25.5"
-
-
-def test_markdown_and_html_tables(tmp_path):
-    res = _fake_results()
-    ab.write_results(tmp_path, res)
-    md = (tmp_path / "results.md").read_text()
-    rows = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines() if line.startswith("| ")}
-    assert "| variant | push | pick-place | mean success |" in md
-    # vidman: per-task and mean success as mean ± std, offline MSE, xyz/angle in %, wall-clock minutes, paper number
-    assert rows["pure noise"].split(" | ")[1:] == ["0.70 ± 0.10", "0.30 ± 0.10", "0.50 ± 0.10", "2.000 ± 1.000", "50.0 ± 0.0",
-                                                   "25.0 ± 0.0", "11.0 ± 1.0", "4.8 / 32.7 / 37.6 |"]
-    clean = rows["clean future latents (offline only)"]
-    assert clean.count(ab.NEEDS_FUTURE) == 3 and "0.600 ± 0.100" in clean and "11.2 / 6.6 / 0.4" in clean
-    assert "image behaviour cloning" in md and "0.10 |" in rows["image behaviour cloning (CNN + MSE chunk), same wall-clock"]
-    assert "**Stage-2 future input** (paper: Bridge MSE / xyz / angle)" in md and "**Baseline**" in md
-    assert "**Adapter**" not in md  # no variant of that axis ran
-    assert "vidman ablate --seeds 2" in md and f"{res['machine']['cpu_count']} CPUs" in md
-    page = (tmp_path / "results.html").read_text()
-    assert page.startswith("<!DOCTYPE html>") and "<style>" in page and "http" not in page  # self-contained
-    assert page.count('<tr class="group">') == 2 and "0.50 ± 0.10" in page and ab.NEEDS_FUTURE in page
-    back = json.loads((tmp_path / "results.json").read_text())
-    assert back["variants"]["vidman"]["success"] == pytest.approx([0.5, 0.1, 2]) and back["machine"]["torch"] == torch.__version__
 
 
 # -- resume / skip -------------------------------------------------------------------------------

@@ -22,28 +22,9 @@ from typing import Any
 import numpy as np
 
 from vidman.evaluation import plots
+from vidman.evaluation.paper import (CALVIN_ABLATIONS, CALVIN_REFERENCE, METAWORLD_REFERENCE, OXE_OFFLINE_REFERENCE,
+                                     SWEEPS)
 from vidman.errors import InvalidInput, MissingInput
-
-# The paper's and published reference numbers (docs/METHOD.md sections 2 and 7), shown beside ours.
-METAWORLD_REFERENCE = {  # MT50, image-based, 50 scripted demos per task: average success
-    "RT-1": 0.346, "Diffusion Policy": 0.279, "SuSIE": 0.410, "GR-1": 0.574, "VPP": 0.682,
-}
-OXE_OFFLINE_REFERENCE = {  # dataset: (VidMan avg xyz/angle acc %, VidMan MSE, Octo-base avg acc %)
-    "Bridge": (55.4, 0.8, 49.8), "Taco Play": (66.4, 1.0, 63.8),
-    "Cable Routing": (24.8, 3.3, 14.9), "Autolab UR5": (33.2, 3.4, 24.3),
-}
-CALVIN_REFERENCE = {  # ABC->D: success % for 1..5 tasks in a row, average length
-    "GR-1": ([85.4, 71.2, 59.6, 49.7, 40.1], 3.06),
-    "3D Diffuser Actor": ([93.8, 80.3, 66.2, 53.3, 41.2], 3.35),
-    "VidMan": ([91.5, 76.4, 68.2, 59.2, 46.7], 3.42),
-}
-CALVIN_ABLATIONS = [  # (ablation, variant, avg len) from the paper
-    ("stage-2 loss", "co-train (video + action)", 2.70), ("stage-2 loss", "action only", 3.42),
-    ("pretraining", "none", 2.89), ("pretraining", "Ego4D", 3.29), ("pretraining", "OXE", 3.42),
-    ("adapter", "none (tokens before blocks)", 1.54), ("adapter", "frozen VDT", 2.98), ("adapter", "unfrozen", 3.42),
-    ("frame interval", "1 / 2 / 3 / 4", "2.24 / 2.82 / 3.42 / 3.03"),
-    ("(m, n)", "(1,1) / (2,1) / (2,2)", "2.09 / 2.80 / 3.42"),
-]
 
 # what produces each artefact, for the "not available" notes
 PRODUCERS = {
@@ -400,7 +381,12 @@ def _video_pred_section(run_dir: Path) -> str:
 
 def _paper_section() -> str:
     rows = [[_e(k), *[f"{x:.1f}" for x in v[0]], f"{v[1]:.2f}"] for k, v in CALVIN_REFERENCE.items()]
-    abl = [[_e(a), _e(b), _fmt(c, digits=2)] for a, b, c in CALVIN_ABLATIONS]
+    abl = []
+    for ablation, settings in CALVIN_ABLATIONS.items():
+        if ablation in SWEEPS:  # one row: "1 / 2 / 3 / 4" | "2.24 / 2.82 / 3.42 / 3.03"
+            abl.append([_e(ablation), _e(" / ".join(settings)), _e(" / ".join(f"{v:.2f}" for v in settings.values()))])
+        else:
+            abl += [[_e(ablation), _e(setting), _fmt(v, digits=2)] for setting, v in settings.items()]
     body = ("<details><summary>CALVIN ABC&rarr;D results and ablations from the paper</summary>"
             + _table(["method", "1", "2", "3", "4", "5", "avg len"], rows, {2})
             + '<p class="muted">Later public results: VPP 4.33, Seer-Large 4.30, FLOWER 4.54.</p>'

@@ -12,119 +12,32 @@ Layout:
   OUT/runs/<variant>/seed{k}     each variant's stage-2 (or BC) run, with offline.json and eval/
   OUT/phases.json                done-record: a finished phase is skipped on re-run (``Phases``)
 
-Ablation axes and what each variant changes (``VARIANTS``): two-stage vs stage-2-only; action-only
-vs co-train; adapter vs no adapter vs frozen backbone; pure-noise vs zeros vs clean future latents;
-frame interval 1/2/3/4 and (m, n) in {(1,1), (2,1), (2,2)} (each a stage-1 run of its own, since
-the window sets the video model's frame count); and a plain image behaviour-cloning baseline with
-VidMan's wall-clock (stage 1 + stage 2 seconds of the same seed). ``vidman`` (two-stage, action-only,
-adapter, unfrozen, pure noise, s=3, (2,2)) is the reference row of every axis, trained once.
+The variants and the table's axes: ``pipelines.ablation_axes``; the paper's numbers:
+``evaluation.paper``; the result tables: ``evaluation.tables``.
 """
 
 from __future__ import annotations
 
-import html
 import json
-import math
 import os
 import platform
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-
-import numpy as np
 
 from vidman.config import WindowConfig
 from vidman.errors import InvalidInput, MissingInput
 from vidman.evaluation.runs import eval_metaworld, eval_offline
+from vidman.evaluation.tables import render_markdown, summarize, write_results
+from vidman.pipelines.ablation_axes import VARIANTS, Variant, paper_axes, resolve_variants
 from vidman.pipelines.profiles import ABLATE_PROFILES, Profile, ablate_profile  # noqa: F401  (re-exported)
 from vidman.pipelines.quickstart import Phases, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
 from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config
 from vidman.training.stages import finetune, pretrain
 
-# -- the variant table ---------------------------------------------------------------------------
-
-@dataclass
-class Variant:
-    """One trained configuration; rows of several ablation axes may share it (``vidman``)."""
-
-    name: str  # run folder under OUT/runs and the --variants name
-    kind: str = "two_stage"  # "two_stage" (stage 1 -> stage 2), "stage2_only" (no video pretraining), "bc"
-    window: tuple[int, int, int] = (2, 2, 3)  # (m, n, s); a non-default window gets its own stage-1 run
-    finetune: dict = field(default_factory=dict)  # Stage2Config settings it changes: variant, future_input, freeze_backbone
-    closed_loop: bool = True  # False: the policy cannot act without ground-truth future frames
-
-    def __post_init__(self) -> None:
-        if self.kind not in ("two_stage", "stage2_only", "bc"):
-            raise InvalidInput(f"Variant {self.name!r}: kind must be two_stage|stage2_only|bc, got {self.kind!r}")
-        if len(self.window) != 3 or min(self.window[0], self.window[2]) < 1 or self.window[1] < 0:
-            raise InvalidInput(f"Variant {self.name!r}: window must be (m>=1, n>=0, s>=1), got {self.window}")
-
-
-VARIANTS: dict[str, Variant] = {v.name: v for v in [
-    Variant("vidman"),
-    Variant("stage2_only", kind="stage2_only"),
-    Variant("cotrain", finetune={"variant": "cotrain"}),
-    Variant("no_adapter", finetune={"variant": "no_adapter"}),
-    Variant("frozen", finetune={"freeze_backbone": True}),
-    Variant("zeros", finetune={"future_input": "zeros"}),
-    Variant("clean", finetune={"future_input": "clean"}, closed_loop=False),
-    Variant("interval1", window=(2, 2, 1)),
-    Variant("interval2", window=(2, 2, 2)),
-    Variant("interval4", window=(2, 2, 4)),
-    Variant("mn11", window=(1, 1, 3)),
-    Variant("mn21", window=(2, 1, 3)),
-    Variant("bc", kind="bc"),  # last: its budget is the same seed's vidman wall-clock
-]}
-
-# The issue's words for the reference configuration.
-ALIASES = {"two_stage": "vidman", "action_only": "vidman", "adapter": "vidman", "unfrozen": "vidman",
-           "noise": "vidman", "interval3": "vidman", "mn22": "vidman"}
-
-CALVIN = "CALVIN avg len"
-BRIDGE = "Bridge MSE / xyz / angle"
-# (axis title, paper metric, [(variant, row label, paper number)]), docs/METHOD.md section 2.
-AXES: list[tuple[str, str, list[tuple[str, str, str]]]] = [
-    ("Training stages", CALVIN, [("vidman", "two-stage (video pretraining + action stage)", "3.42"),
-                                 ("stage2_only", "stage 2 only (no video pretraining)", "2.89")]),
-    ("Stage-2 objective", CALVIN, [("vidman", "action-only", "3.42"), ("cotrain", "co-train (video + action loss)", "2.70")]),
-    ("Adapter", CALVIN, [("vidman", "adapter, backbone unfrozen", "3.42"),
-                         ("no_adapter", "no adapter (action tokens before the blocks)", "1.54"),
-                         ("frozen", "adapter, frozen backbone", "2.98")]),
-    ("Stage-2 future input", BRIDGE, [("vidman", "pure noise", "4.8 / 32.7 / 37.6"), ("zeros", "zeros", "12.1 / 2.3 / 6.5"),
-                                      ("clean", "clean future latents (offline only)", "11.2 / 6.6 / 0.4")]),
-    ("Frame interval s", CALVIN, [("interval1", "s = 1", "2.24"), ("interval2", "s = 2", "2.82"), ("vidman", "s = 3", "3.42"),
-                                  ("interval4", "s = 4", "3.03")]),
-    ("History / future frames (m, n)", CALVIN, [("mn11", "(1, 1)", "2.09"), ("mn21", "(2, 1)", "2.80"), ("vidman", "(2, 2)", "3.42")]),
-    ("Baseline", "-", [("bc", "image behaviour cloning (CNN + MSE chunk), same wall-clock", "-"), ("vidman", "VidMan", "-")]),
-]
-
-NEEDS_FUTURE = "n/a (needs future frames)"
-
-
 CKPT_EVERY = 250  # stage-2 and BC checkpoints: the points of the learning curves (``vidman curves``)
 KEEP_CHECKPOINTS = 1000  # keep them all
-
-
-def resolve_variants(names: list[str] | str | None) -> list[str]:
-    """Variant names in table order (aliases resolved, duplicates dropped); ``bc`` pulls in ``vidman``."""
-    if names is None:
-        return list(VARIANTS)
-    if isinstance(names, str):
-        names = [n for n in names.split(",") if n.strip()]
-    valid = sorted(VARIANTS) + sorted(ALIASES)
-    chosen = set()
-    for n in names:
-        key = n.strip().replace("-", "_")
-        key = ALIASES.get(key, key)
-        if key not in VARIANTS:
-            raise InvalidInput(f"unknown ablation variant {n!r}; valid names: {', '.join(valid)}")
-        chosen.add(key)
-    if not chosen:
-        raise InvalidInput(f"no ablation variant given; valid names: {', '.join(valid)}")
-    if "bc" in chosen:
-        chosen.add("vidman")  # the BC baseline's wall-clock budget is VidMan's
-    return [n for n in VARIANTS if n in chosen]
 
 
 def window_of(v: Variant, prof: Profile) -> WindowConfig:
@@ -251,123 +164,10 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
                "command": command, "argv": sys.argv, "machine": machine_info(),
                "seconds": time.time() - t_start,
                # a resumed run's own wall time says little: the sum of every phase's recorded time does
-               "phase_seconds": float(sum(v["seconds"] for v in phases.done.values())), "paper": [{"axis": a, "metric": m, "rows": rows} for a, m, rows in AXES]}
+               "phase_seconds": float(sum(v["seconds"] for v in phases.done.values())), "paper": paper_axes()}
     write_results(out, results)
     console.print(render_markdown(results))
     return results
-
-
-# -- results -------------------------------------------------------------------------------------
-
-def mean_std(values: list[float | None]) -> tuple[float, float, int] | None:
-    """(mean, population std, count) over the values that exist; None when there are none."""
-    vals = [float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
-    if not vals:
-        return None
-    return float(np.mean(vals)), float(np.std(vals)), len(vals)
-
-
-def summarize(records: dict[str, dict[int, dict]]) -> dict[str, dict]:
-    """Per variant: mean / std / count over seeds of success (per task and mean), offline metrics, seconds."""
-    out = {}
-    for name, by_seed in records.items():
-        runs = list(by_seed.values())
-        closed = [r["closed_loop"] for r in runs if r.get("closed_loop")]
-        tasks = sorted({t for c in closed for t in c["tasks"]})
-        out[name] = {
-            "seeds": len(runs),
-            "closed_loop": bool(closed),
-            "success": mean_std([c["mean_success"] for c in closed]),
-            "tasks": {t: mean_std([c["tasks"].get(t) for c in closed]) for t in tasks},
-            **{k: mean_std([(r.get("offline") or {}).get(k) for r in runs])
-               for k in ("mse", "xyz_accuracy", "angle_accuracy", "gripper_accuracy", "baseline_mean_action_mse")},
-            "seconds": mean_std([r.get("seconds") for r in runs]),
-        }
-    return out
-
-
-def fmt(stat: tuple[float, float, int] | None, digits: int = 2, scale: float = 1.0, missing: str = "-") -> str:
-    """'0.40 ± 0.10' over several seeds, '0.40' for one, ``missing`` when absent."""
-    if stat is None:
-        return missing
-    mean, std, n = stat
-    return f"{mean * scale:.{digits}f}" + (f" ± {std * scale:.{digits}f}" if n > 1 else "")
-
-
-def table_rows(results: dict) -> list[dict]:
-    """Header + one dict per table row (group headers have "group"); shared by markdown and HTML."""
-    summary, tasks = results["variants"], results["tasks"]
-    header = ["variant", *[t.removesuffix("-v3") for t in tasks], "mean success", "offline MSE (min-max actions)", "xyz acc %",
-              "angle acc %", "train min", "paper"]
-    rows: list[dict] = [{"header": header}]
-    for axis, metric, entries in AXES:
-        present = [(n, label, paper) for n, label, paper in entries if n in summary]
-        if not [n for n, _, _ in present if n != "vidman"]:
-            continue  # this axis's variants were not run
-        rows.append({"group": axis, "metric": metric})
-        for name, label, paper in present:
-            s = summary[name]
-            no_cl = NEEDS_FUTURE if not VARIANTS[name].closed_loop else "-"
-            cells = [label, *[fmt(s["tasks"].get(t), missing=no_cl) for t in tasks], fmt(s["success"], missing=no_cl),
-                     fmt(s["mse"], 3), fmt(s["xyz_accuracy"], 1, 100), fmt(s["angle_accuracy"], 1, 100),
-                     fmt(s["seconds"], 1, 1 / 60), paper]
-            rows.append({"cells": cells, "variant": name})
-    return rows
-
-
-def _phase_minutes(results: dict) -> float:
-    return results.get("phase_seconds", results["seconds"]) / 60
-
-
-def render_markdown(results: dict) -> str:
-    rows = table_rows(results)
-    header = rows[0]["header"]
-    lines = [f"# vidman ablate ({results['budget']})", "",
-             f"Targets: {', '.join(results['tasks'])}; {results['profile']['demos_per_task']} demos per target task; "
-             f"stage 1 also on {len(results['pretrain_tasks'])} other tasks' videos. Seeds: {results['seeds']} "
-             "(mean ± std over seeds). Closed-loop success on held-out configurations "
-             f"({results['profile']['eval_episodes']} episodes per task); offline metrics on held-out episodes. "
-             "The paper column is the paper's number for the same row (docs/METHOD.md section 2).", "",
-             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for r in rows[1:]:
-        if "group" in r:
-            lines.append(f"| **{r['group']}** (paper: {r['metric']}) |" + " |" * (len(header) - 1))
-        else:
-            lines.append("| " + " | ".join(r["cells"]) + " |")
-    m = results["machine"]
-    lines += ["", f"Machine: {m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, python {m['python']}. "
-              f"Compute: {_phase_minutes(results):.1f} min, the sum of every phase's time (data, VAE, training, "
-              "evaluation; over all resumptions).", "", f"Command: `{results['command']}`", ""]
-    return "\n".join(lines)
-
-
-def render_html(results: dict) -> str:
-    rows = table_rows(results)
-    header = rows[0]["header"]
-    e = html.escape
-    body = ["<tr>" + "".join(f"<th>{e(h)}</th>" for h in header) + "</tr>"]
-    for r in rows[1:]:
-        if "group" in r:
-            body.append(f'<tr class="group"><td colspan="{len(header)}">{e(r["group"])} '
-                        f'<span class="metric">paper: {e(r["metric"])}</span></td></tr>')
-        else:
-            cls = ' class="ref"' if r["variant"] == "vidman" else ""
-            body.append(f"<tr{cls}>" + "".join(f"<td>{e(c)}</td>" for c in r["cells"]) + "</tr>")
-    m = results["machine"]
-    css = ("body{font-family:system-ui,sans-serif;margin:2em;color:#222}table{border-collapse:collapse;font-size:14px}"
-           "th,td{border:1px solid #ccc;padding:4px 8px;text-align:right}td:first-child,th:first-child{text-align:left}"
-           "th{background:#f0f0f0}tr.group td{background:#e8eef8;font-weight:bold;text-align:left}"
-           ".metric{font-weight:normal;color:#555;margin-left:1em}tr.ref td{color:#335}code{background:#f4f4f4;padding:2px 4px}")
-    return (f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>vidman ablate</title><style>{css}</style></head>"
-            f"<body><h1>vidman ablate ({e(results['budget'])})</h1>"
-            f"<p>Targets: {e(', '.join(results['tasks']))}; {results['profile']['demos_per_task']} demos per task; "
-            f"seeds {e(str(results['seeds']))} (mean ± std). Closed-loop success on held-out configurations; "
-            f"offline metrics on held-out episodes; paper column from the VidMan paper.</p>"
-            f"<table>{''.join(body)}</table>"
-            f"<p>Machine: {e(m['platform'])}, {m['cpu_count']} CPUs, torch {e(m['torch'])}. "
-            f"Compute: {_phase_minutes(results):.1f} min, the sum of every phase's time.</p>"
-            f"<p>Command: <code>{e(results['command'])}</code></p>"
-            "</body></html>")
 
 
 def machine_info() -> dict:
@@ -376,12 +176,3 @@ def machine_info() -> dict:
     return {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
             "torch": torch.__version__, "python": platform.python_version(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
-
-
-def write_results(out: Path, results: dict) -> None:
-    from vidman.io import atomic_write_text, save_json
-
-    out = Path(out)
-    save_json(out / "results.json", results)
-    for name, text in (("results.md", render_markdown(results)), ("results.html", render_html(results))):
-        atomic_write_text(out / name, text)
