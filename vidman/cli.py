@@ -315,7 +315,7 @@ def _cmd_collect_metaworld(a) -> None:
 
 
 def _cmd_train_vae(a) -> None:
-    from vidman.pipelines.steps import train_vae_on_dataset
+    from vidman.training.vae import train_vae_on_dataset
 
     cfg = config_of(a)
     _resolve_data(a)
@@ -351,7 +351,7 @@ def _cmd_predict_video(a) -> None:
 
 def _cmd_eval_metaworld(a) -> None:
     from vidman.evaluation.runs import eval_metaworld
-    from vidman.pipelines.steps import checkpoint_run
+    from vidman.evaluation.runs import checkpoint_run
 
     if a.checkpoint is not None:
         a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
@@ -362,7 +362,7 @@ def _cmd_eval_metaworld(a) -> None:
 
 def _cmd_eval_offline(a) -> None:
     from vidman.evaluation.runs import eval_offline
-    from vidman.pipelines.steps import checkpoint_run
+    from vidman.evaluation.runs import checkpoint_run
 
     if a.data is not None:
         _resolve_data(a)

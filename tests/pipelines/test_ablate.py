@@ -118,12 +118,12 @@ class _Fakes:
     def __init__(self, monkeypatch):
         self.calls: list[tuple] = []
         m = monkeypatch
-        import vidman.pipelines.steps as steps_mod
         import vidman.sim.collect as collect_mod
+        import vidman.training.vae as vae_mod
 
         # the shared data phase (quickstart.prepare_data) imports these at call time
         m.setattr(collect_mod, "collect_metaworld", lambda tasks, *a, **k: self.calls.append(("collect", tuple(tasks))) or {})
-        m.setattr(steps_mod, "train_vae_on_dataset", lambda *a, **k: self.calls.append(("vae",)) or {})
+        m.setattr(vae_mod, "train_vae_on_dataset", lambda *a, **k: self.calls.append(("vae",)) or {})
         m.setattr(ab, "pretrain", self.pretrain)
         m.setattr(ab, "finetune", self.finetune)
         m.setattr(bcmod, "train_bc", self.train_bc)

@@ -93,8 +93,8 @@ def test_two_gloo_processes_match_one_process_and_resume_bit_identically(tmp_pat
 def stage_runs(tmp_path_factory):
     """A tiny LeRobot dataset, a VAE trained 2 steps on it, and the stages trained on it by 2 DDP
     processes (the reference of the FSDP test): (dataset, vae, runs directory, reports directory)."""
-    from vidman.pipelines.steps import train_vae_on_dataset
     from vidman.training.configs import VAETrainConfig
+    from vidman.training.vae import train_vae_on_dataset
 
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
 

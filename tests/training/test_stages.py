@@ -7,9 +7,9 @@ from safetensors.torch import load_file
 
 from vidman.models.vidman import VidManPolicy
 from vidman.evaluation.runs import eval_offline, predict_video
-from vidman.pipelines.steps import train_vae_on_dataset
 from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 from vidman.training.stages import finetune, pretrain
+from vidman.training.vae import train_vae_on_dataset
 
 from tests.helpers.lerobot_fixtures import write_tiny_dataset
 
@@ -159,7 +159,7 @@ def test_a_run_directory_refuses_other_settings(data, tmp_path):
 
 def test_a_kept_checkpoint_evaluates_as_a_run(data, tmp_path):
     """Learning curves: `--checkpoint STEP` gives a run directory whose policy has that step's EMA weights."""
-    from vidman.pipelines.steps import checkpoint_run
+    from vidman.evaluation.runs import checkpoint_run
 
     root, vae = data
     s2 = finetune([str(root)], tmp_path / "s2", Stage2Config.resolve(steps=4, batch_size=4, ckpt_every=2, keep_checkpoints=10),

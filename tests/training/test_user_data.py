@@ -98,7 +98,7 @@ def test_state_or_action_widths_that_differ_fail(tok, tmp_path):
 
 @pytest.fixture(scope="module")
 def vae(tmp_path_factory):
-    from vidman.pipelines.steps import train_vae_on_dataset
+    from vidman.training.vae import train_vae_on_dataset
 
     out = tmp_path_factory.mktemp("vae") / "vae"
     train_vae_on_dataset(str(WRIST), str(out), VAETrainConfig.resolve(steps=2, batch_size=4), progress=False)  # video + PNG frames
@@ -229,8 +229,8 @@ def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_
     from vidman.models.vidman import VidManPolicy
     from vidman.data.normalize import norm_key
     from vidman.evaluation.runs import eval_offline
-    from vidman.pipelines.steps import train_vae_on_dataset
     from vidman.training.stages import finetune
+    from vidman.training.vae import train_vae_on_dataset
 
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43, 30, 35))  # action[1] = frame index: 0..42
     small = write_tiny_dataset(tmp_path / "small", lengths=(6, 5, 7))  # 0..6

@@ -4,7 +4,8 @@ Each function reads RUN_DIR (run.json, model/), writes its results beside them (
 eval/eval.json, video_pred/) and returns them. ``eval_offline`` and ``eval_metaworld`` take either
 policy type (``vidman.models.load_policy`` picks the class the model directory records); the only
 per-type step is how the held-out windows are read (``HELD_OUT_WINDOWS``: VAE latents for VidMan,
-pixels for BC). ``predict_video`` scores a stage-1 world model.
+pixels for BC). ``predict_video`` scores a stage-1 world model. ``checkpoint_run`` makes a kept
+checkpoint a run directory of its own (RUN/curve/step-N), so every evaluation here reads it unchanged.
 """
 
 from __future__ import annotations
@@ -46,6 +47,48 @@ class _CachedText:
     def encode(self, texts):
         embs = [self.policy.instruction_tokens(t) for t in texts]
         return torch.stack([e for e, _ in embs]).cpu(), torch.stack([m for _, m in embs]).cpu()
+
+
+def checkpoint_run(run_dir: str | Path, step: int) -> Path:
+    """A run directory whose policy is the run's checkpoint at ``step`` (its EMA weights, as the final
+    export uses): RUN/curve/step-XXXXXXX with run.json and model/ (the final export's VAE,
+    normaliser and text cache, the checkpoint's weights). Every evaluation of a run then works on it
+    unchanged; learning curves evaluate one per kept checkpoint."""
+    from safetensors.torch import save_file
+
+    from vidman.io import atomic_dir, load_safetensors
+    from vidman.training.trainer import checkpoints
+
+    run_dir = Path(run_dir)
+    ckpt = run_dir / "checkpoints" / f"step-{int(step):07d}"
+    if not (ckpt / "state.json").exists():
+        kept = [int(c.name.split("-")[1]) for c in checkpoints(run_dir)]
+        raise MissingInput(f"{ckpt}: no such checkpoint; kept steps: {kept or 'none'} "
+                                "(train with --keep-checkpoints N to keep more)")
+    out = run_dir / "curve" / ckpt.name
+    if (out / "model" / "model.safetensors").exists():
+        return out
+    export = load_safetensors(run_dir / "model" / "model.safetensors")
+    weights = load_safetensors(ckpt / "model.safetensors")
+    if (ckpt / "ema.safetensors").exists():
+        weights.update(load_safetensors(ckpt / "ema.safetensors"))
+    # the trainer saw the network itself (VidMan) or a wrapper around it (BC's objective: "net." keys)
+    prefix = next((p for p in ("", "net.") if all(p + k in weights for k in export)), None)
+    if prefix is None:
+        missing = sorted(k for k in export if k not in weights and "net." + k not in weights)[:5]
+        raise InvalidInput(f"{ckpt}: its weights do not match the export in {run_dir / 'model'} (missing {missing})")
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_dir(out / "model") as tmp:
+        for f in (run_dir / "model").iterdir():
+            if f.name != "model.safetensors":
+                (tmp / f.name).symlink_to(f.resolve())
+        save_file({k: weights[prefix + k].contiguous() for k in export}, tmp / "model.safetensors")
+    info = read_run(run_dir)
+    save_json(out / "run.json", {**info, "checkpoint": int(step), "of_run": str(run_dir.resolve())})
+    for f in ("train_result.json", "metrics.jsonl"):
+        if (run_dir / f).exists() and not (out / f).exists():
+            (out / f).symlink_to((run_dir / f).resolve())
+    return out
 
 
 def _camera_maps(run: dict, roots: list[str]) -> list[dict] | None:

@@ -1,7 +1,7 @@
 """``vidman curves``: learning curves of trained runs, from their kept checkpoints.
 
 Each run's checkpoints (``--keep-checkpoints``) are turned into runs of their own
-(``steps.checkpoint_run``) and scored like a final model: Octo's offline metrics on the held-out
+(``evaluation.runs.checkpoint_run``) and scored like a final model: Octo's offline metrics on the held-out
 demos and, optionally, closed-loop success on held-out configurations. Runs that share a label
 (``VidMan=A/seed0 VidMan=A/seed1``) are averaged point by point (the i-th scored checkpoint of each). The x axes are optimizer steps and
 training wall-clock; a two-stage run's clock starts with its stage-1 training time, and BC's
@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from vidman.errors import MissingInput
+from vidman.evaluation.runs import checkpoint_run, eval_metaworld, eval_offline
 from vidman.io import save_json
-from vidman.evaluation.runs import eval_metaworld, eval_offline
-from vidman.pipelines.steps import checkpoint_run
 
 
 def kept_steps(run_dir: str | Path) -> list[int]:

@@ -89,7 +89,7 @@ def prepare_data(out: Path, prof: Profile, phases: Phases, console, workers: int
     """Phases shared by quickstart and ablate: target demos, extra pretraining videos, the VAE.
 
     Returns (target task names, target dataset root, every video dataset root for stage 1)."""
-    from vidman.pipelines.steps import train_vae_on_dataset
+    from vidman.training.vae import train_vae_on_dataset
     from vidman.sim.collect import collect_metaworld
 
     targets = _expand(prof.tasks)

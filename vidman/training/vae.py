@@ -4,7 +4,8 @@ One short loop: MSE (or L1) reconstruction + a small KL term (latent-diffusion's
 autoencoder, without the GAN/LPIPS terms, which need downloaded weights). After training, the
 latent scaling factor is set to 1 / std of the training latents (Rombach et al. 2022, as SD's
 0.18215 was obtained), held-out PSNR is measured, and the :class:`FrameTokenizer` is written to
-``out_dir`` atomically (a temporary sibling dir renamed into place).
+``out_dir`` atomically (a temporary sibling dir renamed into place). ``train_vae_on_dataset`` samples
+the frames from a LeRobot dataset (``vidman train-vae``, the quickstart's and ablate's VAE phase).
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from vidman.data.frames import resize_frames
+from vidman.data.lerobot import LeRobotMeta, iter_frames
+from vidman.errors import InvalidInput
 from vidman.io import atomic_dir
 from vidman.models.vae import FrameTokenizer, VAEConfig, build_vae
 from vidman.training.configs import VAETrainConfig
@@ -121,3 +125,33 @@ def train_vae(
 
 
 __all__ = ["train_vae", "psnr"]
+
+
+def train_vae_on_dataset(data: str, out: str, cfg: VAETrainConfig | None = None, *, progress: bool = True) -> dict:
+    """Train the small offline VAE (``cfg``: ``VAETrainConfig.resolve(...)``, default the quickstart's)
+    on (a subsample of) a dataset's camera frames.
+
+    ``latent_channels`` and ``block_out_channels`` (encoder widths; their count sets the downsampling)
+    shape the VAE: more latent channels keep the 8x8 latent grid (so the STDiT's token count), and
+    wider blocks cost more per step."""
+    cfg = cfg or VAETrainConfig()
+    meta = LeRobotMeta.load(data)
+    keys = [meta.camera_key(c) for c in cfg.cameras] if cfg.cameras else meta.rgb_camera_keys
+    if not keys:
+        raise InvalidInput(f"{data}: no camera features (video or image) to train a VAE on")
+    frames = []
+    rng = np.random.default_rng(cfg.seed)
+    for key in keys:
+        n = meta.total_frames
+        take = np.sort(rng.choice(n, size=min(n, cfg.max_frames // len(keys)), replace=False))
+        start = 0
+        for _, f in iter_frames(meta, key):  # one episode at a time; keep only the sampled frames
+            sel = take[(take >= start) & (take < start + len(f))] - start
+            start += len(f)
+            if len(sel):
+                x = resize_frames(torch.from_numpy(f[sel]), cfg.image_size)  # (n, 3, S, S) in [0, 1]
+                frames.append((x.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy())
+    vae = VAEConfig(image_size=cfg.image_size, latent_channels=cfg.latent_channels,
+                    **({"block_out_channels": cfg.block_out_channels} if cfg.block_out_channels else {}))
+    return train_vae(np.concatenate(frames), vae, out, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
+                     seed=cfg.seed, progress=progress)
