@@ -1,6 +1,7 @@
 """The ``vidman`` command line: the README's examples parse to the intended configs, every option
 has help, bad values fail with one clear line, and only user errors are turned into that line."""
 import argparse
+import json
 import re
 import shlex
 from pathlib import Path
@@ -179,3 +180,38 @@ def test_main_turns_user_errors_into_one_line_and_keeps_the_traceback_of_bugs(mo
     monkeypatch.setenv("VIDMAN_DEBUG", "1")
     with pytest.raises(InvalidInput):
         cli.main(["report", str(tmp_path)])
+
+
+def _one_line_error(argv, capsys) -> str:
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.splitlines()[1:] == ["(set VIDMAN_DEBUG=1 for the traceback)"], err
+    return err
+
+
+def test_a_bad_model_directory_is_one_line(tmp_path, capsys):
+    """load_policy's faults in the user's model directory (no config.json, an unknown policy type) and a
+    malformed run.json are user errors, not tracebacks."""
+    run = tmp_path / "run"
+    (run / "model").mkdir(parents=True)
+    (run / "run.json").write_text('{"stage": "stage2", "data": []}')
+    err = _one_line_error(["serve", str(run), "--insecure"], capsys)
+    assert f"{run / 'model' / 'config.json'}: not a policy directory (no config.json)" in err
+    (run / "model" / "config.json").write_text('{"policy_type": "transformer"}')
+    for argv in (["serve", str(run), "--insecure"], ["eval", "offline", str(run)]):
+        assert "not a saved policy (policy_type 'transformer'" in _one_line_error(argv, capsys)
+    (run / "run.json").write_text("{not json")
+    assert f"{run / 'run.json'}: cannot read JSON" in _one_line_error(["eval", "offline", str(run)], capsys)
+
+
+def test_a_bad_dataset_path_is_one_line(tmp_path, capsys):
+    missing = tmp_path / "no_such_dataset"
+    for argv in (["dataset", "info", str(missing)], ["train-vae", "--data", str(missing)],
+                 ["pretrain", "--data", str(missing), "--out", str(tmp_path / "s1"), "--vae", str(tmp_path / "vae")]):
+        assert f"{missing}: no such dataset directory" in _one_line_error(argv, capsys)
+    # a run whose dataset has no Meta-World collection record cannot say which configurations are held out
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"stage": "stage2", "data": [str(tmp_path)]}))
+    err = _one_line_error(["eval", "metaworld", str(run)], capsys)
+    assert "vidman_collection.json not found" in err and "was not written by collect_metaworld" in err

@@ -350,8 +350,7 @@ def _cmd_predict_video(a) -> None:
 
 
 def _cmd_eval_metaworld(a) -> None:
-    from vidman.evaluation.runs import eval_metaworld
-    from vidman.evaluation.runs import checkpoint_run
+    from vidman.evaluation.runs import checkpoint_run, eval_metaworld
 
     if a.checkpoint is not None:
         a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
@@ -361,8 +360,7 @@ def _cmd_eval_metaworld(a) -> None:
 
 
 def _cmd_eval_offline(a) -> None:
-    from vidman.evaluation.runs import eval_offline
-    from vidman.evaluation.runs import checkpoint_run
+    from vidman.evaluation.runs import checkpoint_run, eval_offline
 
     if a.data is not None:
         _resolve_data(a)

@@ -28,6 +28,7 @@ from vidman.data.frames import resize_frames
 from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, iter_frames, read_columns
 from vidman.data.normalize import ACTION_KEY, STATE_KEY
 from vidman.data.windows import episode_bounds
+from vidman.errors import InvalidInput
 from vidman.io import atomic_write_text, save_json
 
 
@@ -109,7 +110,7 @@ def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, ch
     the default float32 keeps the latents the recorded results were trained on."""
     key = meta.camera_key(camera)
     if dtype not in LATENT_DTYPES:
-        raise ValueError(f"latent dtype must be one of {sorted(LATENT_DTYPES)}, got {dtype!r}")
+        raise InvalidInput(f"latent dtype must be one of {sorted(LATENT_DTYPES)}, got {dtype!r}")
     root = cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / f"{image_size}-{dtype}"
     final = root / "latents.npy"
     if final.exists():
@@ -263,15 +264,15 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
     dims = None
     for root, meta, nm in zip(roots, metas, names):
         if meta.fps != fps:
-            raise ValueError(f"{root}: fps {meta.fps} differs from {fps} of {first}; one run trains on one fps, "
-                             f"because the window's interval s counts dataset frames (resample, or train them apart)")
+            raise InvalidInput(f"{root}: fps {meta.fps} differs from {fps} of {first}; one run trains on one fps, "
+                               f"because the window's interval s counts dataset frames (resample, or train them apart)")
         for c in cameras:
             meta.camera_key(nm.get(c, c))
         if with_actions:
             d = (_vector_key(meta, STATE_KEY) if STATE_KEY in meta.features else 0, _vector_key(meta, ACTION_KEY))
             if dims is not None and d != dims:
-                raise ValueError(f"{root}: (state, action) widths {d} differ from {dims} of {first}; one run trains "
-                                 f"one state and action space (state 0 = no observation.state)")
+                raise InvalidInput(f"{root}: (state, action) widths {d} differ from {dims} of {first}; one run trains "
+                                   f"one state and action space (state 0 = no observation.state)")
             dims = d
     ep_offset = 0
     for i, (root, meta) in enumerate(zip(roots, metas)):

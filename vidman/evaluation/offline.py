@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from vidman.errors import InvalidInput
+
 EPS_NORM = 1e-6  # Octo's denominator guard for zero-length vectors
 ANGLE_THRESHOLD = 0.5  # radians; Octo's direction tolerance
 MOVING_EPS = 0.01  # |a_xyz| above this counts as a moving step (Octo)
@@ -57,8 +59,8 @@ def _as_2d(x: Any, name: str) -> np.ndarray:
 def _check_pair(a: np.ndarray, p: np.ndarray, min_dim: int, what: str) -> None:
     if a.shape != p.shape:
         raise ValueError(f"{what}: ground truth shape {a.shape} != prediction shape {p.shape}")
-    if a.shape[-1] < min_dim:
-        raise ValueError(f"{what}: actions need at least {min_dim} dims, got {a.shape[-1]}")
+    if a.shape[-1] < min_dim:  # the dataset's action space: the user's input
+        raise InvalidInput(f"{what}: actions need at least {min_dim} dims, got {a.shape[-1]}")
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -93,7 +95,7 @@ def moving_mask(a: np.ndarray, eps: float = MOVING_EPS) -> np.ndarray:
     """(N,) bool: steps whose ground-truth xyz delta is longer than ``eps`` (strict)."""
     a = _as_2d(a, "a")
     if a.shape[-1] < 3:
-        raise ValueError(f"moving_mask: actions need at least 3 dims, got {a.shape[-1]}")
+        raise InvalidInput(f"moving_mask: actions need at least 3 dims, got {a.shape[-1]}")
     return np.linalg.norm(a[:, :3], axis=-1) > eps
 
 

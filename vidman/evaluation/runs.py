@@ -11,7 +11,6 @@ checkpoint a run directory of its own (RUN/curve/step-N), so every evaluation he
 from __future__ import annotations
 
 import functools
-import json
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +25,9 @@ from vidman.errors import InvalidInput, MissingInput
 from vidman.evaluation.closed_loop import evaluate_metaworld
 from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
                                        offline_metrics, save_offline)
-from vidman.io import save_json
+from vidman.io import read_json, save_json
 from vidman.models.policy import load_policy, policy_cameras
+from vidman.sim.collect import read_collection
 
 
 def read_run(run_dir: str | Path) -> dict:
@@ -35,7 +35,7 @@ def read_run(run_dir: str | Path) -> dict:
     path = Path(run_dir) / "run.json"
     if not path.exists():
         raise MissingInput(f"{path}: not a vidman run directory (no run.json)")
-    return json.loads(path.read_text())
+    return read_json(path)
 
 
 class _CachedText:
@@ -300,7 +300,7 @@ def eval_metaworld(run_dir: str | None, tasks=None, episodes_per_task: int = 10,
         raise InvalidInput("give RUN_DIR, or --server together with --out and --tasks")
     run = read_run(run_dir) if run_dir else {"data": []}
     data_root = run["data"][0] if run["data"] else None
-    collection = json.loads((Path(data_root) / "meta" / "vidman_collection.json").read_text()) if data_root else {}
+    collection = read_collection(data_root) if data_root else {}
     if tasks is None:
         if not collection:
             raise InvalidInput("--tasks is required when the run's dataset has no Meta-World collection record")

@@ -27,6 +27,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
+from vidman.errors import InvalidInput
 from vidman.models.init import init_linears_
 
 PREDICTION_TYPES = ("epsilon", "sample")
@@ -57,26 +58,26 @@ class ActionHeadConfig:
     def __post_init__(self) -> None:
         for name in ("action_dim", "chunk", "cond_dim", "hidden", "depth", "heads", "train_steps"):
             if getattr(self, name) < 1:
-                raise ValueError(f"ActionHeadConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise InvalidInput(f"ActionHeadConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.state_dim < 0:
-            raise ValueError(f"ActionHeadConfig.state_dim must be >= 0, got {self.state_dim}")
+            raise InvalidInput(f"ActionHeadConfig.state_dim must be >= 0, got {self.state_dim}")
         if self.hidden % self.heads:
-            raise ValueError(f"ActionHeadConfig.hidden={self.hidden} is not divisible by heads={self.heads}")
+            raise InvalidInput(f"ActionHeadConfig.hidden={self.hidden} is not divisible by heads={self.heads}")
         if not 1 <= self.inference_steps <= self.train_steps:
-            raise ValueError(
+            raise InvalidInput(
                 f"ActionHeadConfig.inference_steps must be in [1, train_steps={self.train_steps}], "
                 f"got {self.inference_steps}"
             )
         if self.prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"ActionHeadConfig.prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
+            raise InvalidInput(f"ActionHeadConfig.prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
         if self.beta_schedule not in BETA_SCHEDULES:
-            raise ValueError(f"ActionHeadConfig.beta_schedule must be one of {BETA_SCHEDULES}, got {self.beta_schedule!r}")
+            raise InvalidInput(f"ActionHeadConfig.beta_schedule must be one of {BETA_SCHEDULES}, got {self.beta_schedule!r}")
         if self.timestep_spacing not in TIMESTEP_SPACINGS:
-            raise ValueError(
+            raise InvalidInput(
                 f"ActionHeadConfig.timestep_spacing must be one of {TIMESTEP_SPACINGS}, got {self.timestep_spacing!r}"
             )
         if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"ActionHeadConfig.dropout must be in [0, 1), got {self.dropout}")
+            raise InvalidInput(f"ActionHeadConfig.dropout must be in [0, 1), got {self.dropout}")
 
 
 def timestep_embedding(k: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:

@@ -20,6 +20,7 @@ import torch
 from einops import rearrange
 from torch import nn
 
+from vidman.errors import InvalidInput
 from vidman.models.stdit import attention
 
 
@@ -33,7 +34,7 @@ class AdapterConfig:
 
     def __post_init__(self) -> None:
         if self.hidden_size % self.num_heads:
-            raise ValueError(f"AdapterConfig.hidden_size={self.hidden_size} not divisible by num_heads={self.num_heads}")
+            raise InvalidInput(f"AdapterConfig.hidden_size={self.hidden_size} not divisible by num_heads={self.num_heads}")
 
 
 class GatedSelfAttentionAdapter(nn.Module):

@@ -31,6 +31,7 @@ from torch import nn
 from vidman.config import WindowConfig, from_dict, to_dict
 from vidman.data.frames import resize_frames
 from vidman.data.normalize import Normalizer
+from vidman.errors import InvalidInput
 from vidman.models.init import init_linears_
 from vidman.models.policy import History, Policy
 
@@ -56,15 +57,15 @@ class BCConfig:
         self.channels = tuple(self.channels)
         for name in ("image_size", "cameras", "history", "state_dim", "text_dim", "action_dim", "chunk", "hidden"):
             if getattr(self, name) < 1:
-                raise ValueError(f"BCConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise InvalidInput(f"BCConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.channels or min(self.channels) < 1:
-            raise ValueError(f"BCConfig.channels must be non-empty positive widths, got {self.channels}")
+            raise InvalidInput(f"BCConfig.channels must be non-empty positive widths, got {self.channels}")
         if self.image_size % (2 ** len(self.channels)):
-            raise ValueError(
+            raise InvalidInput(
                 f"BCConfig.image_size={self.image_size} must be divisible by 2**len(channels)={2 ** len(self.channels)}"
             )
         if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"BCConfig.dropout must be in [0, 1), got {self.dropout}")
+            raise InvalidInput(f"BCConfig.dropout must be in [0, 1), got {self.dropout}")
 
     @property
     def feature_size(self) -> int:
@@ -182,8 +183,8 @@ class BCPolicy(Policy):
     def __init__(self, net: BCPolicyNet, normalizer: Normalizer, text_cache: dict, window: WindowConfig,
                  text_cfg=None, device: str | torch.device = "cpu", seed: int = 0, fps: float | None = None):
         if net.cfg.cameras != len(window.cameras) or net.cfg.history != window.history or net.cfg.chunk != window.chunk:
-            raise ValueError(f"BCConfig (cameras={net.cfg.cameras}, history={net.cfg.history}, chunk={net.cfg.chunk}) "
-                             f"disagrees with the window {window}")
+            raise InvalidInput(f"BCConfig (cameras={net.cfg.cameras}, history={net.cfg.history}, chunk={net.cfg.chunk}) "
+                               f"disagrees with the window {window}")
         self.window = window  # bc_window: every camera (wrist included) with m history frames, no future
         self.cameras = self.history_cameras = window.cameras
         self.executed_steps = min(window.interval, window.chunk)  # VidMan's receding horizon

@@ -41,7 +41,7 @@ from torch import nn
 
 from vidman.config import from_dict, to_dict
 from vidman.data.normalize import Normalizer, require_finite
-from vidman.errors import MissingInput
+from vidman.errors import InvalidInput, MissingInput
 from vidman.io import atomic_dir, load_safetensors, read_json, read_model_config
 from vidman.models.action_queue import ActionQueue
 from vidman.models.text import InstructionCache
@@ -308,12 +308,12 @@ def policy_type(model_dir: str | Path) -> str:
     """The ``policy_type`` a model directory records (inferred from ``format`` for older directories)."""
     cfg_file = Path(model_dir) / "config.json"
     if not cfg_file.exists():
-        raise FileNotFoundError(f"{cfg_file}: not a policy directory (no config.json)")
+        raise MissingInput(f"{cfg_file}: not a policy directory (no config.json)")
     meta = read_json(cfg_file)
     kind = meta.get("policy_type") or LEGACY_FORMATS.get(meta.get("format"))
     if kind not in POLICY_TYPES:
-        raise ValueError(f"{cfg_file}: not a saved policy (policy_type {meta.get('policy_type')!r}, format "
-                         f"{meta.get('format')!r}); policy types: {sorted(POLICY_TYPES)}")
+        raise InvalidInput(f"{cfg_file}: not a saved policy (policy_type {meta.get('policy_type')!r}, format "
+                           f"{meta.get('format')!r}); policy types: {sorted(POLICY_TYPES)}")
     return kind
 
 

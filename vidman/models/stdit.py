@@ -33,6 +33,7 @@ import torch.utils.checkpoint
 from einops import rearrange
 from torch import nn
 
+from vidman.errors import InvalidInput, MissingInput
 from vidman.models.init import init_linears_
 
 # ---------------------------------------------------------------------------------------------
@@ -64,29 +65,29 @@ class STDiTConfig:
         self.input_size = tuple(int(v) for v in self.input_size)
         self.patch_size = tuple(int(v) for v in self.patch_size)
         if len(self.input_size) != 3 or len(self.patch_size) != 3:
-            raise ValueError(
+            raise InvalidInput(
                 f"STDiTConfig.input_size and patch_size must be (T, H, W), got {self.input_size}, {self.patch_size}"
             )
         for name in ("in_channels", "hidden_size", "depth", "num_heads", "caption_channels", "model_max_length"):
             if getattr(self, name) < 1:
-                raise ValueError(f"STDiTConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise InvalidInput(f"STDiTConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.hidden_size % self.num_heads:
-            raise ValueError(
+            raise InvalidInput(
                 f"STDiTConfig.hidden_size={self.hidden_size} is not divisible by num_heads={self.num_heads}"
             )
         if self.hidden_size % 4:
-            raise ValueError(f"STDiTConfig.hidden_size={self.hidden_size} must be divisible by 4 (2D sin-cos)")
+            raise InvalidInput(f"STDiTConfig.hidden_size={self.hidden_size} must be divisible by 4 (2D sin-cos)")
         for i, (n, p) in enumerate(zip(self.input_size, self.patch_size)):
             if p < 1 or n % p:
-                raise ValueError(
+                raise InvalidInput(
                     f"STDiTConfig.input_size={self.input_size} is not divisible by patch_size={self.patch_size} "
                     f"(axis {i})"
                 )
         for name in ("class_dropout_prob", "dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"STDiTConfig.{name} must be in [0, 1), got {getattr(self, name)}")
+                raise InvalidInput(f"STDiTConfig.{name} must be in [0, 1), got {getattr(self, name)}")
         if self.mlp_ratio <= 0 or self.space_scale <= 0 or self.time_scale <= 0:
-            raise ValueError(
+            raise InvalidInput(
                 f"STDiTConfig mlp_ratio/space_scale/time_scale must be > 0, got "
                 f"{self.mlp_ratio}/{self.space_scale}/{self.time_scale}"
             )
@@ -127,7 +128,7 @@ PRESETS: dict[str, STDiTConfig] = {
 def stdit_config(preset: str = "tiny", **overrides: Any) -> STDiTConfig:
     """A named preset with fields overridden (validated again)."""
     if preset not in PRESETS:
-        raise ValueError(f"unknown STDiT preset {preset!r}; choose one of {sorted(PRESETS)}")
+        raise InvalidInput(f"unknown STDiT preset {preset!r}; choose one of {sorted(PRESETS)}")
     return dataclasses.replace(PRESETS[preset], **overrides)
 
 
@@ -562,7 +563,7 @@ def _read_state_dict(src: str | Path | dict) -> dict[str, torch.Tensor]:
     else:
         path = Path(src)
         if not path.is_file():
-            raise FileNotFoundError(f"Open-Sora checkpoint not found: {path}")
+            raise MissingInput(f"Open-Sora checkpoint not found: {path}")
         if path.suffix == ".safetensors":
             from vidman.io import load_safetensors
 
@@ -571,17 +572,17 @@ def _read_state_dict(src: str | Path | dict) -> dict[str, torch.Tensor]:
             try:
                 sd = torch.load(path, map_location="cpu", weights_only=True)
             except Exception as e:  # noqa: BLE001 - UnpicklingError for a global outside the allow-list, or corruption
-                raise ValueError(f"{path}: not a plain tensor checkpoint (torch.load(weights_only=True) refused it: "
-                                 f"{str(e).splitlines()[0]})") from None
+                raise InvalidInput(f"{path}: not a plain tensor checkpoint (torch.load(weights_only=True) refused it: "
+                                   f"{str(e).splitlines()[0]})") from None
     while isinstance(sd, dict):  # unwrap {"ema": {...}} / {"model": {...}} / {"state_dict": {...}}
         key = next((k for k in _WRAPPERS if isinstance(sd.get(k), dict)), None)
         if key is None:
             break
         sd = sd[key]
     if isinstance(sd, dict) and not any(isinstance(v, torch.Tensor) for v in sd.values()):
-        raise ValueError(f"checkpoint {src!s:.200} holds no tensors and no {_WRAPPERS} wrapper; keys {list(sd)[:10]}")
+        raise InvalidInput(f"checkpoint {src!s:.200} holds no tensors and no {_WRAPPERS} wrapper; keys {list(sd)[:10]}")
     if not isinstance(sd, dict):
-        raise ValueError(f"checkpoint {src!s:.200} is not a state dict (got {type(sd).__name__})")
+        raise InvalidInput(f"checkpoint {src!s:.200} is not a state dict (got {type(sd).__name__})")
     return {k.removeprefix("module."): v for k, v in sd.items() if isinstance(v, torch.Tensor)}
 
 
@@ -628,13 +629,13 @@ def load_opensora_checkpoint(
             new[k] = rearrange(v, "p c ... -> (p c) ...").to(target.dtype).contiguous()
             report.adapted.append(k)
         else:
-            raise ValueError(
+            raise InvalidInput(
                 f"Open-Sora checkpoint key {k!r} has shape {tuple(v.shape)} but the model expects "
                 f"{tuple(target.shape)}; adjust the STDiTConfig to match the checkpoint"
             )
     report.missing = sorted(set(own) - set(new))
     if strict and (unexpected or report.missing):
-        raise ValueError(
+        raise InvalidInput(
             f"Open-Sora checkpoint does not match the model: missing {report.missing[:20]} "
             f"(+{max(0, len(report.missing) - 20)}), unexpected {unexpected[:20]} (+{max(0, len(unexpected) - 20)})"
         )

@@ -54,7 +54,7 @@ class TextConfig:
         if self.max_length is None:
             self.max_length = _DEFAULT_MAX_LENGTH[self.encoder]
         if self.max_length < 1:
-            raise ValueError(f"TextConfig.max_length must be >= 1, got {self.max_length}")
+            raise InvalidInput(f"TextConfig.max_length must be >= 1, got {self.max_length}")
 
     @property
     def resolved_path(self) -> str:
@@ -173,15 +173,15 @@ class InstructionCache:
                            f"known: {sorted(self.known)}")
         limit = self.text_cfg.max_length
         if len(instruction) > limit * self.CHARS_PER_TOKEN:
-            raise ValueError(f"instruction of {len(instruction)} characters is longer than the {self.text_cfg.encoder} "
-                             f"text encoder reads ({limit} tokens, TextConfig.max_length)")
+            raise InvalidInput(f"instruction of {len(instruction)} characters is longer than the {self.text_cfg.encoder} "
+                               f"text encoder reads ({limit} tokens, TextConfig.max_length)")
         with self._encode_lock:
             if self.encoder is None:
                 self.encoder = TextEncoder(self.text_cfg)
             n = len(self.encoder.tokenizer(instruction, truncation=False, verbose=False)["input_ids"])
             if n > limit:
-                raise ValueError(f"instruction of {n} tokens is longer than the {self.text_cfg.encoder} text encoder "
-                                 f"reads ({limit} tokens, TextConfig.max_length); shorten it: {instruction[:80]!r}...")
+                raise InvalidInput(f"instruction of {n} tokens is longer than the {self.text_cfg.encoder} text encoder "
+                                   f"reads ({limit} tokens, TextConfig.max_length); shorten it: {instruction[:80]!r}...")
             emb, mask = self.encoder.encode([instruction])
         value = self.convert(emb, mask)
         with self._lock:
@@ -246,14 +246,14 @@ class TextEmbeddingCache:
         path = Path(path).with_suffix(".safetensors")
         meta_path = path.with_suffix(".json")
         if not path.is_file() or not meta_path.is_file():
-            raise FileNotFoundError(f"text-embedding cache needs both {path} and {meta_path}")
+            raise MissingInput(f"text-embedding cache needs both {path} and {meta_path}")
         meta = json.loads(meta_path.read_text())
         tensors = load_safetensors(path)
         texts = meta.get("instructions")
         if texts is None or "emb" not in tensors or "mask" not in tensors or len(texts) != len(tensors["emb"]):
-            raise ValueError(f"{meta_path}: instruction list does not match the tensors in {path}")
+            raise InvalidInput(f"{meta_path}: instruction list does not match the tensors in {path}")
         if encoder is not None and encoder.identity != meta.get("identity"):
-            raise ValueError(
+            raise InvalidInput(
                 f"{path} was computed with text encoder {meta.get('identity')!r}, not {encoder.identity!r}"
             )
         cache = cls(encoder, identity=meta.get("identity"))

@@ -24,6 +24,8 @@ import torch
 from diffusers import AutoencoderKL
 from torch import nn
 
+from vidman.errors import InvalidInput, MissingInput
+
 CONFIG_NAME = "vidman_vae.json"
 SD_VAE_SCALING = 0.18215
 
@@ -47,23 +49,23 @@ class VAEConfig:
         self.block_out_channels = tuple(int(c) for c in self.block_out_channels)
         if self.pretrained is None:
             if not self.block_out_channels:
-                raise ValueError("VAEConfig.block_out_channels must not be empty")
+                raise InvalidInput("VAEConfig.block_out_channels must not be empty")
             bad = [c for c in self.block_out_channels if c % self.norm_num_groups]
             if bad:
-                raise ValueError(
+                raise InvalidInput(
                     f"VAEConfig.norm_num_groups={self.norm_num_groups} does not divide block_out_channels {bad}"
                 )
             if self.image_size % self.downsample:
-                raise ValueError(
+                raise InvalidInput(
                     f"VAEConfig.image_size={self.image_size} is not divisible by the downsample factor {self.downsample}"
                 )
         if self.latent_channels < 1 or self.layers_per_block < 1 or self.image_size < 1:
-            raise ValueError(
+            raise InvalidInput(
                 f"VAEConfig latent_channels/layers_per_block/image_size must be >= 1, got "
                 f"{self.latent_channels}/{self.layers_per_block}/{self.image_size}"
             )
         if self.scaling_factor is not None and not self.scaling_factor > 0:
-            raise ValueError(f"VAEConfig.scaling_factor must be > 0, got {self.scaling_factor}")
+            raise InvalidInput(f"VAEConfig.scaling_factor must be > 0, got {self.scaling_factor}")
 
     @property
     def downsample(self) -> int:
@@ -108,7 +110,7 @@ def load_vae(
         )
     except (OSError, ValueError) as e:
         hint = "" if allow_download else " (downloads are off: pass allow_download=True or a local dir)"
-        raise FileNotFoundError(f"no diffusers AutoencoderKL at {path_or_id!s}{hint}: {e}") from e
+        raise MissingInput(f"no diffusers AutoencoderKL at {path_or_id!s}{hint}: {e}") from e
     return vae, float(vae.config.scaling_factor)
 
 
@@ -219,7 +221,7 @@ class FrameTokenizer(nn.Module):
                 cfg = VAEConfig(**{**meta["config"], "block_out_channels": tuple(meta["config"]["block_out_channels"])})
                 scale = float(meta["scaling_factor"])
             except (KeyError, TypeError) as e:
-                raise ValueError(f"{meta_path}: malformed tokenizer metadata ({e})") from e
+                raise InvalidInput(f"{meta_path}: malformed tokenizer metadata ({e})") from e
             vae, _ = load_vae(path_or_id)
             return cls(vae, scale, cfg)
         vae, scale = load_vae(path_or_id, allow_download=allow_download, subfolder=subfolder)

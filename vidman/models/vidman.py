@@ -29,6 +29,7 @@ from torch import nn
 
 from vidman.config import from_dict, to_dict
 from vidman.data.normalize import Normalizer
+from vidman.errors import InvalidInput
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
 from vidman.models.policy import History, Policy
@@ -60,9 +61,9 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
-            raise ValueError(f"PolicyConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
+            raise InvalidInput(f"PolicyConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.future_input not in FUTURE_INPUTS:
-            raise ValueError(f"PolicyConfig.future_input must be one of {FUTURE_INPUTS}, got {self.future_input!r}")
+            raise InvalidInput(f"PolicyConfig.future_input must be one of {FUTURE_INPUTS}, got {self.future_input!r}")
         s = self.world.stdit
         w = self.world.window
         if self.wrist_patch == 0:
@@ -73,15 +74,15 @@ class PolicyConfig:
         if self.adapter is None:
             self.adapter = AdapterConfig(hidden_size=s.hidden_size, num_heads=s.num_heads)
         if self.head.state_dim not in (0, self.state_dim):
-            raise ValueError(f"ActionHeadConfig.state_dim={self.head.state_dim} must be 0 (no proprio in the head) "
-                             f"or the policy's state_dim={self.state_dim}")
+            raise InvalidInput(f"ActionHeadConfig.state_dim={self.head.state_dim} must be 0 (no proprio in the head) "
+                               f"or the policy's state_dim={self.state_dim}")
         if (self.head.action_dim, self.head.chunk, self.head.cond_dim) != (self.action_dim, w.chunk, s.hidden_size):
-            raise ValueError(
+            raise InvalidInput(
                 f"ActionHeadConfig (action_dim, chunk, cond_dim)={(self.head.action_dim, self.head.chunk, self.head.cond_dim)} "
                 f"must equal {(self.action_dim, w.chunk, s.hidden_size)} from the policy/window/backbone"
             )
         if self.n_action_steps < 0 or self.n_action_steps > w.chunk:
-            raise ValueError(f"PolicyConfig.n_action_steps must be in [0, chunk={w.chunk}], got {self.n_action_steps}")
+            raise InvalidInput(f"PolicyConfig.n_action_steps must be in [0, chunk={w.chunk}], got {self.n_action_steps}")
 
     @property
     def k(self) -> int:

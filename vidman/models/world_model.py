@@ -21,6 +21,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 from vidman.config import WindowConfig, from_dict, to_dict
+from vidman.errors import InvalidInput
 from vidman.io import atomic_dir, load_safetensors, read_model_config
 from vidman.models.stdit import STDiT, STDiTConfig
 
@@ -54,13 +55,13 @@ class WorldModelConfig:
 
     def __post_init__(self) -> None:
         if self.loss_frames not in ("future", "all"):
-            raise ValueError(f"WorldModelConfig.loss_frames must be 'future' or 'all', got {self.loss_frames!r}")
+            raise InvalidInput(f"WorldModelConfig.loss_frames must be 'future' or 'all', got {self.loss_frames!r}")
         if not self.residual_scale > 0:
-            raise ValueError(f"WorldModelConfig.residual_scale must be > 0, got {self.residual_scale}")
+            raise InvalidInput(f"WorldModelConfig.residual_scale must be > 0, got {self.residual_scale}")
         if self.prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"WorldModelConfig.prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
+            raise InvalidInput(f"WorldModelConfig.prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
         if self.stdit.input_size[0] != self.frames_per_sample:
-            raise ValueError(
+            raise InvalidInput(
                 f"STDiT input_size[0]={self.stdit.input_size[0]} but the window gives "
                 f"{self.frames_per_sample} frames ({len(self.window.cameras)} cameras x {self.window.num_frames})"
             )

@@ -18,6 +18,7 @@ import numpy as np
 from vidman.errors import MissingInput
 from vidman.evaluation.runs import checkpoint_run, eval_metaworld, eval_offline
 from vidman.io import save_json
+from vidman.sim.collect import read_collection
 
 
 def kept_steps(run_dir: str | Path) -> list[int]:
@@ -71,8 +72,7 @@ def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: 
         if ev_file.exists():
             ev = json.loads(ev_file.read_text())
         else:
-            collection = json.loads((Path(info["data"][0]) / "meta" / "vidman_collection.json").read_text())
-            tasks = collection["tasks"]
+            tasks = read_collection(info["data"][0])["tasks"]
             ev = eval_metaworld(str(run), ",".join(tasks), episodes, seed, workers, max_steps)
         success = float(ev["mean_success"])
     return {"xyz_accuracy": off.get("xyz_accuracy"), "mse": off.get("mse"), "success": success}

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vidman.errors import InvalidInput, MissingInput
 from vidman.io import atomic_write_text
 from vidman.sim.metaworld import INSTRUCTIONS, MetaWorldEnv, cached_env, close_cached_env, resolve_tasks, split_configs
 
@@ -83,9 +84,9 @@ def read_collection(root: str | Path) -> dict:
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path} not found: {root} was not written by collect_metaworld") from None
+        raise MissingInput(f"{path} not found: {root} was not written by collect_metaworld") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON: {e}") from None
+        raise InvalidInput(f"{path} is not valid JSON: {e}") from None
 
 
 _SETTINGS = ("tasks", "episodes_per_task", "cameras", "size", "seed", "max_steps", "fps", "n_eval_configs")
@@ -96,8 +97,8 @@ def _resume_state(out: Path, settings: dict, num_written: int) -> tuple[list, di
     meta = read_collection(out)
     for k in _SETTINGS:
         if meta.get(k) != settings[k]:
-            raise ValueError(f"cannot resume {out}: {k} was {meta.get(k)!r}, now {settings[k]!r}; "
-                             "use the same arguments or a new output directory")
+            raise InvalidInput(f"cannot resume {out}: {k} was {meta.get(k)!r}, now {settings[k]!r}; "
+                               "use the same arguments or a new output directory")
     episodes = meta["episodes"][:num_written]
     attempts: dict[str, list] = {}
     for task in settings["tasks"]:
@@ -132,9 +133,9 @@ def collect_metaworld(
     tasks = resolve_tasks(tasks)
     cameras = tuple(cameras)
     if episodes_per_task < 1:
-        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+        raise InvalidInput(f"episodes_per_task must be >= 1, got {episodes_per_task}")
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise InvalidInput(f"workers must be >= 1, got {workers}")
     MetaWorldEnv.check_settings(cameras, size, max_steps)
     out = Path(out)
     settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, cameras=list(cameras), size=size,
