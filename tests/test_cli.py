@@ -215,3 +215,25 @@ def test_a_bad_dataset_path_is_one_line(tmp_path, capsys):
     (run / "run.json").write_text(json.dumps({"stage": "stage2", "data": [str(tmp_path)]}))
     err = _one_line_error(["eval", "metaworld", str(run)], capsys)
     assert "vidman_collection.json not found" in err and "was not written by collect_metaworld" in err
+
+
+@pytest.mark.parametrize("outcome", ["done", "user error"])
+def test_main_destroys_the_process_group_it_ran_in(monkeypatch, tmp_path, outcome):
+    """Under torchrun the process group ends with the command (an abort at exit was seen without it)."""
+    import torch.distributed as dist
+
+    from vidman.evaluation import report
+
+    def build(*a, **k):
+        if outcome == "user error":
+            raise InvalidInput("bad run")
+        return "report.html"
+
+    monkeypatch.setattr(report, "build_report", build)
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'store'}", rank=0, world_size=1)
+    try:
+        assert cli.main(["report", str(tmp_path)]) == (0 if outcome == "done" else 2)
+        assert not dist.is_initialized()
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()

@@ -589,10 +589,19 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _leave_process_group() -> None:
+    """Under torchrun, destroy the process group before the interpreter exits: 2-process runs that
+    left it to interpreter exit sometimes aborted with "terminate called without an active exception"
+    (tests/training/dist_worker.py shuts down the same way). torch is not imported for this."""
+    dist = sys.modules.get("torch.distributed")  # only a command that imported torch can have a group
+    if dist is not None and dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one subcommand. A user error (``vidman.errors.UserError``: a bad flag value, file, dataset
     or run directory) is one line on stderr and status 2; any other exception is a bug and keeps its
-    traceback."""
+    traceback. A torch.distributed process group is destroyed on the way out, whatever the outcome."""
     try:
         a = parse_args(argv)
         a.func(a)
@@ -606,6 +615,8 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted: completed phases and the last checkpoint are kept; run the same command again to resume",
               file=sys.stderr)
         return 130
+    finally:
+        _leave_process_group()
 
 
 if __name__ == "__main__":
