@@ -25,6 +25,7 @@ from vidman.data.normalize import Normalizer
 from vidman.models.vae import FrameTokenizer, VAEConfig
 from vidman.models.vidman import VidManNet, VidManPolicy
 from vidman.training.presets import run_preset
+from vidman.training.configs import Stage2Config
 from vidman.training.stages import stage2_policy_config, world_config_for
 
 
@@ -37,7 +38,7 @@ def build_policy(preset: str, device: str) -> VidManPolicy:
     lat = p.image_size // vae_cfg.downsample
     text = (120, 4096) if p.text_encoder == "t5" else (1, 384)
     wcfg = world_config_for(window, p, (vae_cfg.latent_channels, lat, lat), text)
-    cfg = stage2_policy_config(p, wcfg, 4, 4, p.image_size)
+    cfg = stage2_policy_config(p, Stage2Config.resolve(preset), wcfg, 4, 4, p.image_size)
     stats = {"action": {"min": -np.ones(4), "max": np.ones(4)}, "observation.state": {"mean": np.zeros(4), "std": np.ones(4)}}
     norm = Normalizer(stats, {"action": "min_max", "observation.state": "mean_std"})
     cache = {"push the puck to the goal": (torch.randn(*text), torch.ones(text[0], dtype=torch.bool))}

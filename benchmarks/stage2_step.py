@@ -14,6 +14,7 @@ bit-equality).
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import statistics
@@ -58,7 +59,13 @@ def synthetic_stage2(preset: str, window):
     text = (120, 4096) if p.text_encoder == "t5" else (1, 384)
     wcfg = stages.world_config_for(window, p, latent, text)
     data, normalizer = _synthetic_data(latent, text, frames=4000 if preset != "paper" else 400)
-    return stages.stage2_policy_config(p, wcfg, 4, 4, p.image_size), data, normalizer
+    if "cfg" in inspect.signature(stages.stage2_policy_config).parameters:  # this checkout: the resolved Stage2Config
+        from vidman.training.configs import Stage2Config
+
+        pcfg = stages.stage2_policy_config(p, Stage2Config.resolve(preset), wcfg, 4, 4, p.image_size)
+    else:  # a baseline commit: the preset's gate init was the function's default
+        pcfg = stages.stage2_policy_config(p, wcfg, 4, 4, p.image_size)
+    return pcfg, data, normalizer
 
 
 def worker(steps: int, batch_size: int, out: str) -> None:

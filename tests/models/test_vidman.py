@@ -190,13 +190,14 @@ def _preset_net(gate_init=None, variant="adapter"):
     """The tiny preset's stage-2 network exactly as ``finetune`` builds it (64 px, 8x8x4 latents, MiniLM)."""
     from vidman.config import WindowConfig
     from vidman.training.presets import run_preset
+    from vidman.training.configs import Stage2Config
     from vidman.training.stages import stage2_policy_config, world_config_for
 
     p = run_preset("tiny")
     wcfg = world_config_for(WindowConfig(cameras=("corner",), wrist_cameras=("gripperPOV",)), p, (4, 8, 8), (1, 384))
     torch.manual_seed(0)
-    return VidManNet(stage2_policy_config(p, wcfg, state_dim=4, action_dim=4, image_size=64, gate_init=gate_init,
-                                          variant=variant))
+    cfg = Stage2Config.resolve("tiny", gate_init=gate_init, variant=variant)  # None: the preset's gate
+    return VidManNet(stage2_policy_config(p, cfg, wcfg, state_dim=4, action_dim=4, image_size=64))
 
 
 def _preset_batch(net, b=6):

@@ -175,11 +175,11 @@ def _input_image_size(sizes: dict[str, tuple[int, int]], cameras) -> int | list 
     return next(iter(per.values())) if len({str(v) for v in per.values()}) == 1 else per
 
 
-def stage2_policy_config(p, wcfg: WorldModelConfig, state_dim: int, action_dim: int, image_size: int,
-                         head_prediction: str = "sample", gate_init: float | None = None, head_state: bool = True,
-                         **policy_kw):
-    """The stage-2 PolicyConfig a preset ``p`` (RunPreset) gives on a world model: head width, dropout,
-    gate init; ``policy_kw`` sets PolicyConfig's switches (variant, future_input, freeze_backbone)."""
+def stage2_policy_config(p, cfg: Stage2Config, wcfg: WorldModelConfig, state_dim: int, action_dim: int,
+                         image_size: int):
+    """The stage-2 PolicyConfig on a world model: the preset ``p`` (RunPreset) gives the model's sizes
+    (head width, dropout), the resolved ``cfg`` the rest (gate init, head target and proprioception
+    token, variant, future input, frozen backbone, wrist history); no default is looked up here."""
     from vidman.models.action_head import ActionHeadConfig
     from vidman.models.adapter import AdapterConfig
     from vidman.models.vidman import PolicyConfig
@@ -188,11 +188,11 @@ def stage2_policy_config(p, wcfg: WorldModelConfig, state_dim: int, action_dim: 
     return PolicyConfig(
         world=wcfg, state_dim=state_dim, action_dim=action_dim, image_size=image_size,
         head=ActionHeadConfig(action_dim=action_dim, chunk=wcfg.window.chunk, cond_dim=s.hidden_size,
-                              hidden=p.head_hidden, prediction_type=head_prediction, dropout=p.dropout,
-                              state_dim=state_dim if head_state else 0),
-        adapter=AdapterConfig(hidden_size=s.hidden_size, num_heads=s.num_heads, dropout=p.dropout,
-                              gate_init=p.gate_init if gate_init is None else gate_init),
-        **policy_kw)
+                              hidden=p.head_hidden, prediction_type=cfg.head_prediction, dropout=p.dropout,
+                              state_dim=state_dim if cfg.head_state else 0),
+        adapter=AdapterConfig(hidden_size=s.hidden_size, num_heads=s.num_heads, dropout=p.dropout, gate_init=cfg.gate_init),
+        variant=cfg.variant, future_input=cfg.future_input, freeze_backbone=cfg.freeze_backbone,
+        wrist_history=cfg.wrist_history)
 
 
 def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str | Path | None = None,
@@ -239,10 +239,7 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
     else:
         stats = action_stats(encoded, train_frames)
     normalizer = Normalizer(stats, modes)
-    pcfg = stage2_policy_config(p, wcfg, encoded.state.shape[1], encoded.action.shape[1], image_size,
-                                head_prediction=cfg.head_prediction, gate_init=cfg.gate_init, head_state=cfg.head_state,
-                                variant=cfg.variant, future_input=cfg.future_input, freeze_backbone=cfg.freeze_backbone,
-                                wrist_history=cfg.wrist_history)
+    pcfg = stage2_policy_config(p, cfg, wcfg, encoded.state.shape[1], encoded.action.shape[1], image_size)
     tcfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, schedule=cfg.schedule, warmup_steps=cfg.warmup,
                        seed=cfg.seed, ckpt_every=cfg.ckpt_every, grad_accum=cfg.grad_accum, compile=cfg.compile, fsdp=cfg.fsdp,
                        ema_decay=cfg.ema_decay, progress=progress, keep_checkpoints=cfg.keep_checkpoints)
