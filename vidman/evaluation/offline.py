@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from vidman.errors import InvalidInput
+from vidman.io import atomic_file, atomic_write_text
 
 EPS_NORM = 1e-6  # Octo's denominator guard for zero-length vectors
 ANGLE_THRESHOLD = 0.5  # radians; Octo's direction tolerance
@@ -221,14 +222,15 @@ def offline_metrics(
 
 def save_offline(path: str | Path, metrics: dict, gt: np.ndarray | None = None, pred: np.ndarray | None = None,
                  dim_names: Sequence[str] | None = None) -> Path:
-    """Write ``offline.json`` (NaN -> null) and, given arrays, ``offline_episode.npz`` beside it."""
+    """Write ``offline.json`` (NaN -> null) and, given arrays, ``offline_episode.npz`` beside it (each atomically)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}
-    path.write_text(json.dumps(clean, indent=2))
+    atomic_write_text(path, json.dumps(clean, indent=2))
     if gt is not None and pred is not None:
         extra = {} if dim_names is None else {"dim_names": np.asarray(list(dim_names))}
-        np.savez(path.parent / "offline_episode.npz", gt=np.asarray(gt), pred=np.asarray(pred), **extra)
+        with atomic_file(path.parent / "offline_episode.npz") as tmp, open(tmp, "wb") as f:  # a file: savez adds no suffix
+            np.savez(f, gt=np.asarray(gt), pred=np.asarray(pred), **extra)
     return path
 
 

@@ -25,6 +25,7 @@ from vidman.evaluation import plots
 from vidman.evaluation.paper import (CALVIN_ABLATIONS, CALVIN_REFERENCE, METAWORLD_REFERENCE, OXE_OFFLINE_REFERENCE,
                                      SWEEPS)
 from vidman.errors import InvalidInput, MissingInput
+from vidman.io import atomic_write_text
 
 # what produces each artefact, for the "not available" notes
 PRODUCERS = {
@@ -459,7 +460,7 @@ def build_report(
 <nav>{nav}</nav><main>{"".join(sections)}</main></body></html>
 """
     index = out / "index.html"
-    index.write_text(page, encoding="utf-8")
+    atomic_write_text(index, page)
     return index
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from vidman.config import WindowConfig
 from vidman.errors import InvalidInput
-from vidman.io import atomic_write_text
+from vidman.io import atomic_write_text, save_json
 from vidman.pipelines.profiles import MT10_EXTRA, PROFILES, Profile, profile  # noqa: F401  (re-exported)
 from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 
@@ -144,7 +144,7 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
                "offline": {k: phases.done.get(f"offline metrics: {k}", {}).get("result") for k in runs},
                "video": phases.done.get("video prediction", {}).get("result"),
                "phase_seconds": {k: v["seconds"] for k, v in phases.done.items()}}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    save_json(out / "summary.json", summary)
     _print_table(console, summary, targets)
     return summary
 

@@ -46,7 +46,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 from vidman.errors import InvalidInput
-from vidman.io import atomic_dir, load_safetensors, read_json
+from vidman.io import atomic_dir, atomic_write_text, load_safetensors, read_json
 
 
 @dataclass
@@ -785,7 +785,7 @@ class _Logger:
         self.path = run_dir / "metrics.jsonl"
         if self.path.exists():  # drop rows logged after the checkpoint we resume from
             rows = [ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start]
-            self.path.write_text("".join(r + "\n" for r in rows))
+            atomic_write_text(self.path, "".join(r + "\n" for r in rows))  # a kill here keeps the old log
         self.file = self.path.open("a")
         try:
             from torch.utils.tensorboard import SummaryWriter
