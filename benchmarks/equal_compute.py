@@ -43,10 +43,8 @@ def worker(kind: str, q: str, steps: int, out: str, init: str | None) -> None:
     """Train ``kind`` (stage1 | stage2 | bc) for ``steps`` steps the way `vidman ablate --budget quick` does."""
     import dataclasses
 
-    from vidman.config import WindowConfig
-    from vidman.pipelines.ablate import VARIANTS, ablate_profile, stage1_config, stage2_config
+    from vidman.pipelines.ablate import VARIANTS, ablate_profile, bc_config, stage1_config, stage2_config
     from vidman.training.bc import train_bc
-    from vidman.training.configs import BCTrainConfig
     from vidman.training.stages import finetune, pretrain
 
     prof, v, qd = ablate_profile("quick"), VARIANTS["vidman"], Path(q)
@@ -58,10 +56,7 @@ def worker(kind: str, q: str, steps: int, out: str, init: str | None) -> None:
     elif kind == "stage2":
         finetune([target], out, dataclasses.replace(stage2_config(v, prof, 0), steps=steps), init=str(init), progress=False)
     else:
-        m, n, s = v.window
-        window = WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras, wrist_cameras=prof.wrist_cameras)
-        train_bc([target], out, BCTrainConfig.resolve(window=window, image_size=prof.size, steps=steps,
-                                                      batch_size=prof.batch_size, seed=0), progress=False)
+        train_bc([target], out, bc_config(v, prof, 0, steps=steps), progress=False)
 
 
 def run_one(kind: str, q: str, steps: int, threads: int, tmp: Path, i: int, init: str | None) -> tuple[float, Path]:

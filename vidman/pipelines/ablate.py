@@ -79,6 +79,16 @@ def stage2_config(v: Variant, prof: Profile, seed: int) -> Stage2Config | None:
 
 # -- running -------------------------------------------------------------------------------------
 
+def bc_config(v: Variant, prof: Profile, seed: int, seconds: float | None = None, steps: int | None = None) -> BCTrainConfig:
+    """The image-BC run of the variant's window (the m history frames of every camera, wrist cameras
+    included), for a wall-clock budget of ``seconds`` (VidMan's) or a fixed number of ``steps``."""
+    m, n, s = v.window
+    window = WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras, wrist_cameras=prof.wrist_cameras)
+    return BCTrainConfig.resolve(window=window, image_size=prof.size, seconds=seconds, steps=steps,
+                                 batch_size=prof.batch_size, seed=seed, ckpt_every=CKPT_EVERY,
+                                 keep_checkpoints=KEEP_CHECKPOINTS)
+
+
 def _train_seconds(run: Path) -> float:
     path = Path(run) / "train_result.json"
     if not path.exists():
@@ -96,11 +106,7 @@ def _train_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phas
         ref = phases.done.get(f"vidman/seed{seed}: train", {}).get("result")
         if not ref:
             raise RuntimeError(f"bc/seed{seed}: the vidman run of this seed must be trained first (its wall-clock is the budget)")
-        m, n, s = v.window
-        window = WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras, wrist_cameras=prof.wrist_cameras)
-        train_bc([target], run, BCTrainConfig.resolve(window=window, image_size=prof.size, seconds=ref["seconds"],
-                                                      batch_size=prof.batch_size, seed=seed, ckpt_every=CKPT_EVERY,
-                                                      keep_checkpoints=KEEP_CHECKPOINTS))
+        train_bc([target], run, bc_config(v, prof, seed, seconds=ref["seconds"]))
         return {"run": str(run), "seconds": _train_seconds(run)}
     seconds = 0.0
     s1 = None
