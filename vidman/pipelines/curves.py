@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from vidman.errors import MissingInput
-from vidman.evaluation.runs import checkpoint_run, eval_metaworld, eval_offline
-from vidman.io import save_json
+from vidman.evaluation.runs import checkpoint_run, eval_metaworld, eval_offline, read_run
+from vidman.io import read_json, save_json
 from vidman.sim.collect import read_collection
 
 
@@ -31,10 +31,10 @@ def wallclock(run_dir: str | Path) -> dict[int, float]:
     """Training seconds at each logged step of a run (a resumed run's clock restarts: its segments are
     chained), plus the stage-1 run's training seconds for a two-stage run."""
     run_dir = Path(run_dir)
-    info = json.loads((run_dir / "run.json").read_text())
+    info = read_run(run_dir)
     offset = 0.0
     if info.get("init"):
-        offset = float(json.loads((Path(info["init"]) / "train_result.json").read_text())["seconds"])
+        offset = float(read_json(Path(info["init"]) / "train_result.json")["seconds"])
     out, prev = {0: offset}, 0.0  # step 0: the clock's start
     for line in (run_dir / "metrics.jsonl").read_text().splitlines():
         row = json.loads(line)
@@ -57,20 +57,20 @@ def closed_loop_steps(steps: list[int], k: int | None) -> set[int]:
 
 def _final_step(run_dir: Path) -> int | None:
     res = run_dir / "train_result.json"
-    return int(json.loads(res.read_text())["step"]) if res.exists() and (run_dir / "model").is_dir() else None
+    return int(read_json(res)["step"]) if res.exists() and (run_dir / "model").is_dir() else None
 
 
 def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: int, seed: int, max_steps: int) -> dict:
-    info = json.loads((run_dir / "run.json").read_text())
+    info = read_run(run_dir)
     # the last checkpoint's EMA weights are the final export: reuse the run's own scores when it has them
     run = run_dir if step == _final_step(run_dir) else checkpoint_run(run_dir, step)
     off_file = run / "offline.json"
-    off = json.loads(off_file.read_text()) if off_file.exists() else eval_offline(str(run), seed=seed)
+    off = read_json(off_file) if off_file.exists() else eval_offline(str(run), seed=seed)
     success = None
     if closed_loop:
         ev_file = run / "eval" / "eval.json"
         if ev_file.exists():
-            ev = json.loads(ev_file.read_text())
+            ev = read_json(ev_file)
         else:
             tasks = read_collection(info["data"][0])["tasks"]
             ev = eval_metaworld(str(run), ",".join(tasks), episodes, seed, workers, max_steps)
@@ -99,7 +99,7 @@ def learning_curves(runs: list[tuple[str, str]], out: str | Path, closed_loop: b
         if points is not None and len(steps) > points:
             steps = sorted(closed_loop_steps(steps, points - 1))  # the last and N-1 evenly spaced others
         with_loop = closed_loop_steps(steps, closed_loop_points)
-        seed = int(json.loads((run_dir / "run.json").read_text())["config"]["train"]["seed"])
+        seed = int(read_run(run_dir)["config"]["train"]["seed"])
         clock = wallclock(run_dir)
         logged = np.array(sorted(clock))
         for i, step in enumerate(steps):
