@@ -355,7 +355,7 @@ def _cmd_eval_metaworld(a) -> None:
     if a.checkpoint is not None:
         a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
     res = eval_metaworld(a.run_dir, a.tasks, a.episodes_per_task, a.seed, a.workers, a.max_steps,
-                         a.videos_per_task, a.server, _api_key(a), a.out)
+                         a.videos_per_task, a.server, _api_key(a), a.out, a.n_action_steps, a.temporal_ensemble)
     _print_json({"tasks": res["tasks"], "mean_success": res["mean_success"], **({"groups": res["groups"]} if "groups" in res else {})})
 
 
@@ -546,6 +546,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=int, default=None,
                    help="evaluate the kept checkpoint of this step (its EMA weights) instead of the final model; "
                         "results go to RUN_DIR/curve/step-XXXXXXX (default: the final model)")
+    p.add_argument("--n-action-steps", type=_positive, default=None,
+                   help="actions of each predicted chunk executed before replanning, 1..chunk; results go to "
+                        "RUN_DIR/eval_nK (default: the policy's own, the frame interval)")
+    p.add_argument("--temporal-ensemble", type=float, default=None,
+                   help="ACT temporal ensembling: predict every step and average the overlapping chunks with "
+                        "weights exp(-C*i), oldest first (default: the policy's own, off)")
     p = command(ev, "offline", _cmd_eval_offline, "Octo's offline action metrics on held-out episodes")
     p.add_argument("run_dir", help="stage-2 run directory (writes RUN_DIR/offline.json)")
     p.add_argument("--data", nargs="+", default=None, help="datasets (default: the run's data)")

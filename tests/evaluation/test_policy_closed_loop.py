@@ -86,3 +86,18 @@ def test_a_bc_policy_is_served_and_evaluated_through_the_server_as_in_process(tm
                                size=16, out_dir=tmp_path / "local", **kw)
     assert remote["settings"]["cameras"] == ["corner", "gripperPOV"] and remote["settings"]["size"] == 16
     assert _episodes(tmp_path / "remote") == _episodes(tmp_path / "local") and len(_episodes(tmp_path / "local")) == 2
+
+
+def test_eval_metaworld_cli_overrides_the_execution_into_its_own_directory(tmp_path, capsys):
+    from vidman.cli import main
+
+    tiny_policy(instructions=(INSTRUCTIONS[TASK],)).save_pretrained(tmp_path / "run" / "model")
+    (tmp_path / "run" / "run.json").write_text(json.dumps({"data": []}))
+    args = ["eval", "metaworld", str(tmp_path / "run"), "--tasks", TASK, "--episodes-per-task", "1", "--max-steps", "6",
+            "--workers", "1", "--videos-per-task", "0"]
+    main([*args, "--n-action-steps", "1"])
+    main([*args, "--temporal-ensemble", "0.5"])
+    n1 = json.loads((tmp_path / "run" / "eval_n1" / "eval.json").read_text())
+    te = json.loads((tmp_path / "run" / "eval_te0.5" / "eval.json").read_text())
+    assert n1["settings"]["execution"] == {"n_action_steps": 1} and te["settings"]["execution"] == {"temporal_ensemble": 0.5}
+    assert not (tmp_path / "run" / "eval").exists()  # the default evaluation's directory is left alone

@@ -64,6 +64,28 @@ def test_temporal_ensemble_runs():
     assert all(np.isfinite(a).all() and a.shape == (4,) for a in out)
 
 
+def test_set_execution_overrides_the_receding_horizon_and_checks_its_range():
+    from vidman.errors import InvalidInput
+
+    pol = tiny_policy()
+    calls = []
+    sample = pol.sample_chunk
+    pol.sample_chunk = lambda *a, **k: calls.append(1) or sample(*a, **k)
+    assert pol.set_execution(n_action_steps=1) is pol and pol.metadata["n_action_steps"] == 1
+    for t in range(6):
+        pol.select_action(random_obs(seed=t))
+    assert len(calls) == 6  # a chunk at every step
+    h = pol.window.chunk
+    pol.set_execution(n_action_steps=h)
+    for t in range(2 * h):
+        pol.select_action(random_obs(seed=t))
+    assert len(calls) == 6 + 2  # a whole chunk executed before the next
+    with pytest.raises(InvalidInput, match=r"n_action_steps must be in \[1, chunk=\d+\], got 0"):
+        pol.set_execution(n_action_steps=0)
+    with pytest.raises(InvalidInput, match="temporal_ensemble must be >= 0, got -1"):
+        pol.set_execution(temporal_ensemble=-1)
+
+
 def test_only_finite_actions_leave_predict_action_chunk():
     import torch
 

@@ -94,9 +94,11 @@ def evaluate_metaworld(
     max_steps: int = 500,
     collection_meta: str | Path | dict | None = None,
     videos_per_task: int = 2,
+    policy_settings: dict | None = None,
 ) -> dict:
     """Run ``episodes_per_task`` held-out episodes per task; write and return ``out_dir/eval.json``.
-    collection_meta: a dataset root, its vidman_collection.json, or the loaded dict."""
+    collection_meta: a dataset root, its vidman_collection.json, or the loaded dict. policy_settings:
+    how the policy was run (e.g. its execution overrides), recorded in the report's settings."""
     tasks = resolve_tasks(tasks)
     if episodes_per_task < 1:
         raise InvalidInput(f"episodes_per_task must be >= 1, got {episodes_per_task}")
@@ -117,6 +119,7 @@ def evaluate_metaworld(
     ]
     report["settings"] = {"episodes_per_task": episodes_per_task, "max_steps": max_steps, "seed": seed,
                           "cameras": list(cameras), "size": size,
-                          "configs": "collection" if collection_meta is not None else "split_configs"}
+                          "configs": "collection" if collection_meta is not None else "split_configs",
+                          **(policy_settings or {})}
     atomic_write_text(out_dir / "eval.json", json.dumps(report, indent=1))
     return report

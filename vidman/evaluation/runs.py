@@ -293,9 +293,12 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
 
 def eval_metaworld(run_dir: str | None, tasks=None, episodes_per_task: int = 10, seed: int = 0, workers: int = 2,
                    max_steps: int = 500, videos_per_task: int = 2, server: str | None = None, api_key: str | None = None,
-                   out: str | None = None) -> dict:
+                   out: str | None = None, n_action_steps: int | None = None,
+                   temporal_ensemble: float | None = None) -> dict:
     """Closed-loop success of a run's policy (VidMan or BC; in-process, or behind ``server``) on held-out
-    configurations; writes OUT (default RUN_DIR/eval)/eval.json."""
+    configurations; writes OUT/eval.json. ``n_action_steps`` / ``temporal_ensemble`` override how the
+    policy executes its chunks (``Policy.set_execution``); OUT defaults to RUN_DIR/eval, or with an
+    override to RUN_DIR/eval_<override> (``execution_tag``), so the default evaluation is kept."""
     if run_dir is None and (server is None or out is None):
         raise InvalidInput("give RUN_DIR, or --server together with --out and --tasks")
     run = read_run(run_dir) if run_dir else {"data": []}
@@ -305,18 +308,31 @@ def eval_metaworld(run_dir: str | None, tasks=None, episodes_per_task: int = 10,
         if not collection:
             raise InvalidInput("--tasks is required when the run's dataset has no Meta-World collection record")
         tasks = ",".join(collection["tasks"])
+    execution = {k: v for k, v in (("n_action_steps", n_action_steps), ("temporal_ensemble", temporal_ensemble))
+                 if v is not None}
     if server:
         from vidman.serving.client import make_client
 
-        make_policy = functools.partial(make_client, server, api_key)
+        if temporal_ensemble:
+            raise InvalidInput("--temporal-ensemble runs in-process only (the websocket client executes chunks "
+                               "with a receding horizon); drop --server or the option")
+        make_policy = functools.partial(make_client, server, api_key, n_action_steps)
         if collection:
             cams, size = tuple(collection.get("cameras") or ("corner",)), int(collection.get("size", 64))
         else:  # no collection record: render what the served policy reads (its server refuses other frames)
             with make_policy() as client:
                 cams, size = tuple(client.metadata["cameras"]), int(client.metadata["image_size"])
     else:
-        make_policy = functools.partial(load_policy, str(Path(run_dir) / "model"), "cpu", seed)
+        make_policy = functools.partial(load_policy, str(Path(run_dir) / "model"), "cpu", seed, n_action_steps,
+                                        temporal_ensemble)
         cams, size = policy_cameras(Path(run_dir) / "model"), int(collection.get("size", 64))
-    out_dir = Path(out) if out else Path(run_dir) / "eval"
+    out_dir = Path(out) if out else Path(run_dir) / ("eval" + execution_tag(execution))
     return evaluate_metaworld(make_policy, tasks, episodes_per_task, cameras=cams, size=size, seed=seed, out_dir=out_dir,
-                              workers=workers, max_steps=max_steps, collection_meta=data_root, videos_per_task=videos_per_task)
+                              workers=workers, max_steps=max_steps, collection_meta=data_root, videos_per_task=videos_per_task,
+                              policy_settings={"execution": execution} if execution else None)
+
+
+def execution_tag(execution: dict) -> str:
+    """The suffix of an evaluation directory run with execution overrides: '' for none, '_n1', '_n10_te0.1'."""
+    short = {"n_action_steps": "n", "temporal_ensemble": "te"}
+    return "".join(f"_{short[k]}{v:g}" for k, v in execution.items())

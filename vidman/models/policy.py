@@ -212,6 +212,22 @@ class Policy:
         self.history = self.new_history()
         self.action_queue = ActionQueue(self.executed_steps, self.temporal_ensemble)
 
+    def set_execution(self, n_action_steps: int | None = None, temporal_ensemble: float | None = None) -> "Policy":
+        """Override how chunks are executed in closed loop (None keeps the saved setting): the receding
+        horizon ``n_action_steps`` (1..chunk) and ACT's ``temporal_ensemble`` coefficient (0 = off). Starts a
+        new episode; returns self."""
+        chunk = self.window.chunk
+        if n_action_steps is not None:
+            if not 1 <= int(n_action_steps) <= chunk:
+                raise InvalidInput(f"n_action_steps must be in [1, chunk={chunk}], got {n_action_steps}")
+            self.executed_steps = int(n_action_steps)
+        if temporal_ensemble is not None:
+            if not float(temporal_ensemble) >= 0:
+                raise InvalidInput(f"temporal_ensemble must be >= 0, got {temporal_ensemble}")
+            self.temporal_ensemble = float(temporal_ensemble)
+        self.reset()
+        return self
+
     @property
     def t(self) -> int:
         """Environment steps ``select_action`` has taken in this episode."""
@@ -332,11 +348,16 @@ def model_dir(path: str | Path) -> Path:
     return found
 
 
-def load_policy(path: str | Path, device: str = "cpu", seed: int = 0) -> Policy:
+def load_policy(path: str | Path, device: str = "cpu", seed: int = 0, n_action_steps: int | None = None,
+                temporal_ensemble: float | None = None) -> Policy:
     """The policy of a run directory (RUN_DIR/model) or model directory, of the class it records
-    (VidManPolicy or BCPolicy). Picklable as an evaluation worker's factory:
+    (VidManPolicy or BCPolicy); ``n_action_steps`` / ``temporal_ensemble`` override its saved execution
+    (``Policy.set_execution``). Picklable as an evaluation worker's factory:
     ``functools.partial(load_policy, path, "cpu", seed)``."""
-    return Policy.from_pretrained(model_dir(path), device=device, seed=seed)
+    policy = Policy.from_pretrained(model_dir(path), device=device, seed=seed)
+    if n_action_steps is not None or temporal_ensemble is not None:
+        policy.set_execution(n_action_steps, temporal_ensemble)
+    return policy
 
 
 def policy_cameras(path: str | Path) -> tuple[str, ...]:
