@@ -17,6 +17,7 @@ from pathlib import Path
 
 from vidman.config import WindowConfig
 from vidman.errors import InvalidInput, MissingInput, UserError
+from vidman.io import read_json
 from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES
 from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 from vidman.training.presets import PRESETS
@@ -80,7 +81,7 @@ def load_config(name_or_path: str) -> dict:
     if not path.exists():
         names = sorted(str(q.relative_to(CONFIG_DIR).with_suffix("")) for q in CONFIG_DIR.rglob("*.json")) if CONFIG_DIR.is_dir() else []
         raise MissingInput(f"--config {name_or_path}: no such file, nor a config name (known: {names})")
-    cfg = json.loads(path.read_text())
+    cfg = read_json(path)
     if not isinstance(cfg, dict) or not isinstance(cfg.get("args"), dict):
         raise InvalidInput(f"{path}: a config is a JSON object with an \"args\" object of option names and values")
     return {k.replace("-", "_"): v for k, v in cfg["args"].items()}

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from vidman.errors import InvalidInput, MissingInput
-from vidman.io import atomic_file, atomic_write_text
+from vidman.io import atomic_file, atomic_write_text, read_json
 
 ENCODERS = ("minilm", "clip", "t5")
 _DEFAULT_MAX_LENGTH = {"minilm": 32, "clip": 77, "t5": 120}
@@ -247,7 +247,7 @@ class TextEmbeddingCache:
         meta_path = path.with_suffix(".json")
         if not path.is_file() or not meta_path.is_file():
             raise MissingInput(f"text-embedding cache needs both {path} and {meta_path}")
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path)
         tensors = load_safetensors(path)
         texts = meta.get("instructions")
         if texts is None or "emb" not in tensors or "mask" not in tensors or len(texts) != len(tensors["emb"]):

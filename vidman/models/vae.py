@@ -25,6 +25,7 @@ from diffusers import AutoencoderKL
 from torch import nn
 
 from vidman.errors import InvalidInput, MissingInput
+from vidman.io import read_json
 
 CONFIG_NAME = "vidman_vae.json"
 SD_VAE_SCALING = 0.18215
@@ -216,7 +217,7 @@ class FrameTokenizer(nn.Module):
         """Our saved tokenizer, or any diffusers AutoencoderKL (its own scaling factor)."""
         meta_path = Path(path_or_id) / CONFIG_NAME
         if meta_path.is_file():
-            meta = json.loads(meta_path.read_text())
+            meta = read_json(meta_path)
             try:
                 cfg = VAEConfig(**{**meta["config"], "block_out_channels": tuple(meta["config"]["block_out_channels"])})
                 scale = float(meta["scaling_factor"])

@@ -18,7 +18,6 @@ The variants and the table's axes: ``pipelines.ablation_axes``; the paper's numb
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
@@ -34,6 +33,7 @@ from vidman.pipelines.ablation_axes import VARIANTS, Variant, paper_axes, resolv
 from vidman.pipelines.profiles import ABLATE_PROFILES, Profile, ablate_profile  # noqa: F401  (re-exported)
 from vidman.pipelines.quickstart import Phases, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
 from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config
+from vidman.io import read_json
 from vidman.training.stages import finetune, pretrain
 
 CKPT_EVERY = 250  # stage-2 and BC checkpoints: the points of the learning curves (``vidman curves``)
@@ -93,7 +93,7 @@ def _train_seconds(run: Path) -> float:
     path = Path(run) / "train_result.json"
     if not path.exists():
         raise MissingInput(f"{path}: the run has no train_result.json; did its training finish?")
-    return float(json.loads(path.read_text())["seconds"])
+    return float(read_json(path)["seconds"])
 
 
 def _train_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases, console, video_data: list[str],

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from vidman.config import WindowConfig
 from vidman.errors import InvalidInput
-from vidman.io import atomic_write_text, save_json
+from vidman.io import atomic_write_text, read_json, save_json
 from vidman.pipelines.profiles import MT10_EXTRA, PROFILES, Profile, profile  # noqa: F401  (re-exported)
 from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 
@@ -31,7 +31,7 @@ class Phases:
 
     def __init__(self, out: Path):
         self.path = out / "phases.json"
-        self.done = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.done = read_json(self.path) if self.path.exists() else {}
 
     def run(self, name: str, fn, console):
         if name in self.done:
@@ -58,7 +58,7 @@ def write_profile(out: Path, budget: str, prof: Profile) -> None:
     path = out / "profile.json"
     now = json.loads(json.dumps({"budget": budget, **asdict(prof)}))  # tuples -> lists, as read back
     if path.exists():
-        before = json.loads(path.read_text())
+        before = read_json(path)
         changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
         if changed:
             raise InvalidInput(f"{out} holds a run with other settings ({path}): "

@@ -16,7 +16,6 @@ keeps it) and continues from that checkpoint.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +28,7 @@ from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import window_indices
 from vidman.errors import InvalidInput
-from vidman.io import save_json
+from vidman.io import read_json, save_json
 from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet, pool_text, to_uint8
 from vidman.training.configs import BCTrainConfig
 from vidman.training.trainer import TrainConfig, train
@@ -147,7 +146,7 @@ def train_bc(data: list[str], out: str | Path, cfg: BCTrainConfig, *, progress: 
     if seconds is not None:
         budget_file = out / "budget.json"
         if budget_file.exists():
-            tcfg.steps = json.loads(budget_file.read_text())["steps"]
+            tcfg.steps = int(read_json(budget_file)["steps"])
         else:
             probe = train(objective, source, dataclasses.replace(tcfg, steps=PROBE_STEPS, ckpt_every=PROBE_STEPS), out,
                           desc="bc: timing")
