@@ -8,7 +8,10 @@ hits both alike; the figure is the ratio of median seconds per step. The loss of
 steps is printed too (the models differ, so it shows the change did not slow learning, not
 bit-equality).
 
-    .venv/bin/python benchmarks/stage2_step.py --baseline-rev e2af298 [--steps 40] [--batch-size 32] [--threads 2]
+    .venv/bin/python benchmarks/stage2_step.py --baseline-rev e2af298 [--steps 40] [--batch-size 32] [--threads 2] [--compile]
+
+``--compile`` trains this checkout's side under ``torch.compile`` (``TrainConfig.compile``; the
+baseline side as its commit defaults). The one-off compile falls in the untimed first steps.
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ def synthetic_stage2(preset: str, window):
     return pcfg, data, normalizer
 
 
-def worker(steps: int, batch_size: int, out: str) -> None:
+def worker(steps: int, batch_size: int, out: str, compile: bool = False) -> None:
     """Train the tiny preset's stage 2 for ``steps`` steps on synthetic data; write timings as JSON."""
     import torch
 
@@ -105,7 +108,8 @@ def worker(steps: int, batch_size: int, out: str) -> None:
     torch.manual_seed(0)
     net = VidManNet(pcfg)
     cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=p.stage2_lr, schedule=schedule, warmup_steps=max(steps // 10, 1),
-                      seed=0, log_every=1, ckpt_every=10**9, ema_decay=p.ema_decay, progress=False)
+                      seed=0, log_every=1, ckpt_every=10**9, ema_decay=p.ema_decay, progress=False,
+                      **({"compile": True} if compile else {}))
     with tempfile.TemporaryDirectory() as run:
         train(net, WindowSource(data, window, normalizer=normalizer), cfg, run, params=net.trainable_parameters())
         rows = [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines()]
@@ -115,12 +119,12 @@ def worker(steps: int, batch_size: int, out: str) -> None:
                                      "params": sum(p.numel() for p in net.parameters())}))
 
 
-def run_side(src: Path, steps: int, batch_size: int, threads: int) -> dict:
+def run_side(src: Path, steps: int, batch_size: int, threads: int, compile: bool = False) -> dict:
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
         code = (f"import sys; sys.path.insert(0, {str(src)!r}); sys.argv = ['x'];"
                 f"import importlib.util as u; s = u.spec_from_file_location('b', {str(Path(__file__).resolve())!r});"
-                f"m = u.module_from_spec(s); s.loader.exec_module(m); m.worker({steps}, {batch_size}, {f.name!r})")
+                f"m = u.module_from_spec(s); s.loader.exec_module(m); m.worker({steps}, {batch_size}, {f.name!r}, {compile})")
         subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=src)
         return json.loads(Path(f.name).read_text())
 
@@ -132,6 +136,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--compile", action="store_true", help="train this checkout's side under torch.compile")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "baseline"
@@ -140,20 +145,20 @@ def main() -> None:
             res = {"baseline": [], "this": []}
             for _ in range(a.repeats):
                 res["baseline"].append(run_side(base, a.steps, a.batch_size, a.threads))
-                res["this"].append(run_side(ROOT, a.steps, a.batch_size, a.threads))
+                res["this"].append(run_side(ROOT, a.steps, a.batch_size, a.threads, a.compile))
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False)
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     med = {k: statistics.median(r["seconds_per_step"] for r in v) for k, v in res.items()}
     print(f"stage-2 step, tiny preset, batch {a.batch_size}, {a.threads} threads, {a.steps} steps x {a.repeats} alternating runs")
     print(f"{'side':<28} {'params':>9} {'s/step (median)':>16} {'all runs':>22} {'loss @10':>9} {'@' + str(a.steps):>8}")
-    for k, label in (("baseline", f"baseline {a.baseline_rev}"), ("this", f"this checkout {head}")):
+    for k, label in (("baseline", f"baseline {a.baseline_rev}"), ("this", f"this checkout {head}" + (" compiled" if a.compile else ""))):
         r = res[k][0]
         runs = ", ".join(f"{x['seconds_per_step']:.3f}" for x in res[k])
         print(f"{label:<28} {r['params']:>9,} {med[k]:>16.3f} {runs:>22} {r['loss'][9]:>9.4f} {r['loss'][-1]:>8.4f}")
     print(f"speed-up: {med['baseline'] / med['this']:.2f}x")
     print(f"reproduce: .venv/bin/python benchmarks/stage2_step.py --baseline-rev {a.baseline_rev} --steps {a.steps} "
-          f"--batch-size {a.batch_size} --threads {a.threads} --repeats {a.repeats}")
+          f"--batch-size {a.batch_size} --threads {a.threads} --repeats {a.repeats}" + (" --compile" if a.compile else ""))
 
 
 if __name__ == "__main__":

@@ -163,6 +163,28 @@ def test_caption_drop_uses_null_embedding():
     torch.testing.assert_close(always(x, t, y), always(x, t, y2))
 
 
+@pytest.mark.parametrize("masked", [False, True])
+def test_bf16_cpu_attention_matches_the_fp32_kernel_to_bf16_rounding(masked):
+    import torch.nn.functional as F
+
+    from vidman.models.stdit import attention
+
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(3, 2, n, 16, generator=g) for n in (5, 7, 7))
+    mask = torch.rand(3, 1, 1, 7, generator=g) > 0.4 if masked else None
+    if masked:
+        mask[..., 0] = True  # every row keeps a key
+    ref = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    leaves = [t.bfloat16().requires_grad_() for t in (q, k, v)]
+    out = attention(*leaves, attn_mask=mask)
+    assert out.dtype == torch.bfloat16 and out.shape == ref.shape
+    torch.testing.assert_close(out.float(), ref, atol=3e-2, rtol=3e-2)
+    out.float().sum().backward()
+    assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in leaves)
+    if masked:  # a masked key gets no gradient
+        assert (leaves[1].grad.float().abs().sum((1, 3)) * ~mask[:, 0, 0]).max() == 0
+
+
 def test_y_mask_restricts_cross_attention():
     cfg = stdit_config("tiny", model_max_length=4)
     model = _randomize_zero_init(STDiT(cfg)).eval()

@@ -175,13 +175,22 @@ def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch
 
 def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, attn_mask: torch.Tensor | None = None,
               dropout_p: float = 0.0) -> torch.Tensor:
-    """F.scaled_dot_product_attention, computed in fp32 when given bf16 on the CPU: torch's bf16 CPU
-    attention kernel is slow (its backward took ~8x the fp32 one on tiny-preset shapes, and ~45% of
-    a bf16 stage-2 step), while the matmuls around it are what bf16 autocast speeds up."""
+    """Scaled dot-product attention (B, heads, N, d). On the CPU in bf16 it is written out: two bf16
+    matmuls (the AMX path) around an fp32 softmax. torch's bf16 CPU SDPA kernel is slow (its backward
+    took ~8x the fp32 one on tiny-preset shapes), and casting q, k, v to fp32 for the fp32 kernel
+    copies them: the written-out form took 0.55x to 0.75x of the fp32 kernel's fwd+bwd time on the
+    tiny preset's temporal, spatial and adapter shapes (1 thread), and agrees with it to bf16 rounding.
+    Elsewhere (fp32, CUDA) it is F.scaled_dot_product_attention."""
     if q.dtype == torch.bfloat16 and q.device.type == "cpu":
         with torch.autocast("cpu", enabled=False):
-            out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=attn_mask, dropout_p=dropout_p)
-        return out.to(q.dtype)
+            scores = torch.matmul(q, k.transpose(-1, -2)).float() * (q.shape[-1] ** -0.5)
+            if attn_mask is not None:
+                scores = (scores.masked_fill(~attn_mask, float("-inf")) if attn_mask.dtype == torch.bool
+                          else scores + attn_mask)
+            probs = scores.softmax(-1)
+            if dropout_p > 0:
+                probs = F.dropout(probs, dropout_p)
+            return torch.matmul(probs.to(v.dtype), v)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
 
 
@@ -475,7 +484,8 @@ class STDiT(nn.Module):
             if y_mask.shape != (B, L):
                 raise ValueError(f"STDiT y_mask must be ({B}, {L}), got {tuple(y_mask.shape)}")
             y_mask = y_mask.bool()
-            if not bool(y_mask.any(dim=1).all()):
+            # a data-dependent check: outside torch.compile only (inside it would break the graph here)
+            if not torch.compiler.is_compiling() and not bool(y_mask.any(dim=1).all()):
                 raise ValueError("STDiT y_mask has a sample with no caption token; keep at least one True")
         if drop_caption is None and self.training and cfg.class_dropout_prob > 0:
             drop_caption = torch.rand(B, device=x.device) < cfg.class_dropout_prob
