@@ -181,3 +181,19 @@ def test_report_renders_in_headless_chromium(tmp_path):
     assert shot.is_file()
     img = plt.imread(shot)
     assert img.shape[1] == 1280 and img[..., :3].std() > 0.05  # not a blank page
+
+
+def test_learning_curves_without_closed_loop_draw_only_the_offline_row(tmp_path):
+    import pytest
+    from PIL import Image
+
+    from vidman.evaluation.plots import plot_learning_curves
+
+    pts = [{"step": s, "seconds": 10.0 * s, "success": None, "success_std": None, "xyz_accuracy": 0.1 * s,
+            "xyz_accuracy_std": 0.01, "seeds": 2} for s in (1, 2, 3)]
+    offline = Image.open(plot_learning_curves({"a": pts}, tmp_path / "offline.png")).size
+    both = Image.open(plot_learning_curves({"a": [{**p, "success": 0.5, "success_std": 0.1} for p in pts]},
+                                           tmp_path / "both.png")).size
+    assert offline[0] == both[0] and offline[1] < 0.7 * both[1]  # one row of panels, not an empty success row
+    with pytest.raises(ValueError, match="no point has a success or an xyz_accuracy"):
+        plot_learning_curves({"a": [{**p, "xyz_accuracy": None} for p in pts]}, tmp_path / "none.png")

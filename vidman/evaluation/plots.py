@@ -161,10 +161,15 @@ def plot_learning_curves(curves: Mapping[str, Sequence[Mapping]], out_png: str |
 
     ``curves``: label -> points ``{"step", "seconds", "success" (mean, or None), "success_std",
     "xyz_accuracy", "xyz_accuracy_std", "seeds"}``, as ``vidman.pipelines.curves`` writes them."""
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharey="row")
+    ylabels = {"success": "closed-loop success (held-out configs)", "xyz_accuracy": "offline xyz accuracy (held-out demos)"}
+    keys = [k for k in ylabels if any(p.get(k) is not None for pts in curves.values() for p in pts)]
+    if not keys:
+        raise ValueError("plot_learning_curves: no point has a success or an xyz_accuracy")
+    # a row per metric that has points: curves drawn without closed loop get no empty success row
+    fig, axes = plt.subplots(len(keys), 2, figsize=(11, 3.75 * len(keys) + 0.5), sharey="row", squeeze=False)
     for label, pts in curves.items():
         pts = sorted(pts, key=lambda p: p["seconds"])
-        for row, key in enumerate(("success", "xyz_accuracy")):
+        for row, key in enumerate(keys):
             have = [p for p in pts if p.get(key) is not None]
             if not have:
                 continue
@@ -177,14 +182,14 @@ def plot_learning_curves(curves: Mapping[str, Sequence[Mapping]], out_png: str |
                 if err.any():
                     ax.fill_between(x, y - err, y + err, color=line.get_color(), alpha=0.15)
     for col, xl in enumerate(("optimizer steps (two-stage: stage 2 only)", "training wall-clock, min (two-stage: stage 1 + stage 2)")):
-        axes[1, col].set_xlabel(xl)
-    axes[0, 0].set_ylabel("closed-loop success (held-out configs)")
-    axes[1, 0].set_ylabel("offline xyz accuracy (held-out demos)")
+        axes[-1, col].set_xlabel(xl)
+    for row, key in enumerate(keys):
+        axes[row, 0].set_ylabel(ylabels[key])
     for ax in axes.flat:
         ax.grid(alpha=0.3)
         ax.set_ylim(-0.02, 1.02)
     with_lines = next((ax for ax in axes.flat if ax.get_legend_handles_labels()[0]), None)
-    if with_lines is not None:  # success is absent when curves were drawn without closed loop
+    if with_lines is not None:
         with_lines.legend(fontsize=8, loc="lower right")
     fig.suptitle("Learning curves (mean over seeds; band = std)")
     return _finish(fig, out_png)
