@@ -81,8 +81,8 @@ def load_config(name_or_path: str) -> dict:
     if not path.exists():
         names = sorted(str(q.relative_to(CONFIG_DIR).with_suffix("")) for q in CONFIG_DIR.rglob("*.json")) if CONFIG_DIR.is_dir() else []
         raise MissingInput(f"--config {name_or_path}: no such file, nor a config name (known: {names})")
-    cfg = read_json(path)
-    if not isinstance(cfg, dict) or not isinstance(cfg.get("args"), dict):
+    cfg = read_json(path)  # a JSON object, or an error naming the file
+    if not isinstance(cfg.get("args"), dict):
         raise InvalidInput(f"{path}: a config is a JSON object with an \"args\" object of option names and values")
     return {k.replace("-", "_"): v for k, v in cfg["args"].items()}
 

@@ -14,6 +14,8 @@ from typing import Callable
 
 import numpy as np
 
+from vidman.errors import InvalidInput
+
 
 class ActionQueue:
     """``next(predict, observe)`` -> the action (A,) for environment step ``t``, then ``t += 1``.
@@ -21,11 +23,14 @@ class ActionQueue:
     ``predict(t)`` returns the (h, A) chunk for step t; ``observe(t)``, called on the steps that do
     not predict, lets a policy record the frame it would otherwise not see."""
 
-    def __init__(self, n_action_steps: int, temporal_ensemble: float = 0.0) -> None:
+    def __init__(self, n_action_steps: int, temporal_ensemble: float = 0.0, chunk: int | None = None) -> None:
+        """chunk: the predicted chunk's length h, when known: n_action_steps must then be <= h too."""
+        if chunk is not None and not 1 <= n_action_steps <= chunk:
+            raise InvalidInput(f"n_action_steps must be in [1, chunk={chunk}], got {n_action_steps}")
         if n_action_steps < 1:
-            raise ValueError(f"ActionQueue.n_action_steps must be >= 1, got {n_action_steps}")
+            raise InvalidInput(f"ActionQueue.n_action_steps must be >= 1, got {n_action_steps}")
         if not temporal_ensemble >= 0:
-            raise ValueError(f"ActionQueue.temporal_ensemble must be >= 0, got {temporal_ensemble}")
+            raise InvalidInput(f"ActionQueue.temporal_ensemble must be >= 0, got {temporal_ensemble}")
         self.n_action_steps, self.temporal_ensemble = n_action_steps, temporal_ensemble
         self.reset()
 

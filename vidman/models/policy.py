@@ -216,15 +216,10 @@ class Policy:
         """Override how chunks are executed in closed loop (None keeps the saved setting): the receding
         horizon ``n_action_steps`` (1..chunk) and ACT's ``temporal_ensemble`` coefficient (0 = off). Starts a
         new episode; returns self."""
-        chunk = self.window.chunk
-        if n_action_steps is not None:
-            if not 1 <= int(n_action_steps) <= chunk:
-                raise InvalidInput(f"n_action_steps must be in [1, chunk={chunk}], got {n_action_steps}")
-            self.executed_steps = int(n_action_steps)
-        if temporal_ensemble is not None:
-            if not float(temporal_ensemble) >= 0:
-                raise InvalidInput(f"temporal_ensemble must be >= 0, got {temporal_ensemble}")
-            self.temporal_ensemble = float(temporal_ensemble)
+        n = self.executed_steps if n_action_steps is None else int(n_action_steps)
+        te = self.temporal_ensemble if temporal_ensemble is None else float(temporal_ensemble)
+        ActionQueue(n, te, chunk=self.window.chunk)  # checks both before anything changes
+        self.executed_steps, self.temporal_ensemble = n, te
         self.reset()
         return self
 

@@ -29,11 +29,11 @@ from vidman.config import WindowConfig
 from vidman.errors import InvalidInput, MissingInput
 from vidman.evaluation.runs import eval_metaworld, eval_offline
 from vidman.evaluation.tables import render_markdown, summarize, write_results
+from vidman.io import read_json
 from vidman.pipelines.ablation_axes import VARIANTS, Variant, paper_axes, resolve_variants
 from vidman.pipelines.profiles import ABLATE_PROFILES, Profile, ablate_profile  # noqa: F401  (re-exported)
 from vidman.pipelines.quickstart import Phases, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
 from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config
-from vidman.io import read_json
 from vidman.training.stages import finetune, pretrain
 
 CKPT_EVERY = 250  # stage-2 and BC checkpoints: the points of the learning curves (``vidman curves``)

@@ -54,10 +54,8 @@ class Client:
         self._metadata: dict = self._recv()
         chunk = int(self._metadata["chunk"])
         k = n_action_steps if n_action_steps is not None else int(self._metadata.get("n_action_steps", chunk))
-        if not 1 <= k <= chunk:
-            raise ValueError(f"n_action_steps must be in [1, chunk={chunk}], got {k}")
+        self._queue = ActionQueue(k, chunk=chunk)  # the in-process policies' receding horizon (the server keeps the frames)
         self.n_action_steps = k
-        self._queue = ActionQueue(k)  # the in-process policies' receding horizon (the server keeps the frames)
         self._history: RemoteHistory | None = None  # token of the server-side episode in use
         self.last_timing: dict = {}
         self.last_warnings: list[str] = []  # the server's notes on the last observation (e.g. state out of range)
