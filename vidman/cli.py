@@ -230,6 +230,10 @@ def _train_args(p: argparse.ArgumentParser, cls) -> None:
                    help="micro-batches per step: each process runs batch-size / (processes x grad-accum) at once "
                         "(default: the preset's)")
     _seed_arg(p)
+    p.add_argument("--token-grid", type=_positive, default=None,
+                   help="spatial tokens per side of each frame: the STDiT patch is the latent side divided by it "
+                        "(default: the preset's, tiny 4 = 16 tokens a 64 px frame" +
+                        ("" if stage == "stage1" else "; from --init, stage 1's") + ")")
     p.add_argument("--ckpt-every", type=_positive, default=_default(cls, "ckpt_every"), help="steps between checkpoints")
     p.add_argument("--text-encoder-path", default=None,
                    help="local path / hub id of the preset's CLIP or T5 text encoder (default: its hub id)")

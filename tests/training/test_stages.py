@@ -127,8 +127,34 @@ def test_a_latent_grid_the_token_grid_does_not_divide_is_refused():
     from vidman.training.stages import _patch_for
 
     assert _patch_for(run_preset("tiny"), 8, 8) == (1, 2, 2) and _patch_for(run_preset("paper"), 32, 32) == (1, 2, 2)
-    with pytest.raises(ValueError, match="6x6 latents do not divide into the preset's 4x4 token grid"):
+    with pytest.raises(ValueError, match="6x6 latents do not divide into a 4x4 token grid"):
         _patch_for(run_preset("tiny"), 6, 6)
+    assert _patch_for(run_preset("tiny"), 8, 8, token_grid=8) == (1, 1, 1)
+
+
+def test_a_token_grid_flag_sets_both_stages_and_stage2_keeps_stage1s(data, tmp_path):
+    """``--token-grid 8`` on the tiny preset's 8x8 latents: patch 1, 64 tokens a frame, in stage 1
+    and in the stage 2 built on it (wrist tokens too); stage 2 cannot change it, and from scratch
+    takes it as given."""
+    from vidman.cli import build_parser, config_of
+
+    root, vae = data
+    a = build_parser().parse_args(["pretrain", "--data", str(root), "--out", str(tmp_path / "s1"), "--token-grid", "8",
+                                   "--steps", "1", "--batch-size", "2", "--val-every", "0"])
+    cfg = config_of(a)
+    assert cfg.token_grid == 8 and Stage1Config.resolve("tiny").token_grid == 4
+    s1 = pretrain([str(root)], tmp_path / "s1", cfg, vae=str(vae), progress=False)
+    assert json.loads((s1 / "run.json").read_text())["config"]["world"]["stdit"]["patch_size"] == [1, 1, 1]
+    kw = dict(steps=1, batch_size=2, val_every=0, wrist_cameras=("gripperPOV",))
+    s2 = finetune([str(root)], tmp_path / "s2", Stage2Config.resolve(**kw), init=str(s1), progress=False)
+    pol = VidManPolicy.from_pretrained(s2 / "model")
+    assert pol.cfg.world.stdit.patch_size == (1, 1, 1) and pol.cfg.wrist_patch == 1
+    with pytest.raises(ValueError, match="--token-grid 4: the stage-1 run .* was trained with 8x8 tokens per frame"):
+        finetune([str(root)], tmp_path / "bad", Stage2Config.resolve(token_grid=4, **kw), init=str(s1), progress=False)
+    s0 = finetune([str(root)], tmp_path / "s0", Stage2Config.resolve(token_grid=8, **kw), vae=str(vae), progress=False)
+    assert VidManPolicy.from_pretrained(s0 / "model").cfg.world.stdit.patch_size == (1, 1, 1)
+    with pytest.raises(ValueError, match="token_grid must be a positive integer"):
+        Stage2Config.resolve(token_grid=0)
 
 
 @pytest.mark.parametrize("kw, needle", [({"steps": 0}, "steps must be a positive integer"),

@@ -80,7 +80,8 @@ class Stage1Config(_Resolvable):
 
     FROM_PRESET: ClassVar[dict[str, str]] = {
         "steps": "stage1_steps", "batch_size": "batch_size", "lr": "stage1_lr", "grad_accum": "grad_accum",
-        "ema_decay": "ema_decay", "prediction_type": "prediction_type", "residual": "residual"}
+        "ema_decay": "ema_decay", "prediction_type": "prediction_type", "residual": "residual",
+        "token_grid": "token_grid"}
 
     preset: str  # RunPreset name: model size, image size, text encoder, and the defaults below
     steps: int  # optimizer steps
@@ -90,6 +91,7 @@ class Stage1Config(_Resolvable):
     ema_decay: float  # EMA horizon ~1/(1-decay) steps: short CPU runs need a short one
     prediction_type: str  # what the STDiT predicts (WorldModelConfig.prediction_type)
     residual: bool  # diffuse each future frame's change from the last history frame (WorldModelConfig.residual)
+    token_grid: int  # spatial tokens per side of each frame (the STDiT patch is latent side // it; 0: the STDiT preset's patch)
     seed: int = 0  # data order, noise, dropout and initialisation
     window: WindowConfig = field(default_factory=WindowConfig)  # m, n, s, chunk and the video cameras
     loss_frames: str = "future"  # "future": loss on the future frames only; "all": history frames too
@@ -102,6 +104,8 @@ class Stage1Config(_Resolvable):
 
     def __post_init__(self) -> None:
         _check_positive(self, ("steps", "batch_size", "grad_accum", "ckpt_every"))
+        if self.token_grid != 0:  # 0: the STDiT preset's own patch
+            _check_positive(self, ("token_grid",))
         if not isinstance(self.window, WindowConfig):
             raise InvalidInput(f"Stage1Config.window must be a WindowConfig, got {self.window!r}")
 
@@ -144,6 +148,7 @@ class Stage2Config(_Resolvable):
     head_prediction: str = "sample"  # what the diffusion action head predicts: "sample" or "epsilon"
     head_state: bool = True  # proprioception also as a token of the action head (released code)
     wrist_history: bool = False  # wrist-camera tokens of the m history frames too, not only the current one
+    token_grid: int | None = None  # spatial tokens per side (None: stage 1's, or the preset's from scratch)
     text_encoder_path: str | None = None  # as for stage 1 (from scratch only: a stage-1 run brings its encoder)
     val_every: int = 5  # hold out every k-th episode of each task (0: none)
     ckpt_every: int = 500  # steps between checkpoints
@@ -154,6 +159,8 @@ class Stage2Config(_Resolvable):
 
     def __post_init__(self) -> None:
         _check_positive(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "keep_checkpoints"))
+        if self.token_grid is not None:
+            _check_positive(self, ("token_grid",))
         for name in ("cameras", "wrist_cameras"):
             if getattr(self, name) is not None:
                 setattr(self, name, tuple(getattr(self, name)))

@@ -58,17 +58,19 @@ def _text_encoder(name: str, path: str | None):
     return TextEncoder(cfg), cfg
 
 
-def _patch_for(preset, h: int, w: int) -> tuple[int, int, int]:
-    """STDiT patch that gives the preset's token grid on an h x w latent: the compute of a preset
-    stays the same whatever the VAE's downsampling (8x latents at 64 px: patch 2; 4x: patch 4)."""
+def _patch_for(preset, h: int, w: int, token_grid: int | None = None) -> tuple[int, int, int]:
+    """STDiT patch that gives the token grid (``token_grid``, else the preset's) on an h x w latent:
+    the compute of a preset stays the same whatever the VAE's downsampling (8x latents at 64 px:
+    patch 2; 4x: patch 4)."""
     from vidman.models.stdit import PRESETS as STDIT_PRESETS
 
-    if not preset.token_grid:
+    g = preset.token_grid if token_grid is None else token_grid
+    if not g:
         return STDIT_PRESETS[preset.stdit].patch_size
-    g = preset.token_grid
     if h % g or w % g:
-        raise InvalidInput(f"the VAE's {h}x{w} latents do not divide into the preset's {g}x{g} token grid "
-                         f"(RunPreset.token_grid); use a VAE whose latent side is a multiple of {g}")
+        raise InvalidInput(f"the VAE's {h}x{w} latents do not divide into a {g}x{g} token grid "
+                         f"(--token-grid / RunPreset.token_grid); use a grid that divides {h} and {w}, "
+                         f"or a VAE whose latent side is a multiple of {g}")
     return (1, h // g, w // g)
 
 
@@ -80,18 +82,21 @@ def _mixture_fields(weights, camera_maps, latent_dtype: str = "float32") -> dict
 
 
 def _world_config(window: WindowConfig, preset, tokenizer, text, loss_frames: str,
-                  prediction_type: str = "epsilon") -> WorldModelConfig:
+                  prediction_type: str = "epsilon", token_grid: int | None = None) -> WorldModelConfig:
     with torch.inference_mode():
         lat = tokenizer.encode(torch.zeros(1, 3, preset.image_size, preset.image_size))  # (1, C, h, w)
     emb, _ = text.encode(["probe"])
-    return world_config_for(window, preset, tuple(lat.shape[1:]), tuple(emb.shape[1:]), loss_frames, prediction_type)
+    return world_config_for(window, preset, tuple(lat.shape[1:]), tuple(emb.shape[1:]), loss_frames, prediction_type,
+                            token_grid)
 
 
 def world_config_for(window: WindowConfig, preset, latent: tuple[int, int, int], text: tuple[int, int],
-                     loss_frames: str = "future", prediction_type: str = "epsilon") -> WorldModelConfig:
-    """The world model a preset (RunPreset) builds over (C, h, w) latents and (L, D) caption embeddings."""
+                     loss_frames: str = "future", prediction_type: str = "epsilon",
+                     token_grid: int | None = None) -> WorldModelConfig:
+    """The world model a preset (RunPreset) builds over (C, h, w) latents and (L, D) caption embeddings,
+    with ``token_grid`` spatial tokens per side (None: the preset's)."""
     c, h, w = latent
-    overrides = {"patch_size": _patch_for(preset, h, w), "dropout": preset.dropout, **preset.stdit_overrides}
+    overrides = {"patch_size": _patch_for(preset, h, w, token_grid), "dropout": preset.dropout, **preset.stdit_overrides}
     stdit = stdit_config(preset.stdit, in_channels=c, input_size=(len(window.cameras) * window.num_frames, h, w),
                          caption_channels=text[1], model_max_length=text[0], **overrides)
     return WorldModelConfig(stdit=stdit, window=window, loss_frames=loss_frames, prediction_type=prediction_type)
@@ -128,7 +133,7 @@ def pretrain(data: list[str], out: str | Path, cfg: Stage1Config, *, vae: str, p
         encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False,
                                   camera_maps=camera_maps, latent_dtype=cfg.latent_dtype)
     train_eps, val_eps = split_episodes(encoded, cfg.val_every)
-    wcfg = _world_config(window, p, tokenizer, text, cfg.loss_frames, cfg.prediction_type)
+    wcfg = _world_config(window, p, tokenizer, text, cfg.loss_frames, cfg.prediction_type, cfg.token_grid)
     source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False, weights=weights)
     if cfg.residual:
         wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, cfg.seed))
@@ -195,6 +200,15 @@ def stage2_policy_config(p, cfg: Stage2Config, wcfg: WorldModelConfig, state_dim
         wrist_history=cfg.wrist_history)
 
 
+def _check_token_grid(token_grid: int | None, stdit, init) -> None:
+    """A stage-2 run on a stage-1 backbone keeps its token grid (its patch embedding's shape)."""
+    have = stdit.input_size[1] // stdit.patch_size[1]
+    if token_grid is not None and token_grid != have:
+        raise InvalidInput(f"--token-grid {token_grid}: the stage-1 run {init} was trained with {have}x{have} tokens "
+                         f"per frame (patch {tuple(stdit.patch_size)} on {stdit.input_size[1]}x{stdit.input_size[2]} "
+                         "latents); stage 2 keeps stage 1's grid, so leave --token-grid unset")
+
+
 def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str | Path | None = None,
              vae: str | None = None, progress: bool = True, weights: list[float] | None = None,
              camera_maps: list[dict[str, str]] | None = None, grippers: list[dict | None] | None = None) -> Path:
@@ -216,6 +230,7 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
 
         text = TextEncoder(text_cfg)
         window = cfg.window_on(world.cfg.window, from_stage1=True)
+        _check_token_grid(cfg.token_grid, world.cfg.stdit, init)
         # stage 2 trains with the preset's dropout, whatever stage 1 used
         wcfg = dataclasses.replace(world.cfg, window=window, stdit=dataclasses.replace(world.cfg.stdit, dropout=p.dropout))
     else:
@@ -225,7 +240,7 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
         text, text_cfg = _text_encoder(p.text_encoder, cfg.text_encoder_path)
         window = cfg.window_on(WindowConfig(), from_stage1=False)
         image_size = p.image_size
-        wcfg = _world_config(window, p, tokenizer, text, "future")
+        wcfg = _world_config(window, p, tokenizer, text, "future", token_grid=cfg.token_grid)
         world = None
     with main_process_first():  # the main process fills the latent cache, the others read it
         encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
