@@ -181,7 +181,9 @@ class DiffusionActionHead(nn.Module):
         mask: torch.Tensor | None = None,  # (B, h) bool, True = valid step (not episode padding)
         generator: torch.Generator | None = None,  # fixes k and noise, for tests
         state: torch.Tensor | None = None,  # (B, state_dim) proprioception, when cfg.state_dim > 0
-    ) -> tuple[torch.Tensor, dict[str, float]]:
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The denoising loss and its metrics, as detached 0-d tensors (no host sync inside the step:
+        ``torch.compile`` traces it in one graph; the trainer turns them into floats when it logs)."""
         B, h, A = actions.shape
         if mask is not None and mask.shape != (B, h):
             raise ValueError(f"mask has shape {tuple(mask.shape)}, expected ({B}, {h})")
@@ -194,12 +196,12 @@ class DiffusionActionHead(nn.Module):
         err = (pred - target).pow(2)  # (B, h, A)
         if mask is None:
             loss = err.mean()
-            valid = B * h
+            valid = torch.tensor(float(B * h))
         else:
             w = mask.to(err.dtype)[..., None]  # (B, h, 1)
-            valid = int(mask.sum())
+            valid = w.sum().detach()
             loss = (err * w).sum() / (w.sum() * A).clamp_min(1.0)
-        return loss, {"action_loss": float(loss.detach()), "valid_steps": float(valid)}
+        return loss, {"action_loss": loss.detach(), "valid_steps": valid}
 
     def sample(
         self,

@@ -197,7 +197,7 @@ class VidManNet(nn.Module):
         loss, metrics = self.head.loss(batch["action"], cond, ~batch["action_is_pad"], state=self._head_state(batch))
         if self.cfg.variant == "cotrain":
             video_loss, _ = self.world(batch)
-            metrics["video_loss"] = float(video_loss.detach())
+            metrics["video_loss"] = video_loss.detach()
             loss = loss + self.cfg.cotrain_weight * video_loss
         return loss, metrics
 
