@@ -17,6 +17,13 @@ import numpy as np
 from vidman.errors import InvalidInput
 
 
+def check_horizon(n_action_steps: int, chunk: int) -> int:
+    """``n_action_steps`` if it is a receding horizon of an h = ``chunk`` chunk (1 <= k <= h)."""
+    if not 1 <= n_action_steps <= chunk:
+        raise InvalidInput(f"n_action_steps must be in [1, chunk={chunk}], got {n_action_steps}")
+    return int(n_action_steps)
+
+
 class ActionQueue:
     """``next(predict, observe)`` -> the action (A,) for environment step ``t``, then ``t += 1``.
 
@@ -25,8 +32,8 @@ class ActionQueue:
 
     def __init__(self, n_action_steps: int, temporal_ensemble: float = 0.0, chunk: int | None = None) -> None:
         """chunk: the predicted chunk's length h, when known: n_action_steps must then be <= h too."""
-        if chunk is not None and not 1 <= n_action_steps <= chunk:
-            raise InvalidInput(f"n_action_steps must be in [1, chunk={chunk}], got {n_action_steps}")
+        if chunk is not None:
+            check_horizon(n_action_steps, chunk)
         if n_action_steps < 1:
             raise InvalidInput(f"ActionQueue.n_action_steps must be >= 1, got {n_action_steps}")
         if not temporal_ensemble >= 0:

@@ -46,6 +46,7 @@ from websockets.asyncio.server import serve as ws_serve
 
 import vidman
 from vidman.errors import InvalidInput
+from vidman.models.action_queue import check_horizon
 from vidman.serving.protocol import (
     CONTROL_KEYS,
     ObservationError,
@@ -169,11 +170,9 @@ def server_metadata(policy_metadata: dict, config: ServerConfig) -> dict:
     md = dict(policy_metadata)
     md["cameras"] = list(md["cameras"])
     md.setdefault("instruction", "text")
-    k = config.n_action_steps or md.get("n_action_steps") or md["chunk"]
-    if not 1 <= k <= md["chunk"]:
-        raise ValueError(f"n_action_steps must be in [1, chunk={md['chunk']}], got {k}")
+    k = check_horizon(config.n_action_steps or md.get("n_action_steps") or md["chunk"], md["chunk"])
     md.update(
-        n_action_steps=int(k),
+        n_action_steps=k,
         observation_spec=observation_spec(md),
         max_message_bytes=config.max_message_bytes,
         reset="send {'reset': True} (alone or beside an observation) to start a new episode",
