@@ -1,11 +1,11 @@
 """The first 30 steps of each held-out drawer-open/door-open configuration: the policy's x/y action
 against the scripted expert's at the same state, per config (does the policy read where the target is?)."""
-import json, sys
+import json, os, sys
 import numpy as np
 from vidman.models import load_policy
 from vidman.sim.rollout import cached_env, _seed_everything
 kind, k, task = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-run = f"/work/exp/long/{kind}/seed{k}"
+run = kind if os.path.isdir(kind) else f"/work/exp/long/{kind}/seed{k}"  # a run directory, or the long study's vidman|bc
 ev = json.load(open(f"{run}/eval/eval.json"))
 pol = load_policy(f"{run}/model", "cpu", k)
 env = cached_env(task, ("corner", "gripperPOV"), 64, 300, raw_obs=False)
