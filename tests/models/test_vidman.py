@@ -267,3 +267,14 @@ def test_head_reads_proprioception_directly():
     assert not torch.allclose(a, b)  # same action tokens, other proprio: other prediction
     with pytest.raises(ValueError, match="proprioception"):
         net.head.denoiser(x, k, cond)
+
+
+def test_the_stage2_training_forward_traces_as_one_graph():
+    """``--compile`` gets the whole stage-2 loss in one graph: no host sync (``int(mask.sum())``,
+    ``float(loss)``) or data-dependent branch breaks it, as the trainer runs it (bf16 autocast on CPU)."""
+    net = _preset_net()
+    batch = _preset_batch(net, b=4)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        explained = torch._dynamo.explain(net)(batch)
+    assert explained.graph_break_count == 0, [r.reason for r in explained.break_reasons]
+    assert explained.graph_count == 1
