@@ -3,7 +3,7 @@
 # the long study's recipe (stage 1 1000 steps, seed 0's shared; stage 2 3000 steps per seed) with
 # --token-grid 8 (patch 1: 8 x 8 tokens a 64 px frame, against the tiny preset's 4 x 4).
 # Code: a frozen worktree W of the commit named in the docs (git worktree add --detach W REV).
-#   bash run.sh W Q OUT stage1|stage2 K|eval K [STEP]
+#   bash run.sh W Q OUT stage1|stage2 K|eval K [STEP]|evalbc K STEP
 # Q: a `vidman quickstart` output (data and VAE); OUT: this study's output.
 set -euo pipefail
 W=$1 Q=$2 OUT=$3 PART=$4
@@ -18,4 +18,7 @@ case "$PART" in
   eval) K=$5; R=$OUT/vidman/seed$K; STEP=${6:-}
         $V eval offline "$R" --seed "$K" ${STEP:+--checkpoint $STEP}
         $V eval metaworld "$R" --episodes-per-task 10 --seed "$K" --workers 1 --max-steps 300 ${STEP:+--checkpoint $STEP} ;;
+  evalbc) K=$5; R=$OUT/bc/seed$K; STEP=$6  # the image-BC run extend_bc.py continued, at its checkpoint STEP
+        $V eval offline "$R" --seed "$K" --checkpoint "$STEP"
+        $V eval metaworld "$R" --episodes-per-task 10 --seed "$K" --workers 1 --max-steps 300 --checkpoint "$STEP" ;;
 esac

@@ -12,7 +12,8 @@ TASKS = ["door-open-v3", "drawer-open-v3", "push-v3"]
 ROWS = {"VidMan 8x8 tokens, 1000 + 3000": (out_dir / "vidman", ""),
         "VidMan 8x8 tokens, 1000 + 1200": (out_dir / "vidman", "curve/step-0001200/"),
         "VidMan 4x4 tokens, 1000 + 3000 (long study)": (long_dir / "vidman", ""),
-        "image BC, 17742 steps (long study)": (long_dir / "bc", "")}
+        "image BC, 17742 steps (long study)": (long_dir / "bc", ""),
+        "image BC, 46000 steps (equal compute for 8x8 tokens, 1000 + 3000)": (out_dir / "bc", "curve/step-0046000/")}
 table = {}
 for name, (root, sub) in ROWS.items():
     per = []
