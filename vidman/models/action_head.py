@@ -196,7 +196,7 @@ class DiffusionActionHead(nn.Module):
         err = (pred - target).pow(2)  # (B, h, A)
         if mask is None:
             loss = err.mean()
-            valid = torch.tensor(float(B * h))
+            valid = err.new_tensor(float(B * h))  # on the loss's device and dtype, like the masked count
         else:
             w = mask.to(err.dtype)[..., None]  # (B, h, 1)
             valid = w.sum().detach()
