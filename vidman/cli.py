@@ -415,7 +415,8 @@ def _cmd_quickstart(a) -> None:
 def _cmd_ablate(a) -> None:
     from vidman.pipelines.ablate import ablate
 
-    ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers, first_seed=a.first_seed)
+    ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers, first_seed=a.first_seed, shift_views=a.shift_views,
+           shift_pad=a.shift_pad)
 
 
 # -- the parser ----------------------------------------------------------------------------------
@@ -446,6 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_positive, default=1, help="repeat each variant with this many seeds")
     p.add_argument("--first-seed", type=int, default=0,
                    help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
+    p.add_argument("--shift-views", type=int, default=0,
+                   help="image augmentation for VidMan's stage 2 and BC alike: K shifted views of every frame (default: 0)")
+    p.add_argument("--shift-pad", type=_positive, default=4, help="the most pixels a shifted view moves each way")
     _workers_arg(p)
 
     ds = sub.add_parser("dataset", help="dataset tools", formatter_class=_Help).add_subparsers(
@@ -519,6 +523,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra stage-2 cameras (full keys or short names), e.g. gripperPOV (default: none, or stage 1's)")
     p.add_argument("--head-prediction", default=_default(Stage2Config, "head_prediction"), choices=["sample", "epsilon"],
                    help="what the diffusion action head predicts")
+    p.add_argument("--shift-views", type=int, default=_default(Stage2Config, "shift_views"),
+                   help="image augmentation: K shifted copies of every frame (at most --shift-pad px each way), encoded "
+                        "once into the latent cache (K+1 times its size); each sample draws one (default: 0, none)")
+    p.add_argument("--shift-pad", type=_positive, default=_default(Stage2Config, "shift_pad"),
+                   help="the most pixels a shifted view moves each way, at the preset's image size")
     _train_args(p, Stage2Config)
     _window_args(p, stage2=True)
 

@@ -30,3 +30,14 @@ def test_a_truncated_record_of_a_run_directory_is_one_error_naming_it(tmp_path):
     (tmp_path / "phases.json").write_text("[]")
     with pytest.raises(InvalidInput, match=r"phases\.json: expected a JSON object, got list"):
         Phases(tmp_path)
+
+
+def test_a_run_made_before_a_profile_field_existed_resumes_at_its_default_and_not_at_another(tmp_path):
+    prof = profile("quick")
+    old = {"budget": "quick", **json.loads(json.dumps(dataclasses.asdict(prof)))}
+    del old["shift_views"], old["shift_pad"]  # a profile.json written before image augmentation existed
+    (tmp_path / "profile.json").write_text(json.dumps(old))
+    write_profile(tmp_path, "quick", prof)  # augmentation off: the same run
+    (tmp_path / "profile.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"shift_views=0 there, 4 now"):
+        write_profile(tmp_path, "quick", dataclasses.replace(prof, shift_views=4))

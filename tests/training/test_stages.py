@@ -1,4 +1,5 @@
 """Stage 1 and stage 2 through their library entry points on a tiny LeRobot dataset."""
+import dataclasses
 import json
 
 import pytest
@@ -257,3 +258,25 @@ def test_finetune_chunk_on_a_stage1_run_with_a_non_default_window(data, tmp_path
     assert main([*common, "--out", str(tmp_path / "bad"), "--chunk", "5", "--interval", "3"]) == 2
     assert "must keep stage 1's m, n, s and cameras; interval=3 here, 2 in stage 1" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_shifted_views_train_stage2_from_the_cli_and_a_run_keeps_its_augmentation(data, tmp_path, monkeypatch):
+    """``vidman finetune --shift-views 2 --shift-pad 3``: two shifted copies of every frame of every
+    camera go into the latent cache, training draws from all three views, and run.json records it; a
+    run directory refuses to resume with other shifts."""
+    from vidman.cli import build_parser, config_of
+
+    monkeypatch.setenv("VIDMAN_CACHE", str(tmp_path / "cache"))
+    root, vae = data
+    a = build_parser().parse_args(["finetune", "--data", str(root), "--out", str(tmp_path / "s2"), "--vae", str(vae),
+                                   "--shift-views", "2", "--shift-pad", "3", "--steps", "2", "--batch-size", "4",
+                                   "--val-every", "0", "--wrist-cameras", "gripperPOV"])
+    cfg = config_of(a)
+    assert (cfg.shift_views, cfg.shift_pad) == (2, 3) and Stage2Config.resolve().shift_views == 0
+    run = finetune([str(root)], tmp_path / "s2", cfg, vae=str(vae), progress=False)
+    assert json.loads((run / "run.json").read_text())["config"]["augment"] == {"shift_views": 2, "shift_pad": 3}
+    views = sorted(p.parent.name for p in (tmp_path / "cache").glob("latents/*/*/*/latents.npy"))
+    assert len(views) == 6 and sum("shift" in v for v in views) == 4  # 2 cameras x (frame + 2 shifts)
+    assert VidManPolicy.from_pretrained(run / "model").metadata["cameras"] == ["corner", "gripperPOV"]
+    with pytest.raises(ValueError, match=r"augment"):
+        finetune([str(root)], run, dataclasses.replace(cfg, shift_views=1), vae=str(vae), progress=False)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vidman.data.frames import resize_frames
+from vidman.data.frames import resize_frames, shift_frames
 from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, iter_frames, read_columns
 from vidman.data.normalize import ACTION_KEY, STATE_KEY
 from vidman.data.windows import episode_bounds
@@ -99,9 +99,11 @@ def _open_latents(path: Path) -> torch.Tensor:
 
 
 def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, chunk: int = 256,
-                  dtype: str = "float32") -> torch.Tensor:
+                  dtype: str = "float32", shift: tuple[int, int] = (0, 0)) -> torch.Tensor:
     """Latents (N, C, h, w) of every frame of ``camera`` (full key or short name; video or image feature),
-    cached per (frames' content identity, VAE, image size, dtype) and returned memory-mapped.
+    cached per (frames' content identity, VAE, image size, dtype, shift) and returned memory-mapped.
+    ``shift`` (dy, dx) encodes the frames translated by that many pixels after resizing
+    (``frames.shift_frames``): one shifted view of the data for image augmentation.
 
     Frames are decoded episode by episode and encoded ``chunk`` at a time in global frame order (the
     same batches whatever the episode lengths), so memory holds at most one episode and one chunk of
@@ -111,7 +113,9 @@ def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, ch
     key = meta.camera_key(camera)
     if dtype not in LATENT_DTYPES:
         raise InvalidInput(f"latent dtype must be one of {sorted(LATENT_DTYPES)}, got {dtype!r}")
-    root = cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / f"{image_size}-{dtype}"
+    dy, dx = (int(v) for v in shift)
+    view = f"-shift{dy}_{dx}" if (dy, dx) != (0, 0) else ""
+    root = cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / f"{image_size}-{dtype}{view}"
     final = root / "latents.npy"
     if final.exists():
         return _open_latents(final)
@@ -119,11 +123,12 @@ def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, ch
     with open(root / "lock", "w") as lock:  # one writer: concurrent runs (or ranks) wait, then read its file
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not final.exists():
-            _encode_into(meta, key, tokenizer, image_size, chunk, dtype, root)
+            _encode_into(meta, key, tokenizer, image_size, chunk, dtype, root, (dy, dx))
     return _open_latents(final)
 
 
-def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk: int, dtype: str, root: Path) -> None:
+def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk: int, dtype: str, root: Path,
+                 shift: tuple[int, int]) -> None:
     final, partial, progress = root / "latents.npy", root / "latents.partial.npy", root / "progress.json"
     lengths = np.array([ep["length"] for ep in meta.episodes])
     starts, total = np.r_[0, np.cumsum(lengths)[:-1]], int(lengths.sum())
@@ -158,10 +163,10 @@ def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk:
             held += len(pending[-1])
             while held >= chunk:
                 buf = torch.cat(pending)
-                write(tokenizer.encode(resize_frames(buf[:chunk], image_size)).float().cpu())
+                write(tokenizer.encode(shift_frames(resize_frames(buf[:chunk], image_size), *shift)).float().cpu())
                 pending, held = [buf[chunk:]], held - chunk
         if held:
-            write(tokenizer.encode(resize_frames(torch.cat(pending), image_size)).float().cpu())
+            write(tokenizer.encode(shift_frames(resize_frames(torch.cat(pending), image_size), *shift)).float().cpu())
     del out
     os.replace(partial, final)
     progress.unlink()
@@ -211,6 +216,8 @@ class EncodedData:
     frame_sizes: dict[str, tuple[int, int]] = dataclasses.field(default_factory=dict)  # camera -> stored (H, W)
     dataset: np.ndarray | None = None  # (N,) index into ``roots`` of each frame's dataset
     roots: list[str] = dataclasses.field(default_factory=list)  # the datasets, in order
+    shifted: list[dict] = dataclasses.field(default_factory=list)  # views 1.. of ``latents``: camera -> shifted frames' latents
+    shifts: list[tuple[int, int]] = dataclasses.field(default_factory=lambda: [(0, 0)])  # (dy, dx) px of each view
 
     def __post_init__(self) -> None:
         if self.dataset is None:  # one dataset
@@ -224,6 +231,10 @@ class EncodedData:
     def has_state(self) -> bool:
         """Whether the data carries proprioception (``observation.state``); without it stage 2 runs without proprio."""
         return self.state is not None and self.state.shape[1] > 0
+
+    def view(self, v: int) -> dict:
+        """camera -> latents of view ``v``: 0 is the frames themselves, v >= 1 the frames shifted by ``shifts[v]``."""
+        return self.latents if v == 0 else self.shifted[v - 1]
 
     def frames_of(self, episodes: np.ndarray) -> np.ndarray:
         """Global frame indices belonging to the given global episodes."""
@@ -242,7 +253,8 @@ def _vector_key(meta: LeRobotMeta, key: str) -> int:
 
 
 def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, with_actions: bool = True,
-                    latent_dtype: str = "float32", camera_maps: list[dict[str, str]] | None = None) -> EncodedData:
+                    latent_dtype: str = "float32", camera_maps: list[dict[str, str]] | None = None,
+                    shifts: list[tuple[int, int]] | None = None) -> EncodedData:
     """Load and pre-encode every frame of ``roots`` for ``cameras`` (full keys or short names, video or
     image features) and the instructions. With actions, ``observation.state`` is optional: a run's
     datasets either all have it (same width) or none does (``EncodedData.has_state`` False).
@@ -250,10 +262,15 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
     All datasets of one run share one fps, since the window's interval ``s`` counts dataset frames.
     ``camera_maps`` (one per dataset, from a mixture file) name each dataset's camera for a camera
     role of ``cameras`` ({"primary": "observation.images.top"}); a role a map leaves out is looked up
-    by its own name."""
+    by its own name. ``shifts`` (``frames.shift_offsets``; the first (0, 0)) also encodes every camera's
+    frames shifted by each further offset, once each and cached: ``EncodedData.view(v)``."""
+    shifts = [tuple(s) for s in (shifts or [(0, 0)])]
+    if shifts[0] != (0, 0):
+        raise ValueError(f"the first view must be the frames themselves, (0, 0); got shifts {shifts}")
     if camera_maps is not None and len(camera_maps) != len(roots):
         raise ValueError(f"{len(camera_maps)} camera maps for {len(roots)} datasets")
     lat: dict[str, list] = {c: [] for c in cameras}
+    views: list[dict[str, list]] = [{c: [] for c in cameras} for _ in shifts[1:]]
     states, actions, tasks_col, episodes, lengths, owners = [], [], [], [], [], []
     tasks: list[str] = []
     sizes: dict[str, tuple[int, int]] = {}
@@ -280,6 +297,8 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
             key = meta.camera_key(names[i].get(c, c))
             sizes.setdefault(c, meta.image_size(key))
             lat[c].append(encode_camera(meta, key, tokenizer, image_size, dtype=latent_dtype))
+            for view, shift in zip(views, shifts[1:]):
+                view[c].append(encode_camera(meta, key, tokenizer, image_size, dtype=latent_dtype, shift=shift))
         keys = ["task_index", "episode_index"]
         if with_actions:
             keys += [ACTION_KEY] + ([STATE_KEY] if dims[0] else [])
@@ -302,8 +321,11 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
                           if dims[0] else torch.zeros(len(ep), 0))
     _, ep_from, ep_to = episode_bounds(np.asarray(lengths))
     text, mask = text_encoder.encode(tasks)
+    join = lambda parts: {c: v[0] if len(v) == 1 else ConcatLatents(v) for c, v in parts.items()}  # noqa: E731
     return EncodedData(
-        latents={c: v[0] if len(v) == 1 else ConcatLatents(v) for c, v in lat.items()},
+        latents=join(lat),
+        shifted=[join(v) for v in views],
+        shifts=shifts,
         state=torch.cat(states) if with_actions else None,
         action=torch.cat(actions) if with_actions else None,
         task=torch.as_tensor(np.concatenate(tasks_col), dtype=torch.long),

@@ -61,14 +61,21 @@ class WindowSource:
     ``weights[k] / sum(weights)``, whatever the datasets' sizes, and from a uniform frame within it:
     ``sample_weights`` gives each position ``weights[k] / frames of k``, and the trainer draws a step's
     batch from them as a pure function of seed and step (deterministic, resumable). Without weights
-    every frame is equally likely (the datasets' sizes weigh them)."""
+    every frame is equally likely (the datasets' sizes weigh them).
+
+    ``views`` > 1 (image augmentation): the data's shifted views (``EncodedData.view``) join as more
+    positions, position ``p`` being frame ``p % len(frames)`` of view ``p // len(frames)``, so the
+    trainer's seeded draw also picks each sample's view (one view for all its frames and cameras)."""
 
     def __init__(self, data: EncodedData, window: WindowConfig, frames: np.ndarray | None = None,
                  normalizer: Normalizer | None = None, with_actions: bool = True, wrist_history: bool = False,
-                 weights: list[float] | None = None):
+                 weights: list[float] | None = None, views: int = 1):
         self.data, self.window, self.normalizer, self.with_actions = data, window, normalizer, with_actions
         self.wrist_history = wrist_history  # wrist latents of the m history frames (PolicyConfig.wrist_history)
         self.frames = np.arange(len(data)) if frames is None else np.asarray(frames)
+        if not 1 <= views <= 1 + len(data.shifted):
+            raise ValueError(f"views={views}: the data holds {1 + len(data.shifted)} view(s) (encode_datasets(shifts=...))")
+        self.views = views
         if with_actions and (data.action is None or normalizer is None):
             raise ValueError("WindowSource(with_actions=True) needs actions in the data and a Normalizer")
         missing = [c for c in (*window.cameras, *window.wrist_cameras) if c not in data.latents]
@@ -85,17 +92,31 @@ class WindowSource:
             empty = [data.roots[k] for k in range(len(w)) if w[k] > 0 and not count[k]]
             if empty:
                 raise ValueError(f"datasets {empty} have weight but no training frames")
-            self.sample_weights = w[owner] / count[owner]
+            self.sample_weights = np.tile(w[owner] / count[owner], views)
 
     def __len__(self) -> int:
-        return len(self.frames)
+        return len(self.frames) * self.views
+
+    def _latents(self, camera: str, idx: torch.Tensor, view: np.ndarray) -> torch.Tensor:
+        """float latents of ``camera`` at global frames ``idx`` (B, ...), sample b from view ``view[b]``."""
+        if self.views == 1:
+            return self.data.latents[camera][idx].float()
+        out = None
+        for v in np.unique(view):
+            m = torch.from_numpy(view == v)
+            part = self.data.view(int(v))[camera][idx[m]].float()
+            if out is None:
+                out = part.new_empty((len(idx), *part.shape[1:]))
+            out[m] = part
+        return out
 
     def batch(self, idx: np.ndarray) -> dict:
         d, w = self.data, self.window
-        cur = self.frames[np.asarray(idx)]
+        pos = np.asarray(idx)
+        cur, view = self.frames[pos % len(self.frames)], pos // len(self.frames)
         fidx, fpad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.frame_offsets)  # (B, m+n)
         fidx_t = torch.as_tensor(fidx)
-        video = torch.cat([d.latents[c][fidx_t].float() for c in w.cameras], dim=1)  # (B, cams*(m+n), C, h, w)
+        video = torch.cat([self._latents(c, fidx_t, view) for c in w.cameras], dim=1)  # (B, cams*(m+n), C, h, w)
         task = d.task[torch.as_tensor(cur)]
         out = {
             "video": video.permute(0, 2, 1, 3, 4).contiguous(),  # (B, C, T, h, w)
@@ -105,9 +126,10 @@ class WindowSource:
         }
         if w.wrist_cameras and self.wrist_history:
             hist = fidx_t[:, : w.history]  # (B, m) the history frames, oldest first
-            out["wrist"] = torch.cat([d.latents[c][hist].float() for c in w.wrist_cameras], 1)  # (B, Nw*m, C, h, w)
+            out["wrist"] = torch.cat([self._latents(c, hist, view) for c in w.wrist_cameras], 1)  # (B, Nw*m, C, h, w)
         elif w.wrist_cameras:
-            out["wrist"] = torch.stack([d.latents[c][torch.as_tensor(cur)].float() for c in w.wrist_cameras], 1)  # (B, Nw, C, h, w)
+            cur_t = torch.as_tensor(cur)
+            out["wrist"] = torch.stack([self._latents(c, cur_t, view) for c in w.wrist_cameras], 1)  # (B, Nw, C, h, w)
         if self.with_actions:
             aidx, apad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.action_offsets)  # (B, h)
             owner = d.dataset[cur]  # each sample's dataset: a mixture may normalise each with its own stats

@@ -18,6 +18,7 @@ The variants and the table's axes: ``pipelines.ablation_axes``; the paper's numb
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import sys
@@ -69,7 +70,7 @@ def stage2_config(v: Variant, prof: Profile, seed: int) -> Stage2Config | None:
     if v.kind == "bc":
         return None
     kw = dict(batch_size=prof.batch_size, seed=seed, wrist_cameras=prof.wrist_cameras, ckpt_every=CKPT_EVERY,
-              keep_checkpoints=KEEP_CHECKPOINTS, **v.finetune)
+              keep_checkpoints=KEEP_CHECKPOINTS, shift_views=prof.shift_views, shift_pad=prof.shift_pad, **v.finetune)
     if v.kind == "stage2_only":
         m, n, s = v.window
         return Stage2Config.resolve(prof.preset, steps=prof.stage1_steps + prof.stage2_steps, history=m, future=n,
@@ -86,7 +87,7 @@ def bc_config(v: Variant, prof: Profile, seed: int, seconds: float | None = None
     window = WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras, wrist_cameras=prof.wrist_cameras)
     return BCTrainConfig.resolve(window=window, image_size=prof.size, seconds=seconds, steps=steps,
                                  batch_size=prof.batch_size, seed=seed, ckpt_every=CKPT_EVERY,
-                                 keep_checkpoints=KEEP_CHECKPOINTS)
+                                 keep_checkpoints=KEEP_CHECKPOINTS, shift_views=prof.shift_views, shift_pad=prof.shift_pad)
 
 
 def _train_seconds(run: Path) -> float:
@@ -137,8 +138,9 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
 
 
 def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[str] | None = None, seeds: int = 1,
-           workers: int = 2, first_seed: int = 0) -> dict:
+           workers: int = 2, first_seed: int = 0, shift_views: int = 0, shift_pad: int = 4) -> dict:
     """Run the ablation variants (None = all) for ``seeds`` seeds on one dataset; write OUT/results.{md,html,json}.
+    ``shift_views`` / ``shift_pad``: image augmentation by shifted views, for VidMan's stage 2 and BC alike.
 
     Re-running resumes: finished phases are skipped and training resumes from its checkpoints."""
     from rich.console import Console
@@ -146,7 +148,7 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
     names = resolve_variants(variants)
     if seeds < 1:
         raise InvalidInput(f"--seeds must be >= 1, got {seeds}")
-    prof = ablate_profile(budget)
+    prof = dataclasses.replace(ablate_profile(budget), shift_views=shift_views, shift_pad=shift_pad)
     console = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -164,7 +166,8 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
     summary = summarize(records)
     command = (f"vidman ablate --out {out} --budget {budget} --seeds {seeds} --workers {workers}"
                + (f" --first-seed {first_seed}" if first_seed else "")
-               + (f" --variants {','.join(variants)}" if variants else ""))
+               + (f" --variants {','.join(variants)}" if variants else "")
+               + (f" --shift-views {shift_views} --shift-pad {shift_pad}" if shift_views else ""))
     results = {"budget": budget, "profile": asdict(prof), "tasks": targets, "pretrain_tasks": extra,
                "seeds": seed_list, "variants": summary, "runs": records,
                "command": command, "argv": sys.argv, "machine": machine_info(),

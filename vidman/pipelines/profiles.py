@@ -34,6 +34,8 @@ class Profile:
     seed: int = 0  # one seed for data, training and evaluation
     stage1_prediction_type: str | None = None  # None: the preset's (vidman.training.presets)
     stage1_residual: bool | None = None  # None: the preset's
+    shift_views: int = 0  # image augmentation of stage 2 and of BC alike (Stage2Config / BCTrainConfig.shift_views)
+    shift_pad: int = 4  # the most pixels a shifted view moves each way
 
 
 MT10_EXTRA = ["reach-v3", "pick-place-v3", "drawer-close-v3", "button-press-topdown-v3", "peg-insert-side-v3",

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 
 from vidman.config import WindowConfig
@@ -58,7 +58,9 @@ def write_profile(out: Path, budget: str, prof: Profile) -> None:
     path = out / "profile.json"
     now = json.loads(json.dumps({"budget": budget, **asdict(prof)}))  # tuples -> lists, as read back
     if path.exists():
-        before = read_json(path)
+        # a field added since that run was made (shift_views) counts as its default there
+        defaults = json.loads(json.dumps({f.name: f.default for f in fields(Profile) if f.default is not MISSING}))
+        before = {**defaults, **read_json(path)}
         changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
         if changed:
             raise InvalidInput(f"{out} holds a run with other settings ({path}): "

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from vidman.config import WindowConfig, to_dict
+from vidman.data.frames import shift_frames, shift_offsets
 from vidman.data.latents import EncodedData, encode_datasets, split_episodes
 from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import Normalizer, action_stats
@@ -30,7 +31,7 @@ from vidman.data.windows import window_indices
 from vidman.errors import InvalidInput
 from vidman.io import read_json, save_json
 from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet, pool_text, to_uint8
-from vidman.training.configs import BCTrainConfig
+from vidman.training.configs import BCTrainConfig, augment_record
 from vidman.training.trainer import TrainConfig, train
 
 PROBE_STEPS = 20  # steps timed to turn a seconds budget into a step count
@@ -60,9 +61,15 @@ def load_frame_data(roots: list[str], cameras: tuple[str, ...], image_size: int,
 
 
 class BCSource:
-    """BC training windows: ``batch(idx)`` gathers frames, state, pooled text and action chunks."""
+    """BC training windows: ``batch(idx)`` gathers frames, state, pooled text and action chunks.
 
-    def __init__(self, data: EncodedData, window: WindowConfig, normalizer: Normalizer, frames: np.ndarray | None = None):
+    ``shifts`` (``frames.shift_offsets``) are image-augmentation views, as VidMan's stage 2 takes them
+    (``WindowSource(views=...)``): position ``p`` is frame ``p % len(frames)`` shifted by
+    ``shifts[p // len(frames)]``, one shift for all of a sample's frames and cameras."""
+
+    def __init__(self, data: EncodedData, window: WindowConfig, normalizer: Normalizer, frames: np.ndarray | None = None,
+                 shifts: list[tuple[int, int]] | None = None):
+        self.shifts = [tuple(v) for v in (shifts or [(0, 0)])]
         if data.action is None:
             raise ValueError("BCSource needs actions in the data")
         missing = [c for c in window.cameras if c not in data.latents]
@@ -73,16 +80,25 @@ class BCSource:
         self.text = pool_text(data.text, data.text_mask)  # (num_tasks, D)
 
     def __len__(self) -> int:
-        return len(self.frames)
+        return len(self.frames) * len(self.shifts)
+
+    def _frames(self, camera: str, idx: torch.Tensor, view: np.ndarray) -> torch.Tensor:
+        x = self.data.latents[camera][idx]  # (B, m, 3, S, S) uint8
+        for v in np.unique(view):
+            if self.shifts[v] != (0, 0):
+                m = torch.from_numpy(view == v)
+                x[m] = shift_frames(x[m], *self.shifts[v])
+        return x
 
     def batch(self, idx: np.ndarray) -> dict:
         d, w = self.data, self.window
-        cur = self.frames[np.asarray(idx)]
+        pos = np.asarray(idx)
+        cur, view = self.frames[pos % len(self.frames)], pos // len(self.frames)
         fidx, _ = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.frame_offsets)  # (B, m), clamped at episode start
         aidx, apad = window_indices(cur, d.ep_from[cur], d.ep_to[cur], w.action_offsets)  # (B, h)
         cur_t = torch.as_tensor(cur)
         return {
-            "frames": {c: d.latents[c][torch.as_tensor(fidx)] for c in w.cameras},  # cam -> (B, m, 3, S, S) uint8
+            "frames": {c: self._frames(c, torch.as_tensor(fidx), view) for c in w.cameras},  # cam -> (B, m, 3, S, S) uint8
             "state": self.normalizer.normalize("observation.state", d.state[cur_t]),  # (B, D)
             "text": self.text[d.task[cur_t]],  # (B, D_text)
             "action": self.normalizer.normalize("action", d.action[torch.as_tensor(aidx)]),  # (B, h, A)
@@ -134,7 +150,7 @@ def train_bc(data: list[str], out: str | Path, cfg: BCTrainConfig, *, progress: 
     train_eps, val_eps = split_episodes(encoded, cfg.val_every)
     train_frames = encoded.frames_of(train_eps)
     normalizer = Normalizer(action_stats(encoded, train_frames), NORMALIZATION)
-    source = BCSource(encoded, window, normalizer, train_frames)
+    source = BCSource(encoded, window, normalizer, train_frames, shifts=shift_offsets(cfg.shift_views, cfg.shift_pad))
     net_cfg = dataclasses.replace(BC_PRESETS[cfg.model], image_size=image_size, cameras=len(window.cameras),
                                   history=window.history, state_dim=encoded.state.shape[1], text_dim=source.text.shape[1],
                                   action_dim=encoded.action.shape[1], chunk=window.chunk)
@@ -155,7 +171,8 @@ def train_bc(data: list[str], out: str | Path, cfg: BCTrainConfig, *, progress: 
             save_json(budget_file, {"seconds": seconds, "probe_steps": PROBE_STEPS, "probe_seconds": probe_seconds,
                                     "step_seconds": probe_seconds / PROBE_STEPS, "steps": tcfg.steps})
     write_run_json(out, "bc", {"bc": to_dict(net_cfg), "window": to_dict(window), "train": to_dict(tcfg), "preset": cfg.model,
-                               "image_size": image_size, "text": to_dict(text_cfg), "budget_seconds": seconds},
+                               "image_size": image_size, "text": to_dict(text_cfg), "budget_seconds": seconds,
+                               **augment_record(cfg)},
                    data, val_episodes=val_eps.tolist())
     result = train(objective, source, tcfg, out, desc="bc: image behaviour cloning")
     result["seconds"] += probe_seconds

@@ -26,6 +26,27 @@ def _check_positive(cfg, names) -> None:
             raise InvalidInput(f"{name} must be a positive integer (or unset for the preset's), got {v!r}")
 
 
+def _check_shifts(cfg) -> None:
+    """``shift_views`` / ``shift_pad``: non-negative integers with enough distinct shifts (``shift_offsets``)."""
+    from vidman.data.frames import shift_offsets
+
+    for name in ("shift_views", "shift_pad"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise InvalidInput(f"{name} must be a non-negative integer, got {v!r}")
+    if cfg.shift_views and not cfg.shift_pad:
+        raise InvalidInput(f"shift_views={cfg.shift_views} needs shift_pad >= 1 (pixels a view may move)")
+    try:
+        shift_offsets(cfg.shift_views, cfg.shift_pad)
+    except ValueError as e:
+        raise InvalidInput(f"shift_views / shift_pad: {e}") from None
+
+
+def augment_record(cfg) -> dict:
+    """run.json's record of a run's image augmentation (absent without it, as runs before it had none)."""
+    return {"augment": {"shift_views": cfg.shift_views, "shift_pad": cfg.shift_pad}} if cfg.shift_views else {}
+
+
 class _Resolvable:
     # a RunPreset name is the "preset" field of the configs that have one (the stages); the VAE and
     # BC configs have none
@@ -154,11 +175,14 @@ class Stage2Config(_Resolvable):
     ckpt_every: int = 500  # steps between checkpoints
     keep_checkpoints: int = 2  # checkpoints kept (more for learning curves)
     latent_dtype: str = "float32"  # the latent cache on disk ("float16" halves it)
+    shift_views: int = 0  # image augmentation: this many shifted copies of every frame, encoded once into the cache
+    shift_pad: int = 4  # the most pixels (at the preset's image size) a shifted view moves each way
     compile: bool = False  # train under torch.compile
     fsdp: bool = False  # multi-process runs: shard weights, gradients, optimizer state and EMA (TrainConfig.fsdp)
 
     def __post_init__(self) -> None:
         _check_positive(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "keep_checkpoints"))
+        _check_shifts(self)
         if self.token_grid is not None:
             _check_positive(self, ("token_grid",))
         for name in ("cameras", "wrist_cameras"):
@@ -205,8 +229,11 @@ class BCTrainConfig(_Resolvable):
     val_every: int = 5  # hold out every k-th episode of each task, as VidMan's stage 2 does
     ckpt_every: int = 500  # steps between checkpoints
     keep_checkpoints: int = 2  # checkpoints kept (more for learning curves)
+    shift_views: int = 0  # image augmentation: the shifted views VidMan's stage 2 takes (Stage2Config.shift_views)
+    shift_pad: int = 4  # the most pixels a shifted view moves each way
 
     def __post_init__(self) -> None:
+        _check_shifts(self)
         if (self.steps is None) == (self.seconds is None):
             raise InvalidInput(f"BCTrainConfig: give exactly one of steps ({self.steps}) or seconds ({self.seconds})")
         if self.steps is not None:

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from vidman.config import WindowConfig, to_dict
+from vidman.data.frames import shift_offsets
 from vidman.data.latents import encode_datasets, split_episodes
 from vidman.data.normalize import Normalizer, action_stats, per_dataset_stats
 from vidman.data.windows import WindowSource
@@ -22,7 +23,7 @@ from vidman.errors import InvalidInput
 from vidman.io import load_safetensors, save_json
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor, load_world_model, save_world_model
-from vidman.training.configs import Stage1Config, Stage2Config
+from vidman.training.configs import Stage1Config, Stage2Config, augment_record
 from vidman.training.presets import run_preset
 from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first,
                                      refuse_other_settings, train, wait_for_everyone)
@@ -244,7 +245,8 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
         world = None
     with main_process_first():  # the main process fills the latent cache, the others read it
         encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
-                                  camera_maps=camera_maps, latent_dtype=cfg.latent_dtype)
+                                  camera_maps=camera_maps, latent_dtype=cfg.latent_dtype,
+                                  shifts=shift_offsets(cfg.shift_views, cfg.shift_pad))
     train_eps, val_eps = split_episodes(encoded, cfg.val_every)
     train_frames = encoded.frames_of(train_eps)
     modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}  # no state: actions only
@@ -259,14 +261,15 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
                        seed=cfg.seed, ckpt_every=cfg.ckpt_every, grad_accum=cfg.grad_accum, compile=cfg.compile, fsdp=cfg.fsdp,
                        ema_decay=cfg.ema_decay, progress=progress, keep_checkpoints=cfg.keep_checkpoints)
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": cfg.preset,
-                                   "text": to_dict(text_cfg)}, data, init=init, val_episodes=val_eps.tolist(),
+                                   "text": to_dict(text_cfg), **augment_record(cfg)}, data, init=init,
+                   val_episodes=val_eps.tolist(),
                    **_mixture_fields(weights, camera_maps, cfg.latent_dtype), **({"grippers": grippers} if grippers else {}))
     torch.manual_seed(cfg.seed)
     net = VidManNet(pcfg)
     if world is not None:
         net.world.load_state_dict(world.state_dict())
     source = WindowSource(encoded, window, frames=train_frames, normalizer=normalizer, wrist_history=cfg.wrist_history,
-                          weights=weights)
+                          weights=weights, views=1 + cfg.shift_views)
     result = train(net, source, tcfg, out, params=net.trainable_parameters(), desc="stage 2: action fine-tuning")
     _ema_into(net, out)
     text_cache = {t: (encoded.text[i], encoded.text_mask[i]) for i, t in enumerate(encoded.tasks)}
