@@ -14,6 +14,8 @@ from vidman.errors import InvalidInput
 from vidman.models.vae import FrameTokenizer, VAEConfig
 from vidman.training.configs import BCTrainConfig, Stage2Config
 
+from tests.data.test_windows import _data
+
 
 def test_a_shift_moves_the_scene_and_replicates_the_edge():
     x = torch.arange(16, dtype=torch.uint8).reshape(1, 4, 4)
@@ -74,15 +76,12 @@ def test_the_cache_holds_each_shifted_view_of_the_frames_once(tiny_dataset, tmp_
         encode_datasets([str(tiny_dataset)], ("corner",), tok, _Text(), 16, shifts=shifts[1:])
 
 
-def _views_data(frames=30, episode=15, views=3):
-    ends = np.cumsum(np.full(frames // episode, episode))
-    ep = np.repeat(np.arange(frames // episode), episode)
-    lat = lambda v: torch.arange(frames, dtype=torch.float32)[:, None, None, None].expand(frames, 4, 2, 2) + 1000 * v  # noqa: E731
-    return EncodedData(latents={"corner": lat(0), "wrist": -lat(0)},
-                       shifted=[{"corner": lat(v), "wrist": -lat(v)} for v in range(1, views)],
-                       shifts=shift_offsets(views - 1, 2), state=torch.zeros(frames, 2), action=torch.zeros(frames, 3),
-                       task=torch.zeros(frames, dtype=torch.long), episode=ep, ep_from=(ends - episode)[ep], ep_to=ends[ep],
-                       tasks=["t"], text=torch.zeros(1, 1, 8), text_mask=torch.ones(1, 1, dtype=torch.bool), fps=10.0)
+def _views_data(views=3):
+    """test_windows' data (latent = frame number, wrist = -frame) with views 1.. adding 1000 * view."""
+    data = _data()
+    data.shifted = [{c: x + (1000 if c == "corner" else -1000) * v for c, x in data.latents.items()} for v in range(1, views)]
+    data.shifts = shift_offsets(views - 1, 2)
+    return data
 
 
 def test_the_window_source_draws_one_view_per_sample_for_every_frame_and_camera():
