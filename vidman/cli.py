@@ -19,7 +19,7 @@ from vidman.config import WindowConfig
 from vidman.errors import InvalidInput, MissingInput, UserError
 from vidman.io import read_json
 from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES
-from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
+from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config, VAETrainConfig, _bc_default_window
 from vidman.training.presets import PRESETS
 
 API_KEY_ENV = "VIDMAN_API_KEY"
@@ -346,6 +346,22 @@ def _cmd_finetune(a) -> None:
     print(f"policy: {Path(a.out) / 'model'}")
 
 
+def bc_config_of(a: argparse.Namespace):
+    """The BCTrainConfig ``vidman train-bc``'s flags resolve to: VidMan's default window with the flags given."""
+    window = {k: getattr(a, k) for k in ("history", "interval", "chunk", "cameras", "wrist_cameras") if getattr(a, k) is not None}
+    given = {f.name: getattr(a, f.name) for f in dataclasses.fields(BCTrainConfig) if hasattr(a, f.name) and f.name != "window"}
+    return BCTrainConfig.resolve(window=dataclasses.replace(_bc_default_window(), **window), **given)
+
+
+def _cmd_train_bc(a) -> None:
+    from vidman.training.bc import train_bc
+
+    cfg = bc_config_of(a)
+    _resolve_data(a)
+    train_bc(a.data, a.out, cfg)
+    print(f"policy: {Path(a.out) / 'model'}")
+
+
 def _cmd_predict_video(a) -> None:
     from vidman.evaluation.runs import predict_video
 
@@ -530,6 +546,40 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the most pixels a shifted view moves each way, at the preset's image size")
     _train_args(p, Stage2Config)
     _window_args(p, stage2=True)
+
+    p = command(sub, "train-bc", _cmd_train_bc, "the image behaviour-cloning baseline: a small CNN on VidMan's window of pixels")
+    p.add_argument("--data", nargs="+", required=True, help="dataset directories or hub ids (required)")
+    p.add_argument("--out", required=True, help="run directory (required; re-run to resume)")
+    budget = p.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--steps", type=_positive, default=None, help="optimizer steps (this or --seconds is required)")
+    budget.add_argument("--seconds", type=float, default=None,
+                        help="a wall-clock budget instead: steps = seconds / the time of a 20-step probe "
+                             "(this or --steps is required)")
+    p.add_argument("--model", default=_default(BCTrainConfig, "model"), choices=["tiny", "small"],
+                   help="the CNN's widths (models/bc.py BC_PRESETS)")
+    p.add_argument("--image-size", type=_positive, default=_default(BCTrainConfig, "image_size"),
+                   help="frames are resized to this square size")
+    p.add_argument("--batch-size", type=_positive, default=_default(BCTrainConfig, "batch_size"), help="frames per step")
+    p.add_argument("--lr", type=float, default=_default(BCTrainConfig, "lr"), help="AdamW LR (20 warm-up steps, then constant)")
+    _seed_arg(p, "seed of data order and initialisation")
+    p.add_argument("--ckpt-every", type=_positive, default=_default(BCTrainConfig, "ckpt_every"), help="steps between checkpoints")
+    p.add_argument("--keep-checkpoints", type=_positive, default=_default(BCTrainConfig, "keep_checkpoints"),
+                   help="checkpoints to keep (more for learning curves)")
+    p.add_argument("--val-every", type=int, default=_default(BCTrainConfig, "val_every"),
+                   help="hold out every k-th episode per task, as VidMan's stage 2 does (0: none)")
+    p.add_argument("--text-encoder-path", default=None, help="local path / hub id of the MiniLM encoder (default: the packaged one)")
+    p.add_argument("--shift-views", type=int, default=_default(BCTrainConfig, "shift_views"),
+                   help="image augmentation: K shifted views of every frame, the same as `vidman finetune --shift-views K`")
+    p.add_argument("--shift-pad", type=_positive, default=_default(BCTrainConfig, "shift_pad"),
+                   help="the most pixels a shifted view moves each way")
+    g = p.add_argument_group("window (VidMan's: BC sees the m history frames of every camera)")
+    w = _bc_default_window()
+    g.add_argument("--history", type=_positive, default=None, help=f"m history frames (default: {w.history})")
+    g.add_argument("--interval", type=_positive, default=None, help=f"s frame interval (default: {w.interval})")
+    g.add_argument("--chunk", type=_positive, default=None, help=f"h action-chunk length (default: {w.chunk})")
+    g.add_argument("--cameras", type=_csv, default=None, help=f"cameras, comma list (default: {','.join(w.cameras)})")
+    g.add_argument("--wrist-cameras", type=_csv, default=None,
+                   help=f"more cameras, comma list; '' for none (default: {','.join(w.wrist_cameras)})")
 
     p = command(sub, "predict-video", _cmd_predict_video, "sample future frames with a stage-1 run; PNG grid + PSNR/SSIM")
     p.add_argument("run_dir", help="stage-1 run directory")

@@ -92,3 +92,26 @@ def test_budget_steps():
         BCTrainConfig.resolve(steps=10, seconds=5.0)
     with pytest.raises(ValueError, match="seconds must be > 0"):
         BCTrainConfig.resolve(seconds=0.0)
+
+
+def test_train_bc_from_the_cli_with_shifted_views_then_evaluate_offline(tmp_path, capsys):
+    """``vidman train-bc``: the baseline on a dataset from the command line, with the same shifted views
+    VidMan's stage 2 takes; the run records them, resumes with them only, and evaluates as a run."""
+    from vidman import cli
+    from vidman.evaluation.runs import eval_offline
+    from tests.helpers.lerobot_fixtures import write_tiny_dataset
+
+    root, run = write_tiny_dataset(tmp_path / "tiny"), tmp_path / "bc"
+    argv = ["train-bc", "--data", str(root), "--out", str(run), "--steps", "4", "--model", "tiny", "--image-size", "16",
+            "--batch-size", "4", "--shift-views", "3", "--shift-pad", "2", "--chunk", "4", "--ckpt-every", "2"]
+    assert cli.main(argv) == 0 and f"policy: {run / 'model'}" in capsys.readouterr().out
+    rec = json.loads((run / "run.json").read_text())
+    assert rec["config"]["augment"] == {"shift_views": 3, "shift_pad": 2}
+    assert rec["config"]["window"]["cameras"] == ["corner", "gripperPOV"] and rec["config"]["train"]["steps"] == 4
+    assert isinstance(load_policy(str(run / "model")), BCPolicy)
+    assert eval_offline(str(run))["mse"] >= 0
+    assert cli.main([*argv[:-4], "--shift-views", "1", "--chunk", "4"]) == 2  # another augmentation: refused
+    assert "augment" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one budget: argparse refuses both
+        cli.main(["train-bc", "--data", str(root), "--out", str(run), "--steps", "4", "--seconds", "9"])
+    assert "--seconds: not allowed with argument --steps" in capsys.readouterr().err
