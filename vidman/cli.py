@@ -3,7 +3,8 @@
 argparse rather than a typed-config CLI library: the subcommands are few and flat, and the
 library-side functions carry the typed configs (``training.configs``). Each subcommand's parser
 names its handler with ``set_defaults(func=...)``; a training handler builds its config with
-``config_of`` (the config's ``resolve``: an unset flag takes the preset's value) and calls the stage.
+``config_of`` (the config's ``resolve``: an unset flag takes the preset's value; ``bc_config_of`` for
+``train-bc``, which has no preset) and calls the stage.
 """
 
 from __future__ import annotations
@@ -46,6 +47,16 @@ def _positive(s: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer (leave it out for the default), got {n}")
+    return n
+
+
+def _nonnegative(s: str) -> int:
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {s!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {n}")
     return n
 
 
@@ -463,7 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_positive, default=1, help="repeat each variant with this many seeds")
     p.add_argument("--first-seed", type=int, default=0,
                    help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
-    p.add_argument("--shift-views", type=int, default=0,
+    p.add_argument("--shift-views", type=_nonnegative, default=0,
                    help="image augmentation for VidMan's stage 2 and BC alike: K shifted views of every frame (default: 0)")
     p.add_argument("--shift-pad", type=_positive, default=4, help="the most pixels a shifted view moves each way")
     _workers_arg(p)
@@ -539,11 +550,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra stage-2 cameras (full keys or short names), e.g. gripperPOV (default: none, or stage 1's)")
     p.add_argument("--head-prediction", default=_default(Stage2Config, "head_prediction"), choices=["sample", "epsilon"],
                    help="what the diffusion action head predicts")
-    p.add_argument("--shift-views", type=int, default=_default(Stage2Config, "shift_views"),
+    p.add_argument("--shift-views", type=_nonnegative, default=_default(Stage2Config, "shift_views"),
                    help="image augmentation: K shifted copies of every frame (at most --shift-pad px each way), encoded "
                         "once into the latent cache (K+1 times its size); each sample draws one (default: 0, none)")
     p.add_argument("--shift-pad", type=_positive, default=_default(Stage2Config, "shift_pad"),
-                   help="the most pixels a shifted view moves each way, at the preset's image size")
+                   help="the most pixels a shifted view moves each way, at the model's image size (stage 1's with --init)")
     _train_args(p, Stage2Config)
     _window_args(p, stage2=True)
 
@@ -568,7 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-every", type=int, default=_default(BCTrainConfig, "val_every"),
                    help="hold out every k-th episode per task, as VidMan's stage 2 does (0: none)")
     p.add_argument("--text-encoder-path", default=None, help="local path / hub id of the MiniLM encoder (default: the packaged one)")
-    p.add_argument("--shift-views", type=int, default=_default(BCTrainConfig, "shift_views"),
+    p.add_argument("--shift-views", type=_nonnegative, default=_default(BCTrainConfig, "shift_views"),
                    help="image augmentation: K shifted views of every frame, the same as `vidman finetune --shift-views K`")
     p.add_argument("--shift-pad", type=_positive, default=_default(BCTrainConfig, "shift_pad"),
                    help="the most pixels a shifted view moves each way")

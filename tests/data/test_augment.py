@@ -79,6 +79,7 @@ def test_the_cache_holds_each_shifted_view_of_the_frames_once(tiny_dataset, tmp_
 def _views_data(views=3):
     """test_windows' data (latent = frame number, wrist = -frame) with views 1.. adding 1000 * view."""
     data = _data()
+    data.action = torch.randn(len(data), 3, generator=torch.Generator().manual_seed(0))
     data.shifted = [{c: x + (1000 if c == "corner" else -1000) * v for c, x in data.latents.items()} for v in range(1, views)]
     data.shifts = shift_offsets(views - 1, 2)
     return data
@@ -91,9 +92,9 @@ def test_the_window_source_draws_one_view_per_sample_for_every_frame_and_camera(
     data = _views_data()
     frames = np.arange(5, 25)
     plain = WindowSource(data, w, frames=frames, normalizer=norm)
-    src = WindowSource(data, w, frames=frames, normalizer=norm, views=3, weights=[1.0])
-    assert len(plain) == 20 and len(src) == 60 and src.sample_weights.shape == (60,)
-    pos = np.array([0, 7, 27, 41, 59])  # views 0, 0, 1, 2, 2 of frames 5, 12, 12, 26, 24
+    src = WindowSource(data, w, frames=frames, normalizer=norm, views=3)
+    assert len(plain) == 20 and len(src) == 60
+    pos = np.array([0, 7, 27, 41, 59])  # views 0, 0, 1, 2, 2 of frames 5, 12, 12, 6, 24
     b, ref = src.batch(pos), plain.batch(pos % 20)
     view = (b["video"][:, 0, :, 0, 0] // 1000).long()  # (B, T): the view of every frame of a sample
     assert view.tolist() == [[v] * 4 for v in (0, 0, 1, 2, 2)]
@@ -101,6 +102,11 @@ def test_the_window_source_draws_one_view_per_sample_for_every_frame_and_camera(
     assert (-b["wrist"][:, 0, 0, 0, 0] // 1000).long().tolist() == [0, 0, 1, 2, 2]
     hist = WindowSource(data, w, frames=frames, normalizer=norm, views=3, wrist_history=True).batch(pos)
     assert torch.equal(-hist["wrist"][:, :, 0], hist["video"][:, 0, :2])
+    # two datasets weighted 1 : 3: every view repeats the positions' weights of the frames themselves
+    data.dataset, data.roots = (np.arange(len(data)) >= 15).astype(np.int64), ["a", "b"]
+    weighted = WindowSource(data, w, frames=frames, normalizer=norm, views=3, weights=[1.0, 3.0]).sample_weights
+    one = WindowSource(data, w, frames=frames, normalizer=norm, weights=[1.0, 3.0]).sample_weights
+    assert len(set(one.tolist())) == 2 and all(np.array_equal(weighted[v * 20:(v + 1) * 20], one) for v in range(3))
     with pytest.raises(ValueError, match=r"views=4: the data holds 3 view\(s\)"):
         WindowSource(data, w, frames=frames, normalizer=norm, views=4)
 

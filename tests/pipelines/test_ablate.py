@@ -199,6 +199,9 @@ def test_bc_needs_its_vidman_budget(tmp_path, monkeypatch):
                        [], "d", ["drawer-close-v3"], 1)
     with pytest.raises(ValueError, match="--seeds must be >= 1"):
         ab.ablate(str(tmp_path), "ablate-smoke", None, seeds=0)
+    with pytest.raises(ValueError, match="shift_views / shift_pad: 30 shifted views need more than the 24 distinct"):
+        ab.ablate(str(tmp_path / "shifts"), "ablate-smoke", ["vidman"], shift_views=30, shift_pad=2)
+    assert not (tmp_path / "shifts" / "profile.json").exists()  # refused before anything is recorded
 
 
 def test_ablate_cpu_reproduces_the_recorded_runs_profile_and_stage1_parametrisation():

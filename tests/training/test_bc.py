@@ -94,7 +94,7 @@ def test_budget_steps():
         BCTrainConfig.resolve(seconds=0.0)
 
 
-def test_train_bc_from_the_cli_with_shifted_views_then_evaluate_offline(tmp_path, capsys):
+def test_train_bc_from_the_cli_with_shifted_views_then_evaluate_offline(tmp_path, capsys, monkeypatch):
     """``vidman train-bc``: the baseline on a dataset from the command line, with the same shifted views
     VidMan's stage 2 takes; the run records them, resumes with them only, and evaluates as a run."""
     from vidman import cli
@@ -102,11 +102,15 @@ def test_train_bc_from_the_cli_with_shifted_views_then_evaluate_offline(tmp_path
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
 
     root, run = write_tiny_dataset(tmp_path / "tiny"), tmp_path / "bc"
+    sizes, real_train = [], bcmod.train
+    monkeypatch.setattr(bcmod, "train", lambda obj, source, *k, **kw: sizes.append((len(source), len(source.frames)))
+                        or real_train(obj, source, *k, **kw))
     argv = ["train-bc", "--data", str(root), "--out", str(run), "--steps", "4", "--model", "tiny", "--image-size", "16",
             "--batch-size", "4", "--shift-views", "3", "--shift-pad", "2", "--chunk", "4", "--ckpt-every", "2"]
     assert cli.main(argv) == 0 and f"policy: {run / 'model'}" in capsys.readouterr().out
+    assert sizes[-1][0] == 4 * sizes[-1][1]  # the frames themselves and three shifted views
     rec = json.loads((run / "run.json").read_text())
-    assert rec["config"]["augment"] == {"shift_views": 3, "shift_pad": 2}
+    assert {k: v for k, v in rec["config"]["augment"].items() if k != "shifts"} == {"shift_views": 3, "shift_pad": 2}
     assert rec["config"]["window"]["cameras"] == ["corner", "gripperPOV"] and rec["config"]["train"]["steps"] == 4
     assert isinstance(load_policy(str(run / "model")), BCPolicy)
     assert eval_offline(str(run))["mse"] >= 0
@@ -115,3 +119,15 @@ def test_train_bc_from_the_cli_with_shifted_views_then_evaluate_offline(tmp_path
     with pytest.raises(SystemExit):  # one budget: argparse refuses both
         cli.main(["train-bc", "--data", str(root), "--out", str(run), "--steps", "4", "--seconds", "9"])
     assert "--seconds: not allowed with argument --steps" in capsys.readouterr().err
+
+
+def test_train_bc_flags_resolve_to_vidmans_window_with_what_is_given():
+    from vidman.cli import bc_config_of, build_parser
+
+    parse = lambda *x: bc_config_of(build_parser().parse_args(["train-bc", "--data", "D", "--out", "O", *x]))  # noqa: E731
+    cfg = parse("--steps", "5")
+    assert cfg.window.cameras == ("corner",) and cfg.window.wrist_cameras == ("gripperPOV",) and cfg.seconds is None
+    cfg = parse("--seconds", "60", "--cameras", "top", "--wrist-cameras", "", "--history", "3", "--model", "tiny")
+    assert (cfg.window.cameras, cfg.window.wrist_cameras, cfg.window.history, cfg.model, cfg.steps, cfg.seconds) == (
+        ("top",), (), 3, "tiny", None, 60.0)
+    assert bcmod.bc_window(cfg.window).cameras == ("top",)

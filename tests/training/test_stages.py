@@ -271,12 +271,21 @@ def test_shifted_views_train_stage2_from_the_cli_and_a_run_keeps_its_augmentatio
     a = build_parser().parse_args(["finetune", "--data", str(root), "--out", str(tmp_path / "s2"), "--vae", str(vae),
                                    "--shift-views", "2", "--shift-pad", "3", "--steps", "2", "--batch-size", "4",
                                    "--val-every", "0", "--wrist-cameras", "gripperPOV"])
+    import vidman.training.stages as stages
+
     cfg = config_of(a)
     assert (cfg.shift_views, cfg.shift_pad) == (2, 3) and Stage2Config.resolve().shift_views == 0
+    sizes, real_train = [], stages.train
+    monkeypatch.setattr(stages, "train", lambda net, source, *k, **kw: sizes.append((len(source), len(source.frames)))
+                        or real_train(net, source, *k, **kw))
     run = finetune([str(root)], tmp_path / "s2", cfg, vae=str(vae), progress=False)
-    assert json.loads((run / "run.json").read_text())["config"]["augment"] == {"shift_views": 2, "shift_pad": 3}
+    assert sizes and sizes[0][0] == 3 * sizes[0][1]  # the frames themselves and two shifted views
+    from vidman.data.frames import shift_offsets
+    assert json.loads((run / "run.json").read_text())["config"]["augment"] == {
+        "shift_views": 2, "shift_pad": 3, "shifts": [list(s) for s in shift_offsets(2, 3)[1:]]}
     views = sorted(p.parent.name for p in (tmp_path / "cache").glob("latents/*/*/*/latents.npy"))
     assert len(views) == 6 and sum("shift" in v for v in views) == 4  # 2 cameras x (frame + 2 shifts)
     assert VidManPolicy.from_pretrained(run / "model").metadata["cameras"] == ["corner", "gripperPOV"]
-    with pytest.raises(ValueError, match=r"augment"):
+    monkeypatch.setattr(stages, "encode_datasets", lambda *k, **kw: pytest.fail("encoded before refusing"))
+    with pytest.raises(ValueError, match=r"config.augment=.*'shift_views': 2.* there, .*'shift_views': 1.* now"):
         finetune([str(root)], run, dataclasses.replace(cfg, shift_views=1), vae=str(vae), progress=False)

@@ -2,8 +2,9 @@
 
 Training never runs the VAE encoder or the text encoder: every camera frame of a dataset is encoded
 once and cached on disk under ``$VIDMAN_CACHE`` (default ``~/.cache/vidman``), keyed by the content
-identity of the camera's files (``camera_fingerprint``), the VAE's identity and the image size; the
-cache holds one latent per frame in the dataset's global frame order. Cameras are named by full
+identity of the camera's files (``camera_fingerprint``), the VAE's identity, the image size and, for
+image augmentation, the pixel shift of a view; the cache holds one latent per frame (and view) in the
+dataset's global frame order. Cameras are named by full
 feature key or short name (``LeRobotMeta.camera_key``), stored as ``video`` or ``image`` features.
 Encoding goes episode by episode into an on-disk ``.npy`` and resumes after an interruption; a batch
 is one vectorised gather (``data.windows.WindowSource``) over the memory-mapped latents, so neither

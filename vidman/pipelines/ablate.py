@@ -34,7 +34,7 @@ from vidman.io import read_json
 from vidman.pipelines.ablation_axes import VARIANTS, Variant, paper_axes, resolve_variants
 from vidman.pipelines.profiles import ABLATE_PROFILES, Profile, ablate_profile  # noqa: F401  (re-exported)
 from vidman.pipelines.quickstart import Phases, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
-from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config
+from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config, check_shifts
 from vidman.training.stages import finetune, pretrain
 
 CKPT_EVERY = 250  # stage-2 and BC checkpoints: the points of the learning curves (``vidman curves``)
@@ -148,7 +148,9 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
     names = resolve_variants(variants)
     if seeds < 1:
         raise InvalidInput(f"--seeds must be >= 1, got {seeds}")
-    prof = dataclasses.replace(ablate_profile(budget), shift_views=shift_views, shift_pad=shift_pad)
+    base = ablate_profile(budget)  # without views the pad means nothing: recorded as the default, so it never differs
+    prof = dataclasses.replace(base, shift_views=shift_views, shift_pad=shift_pad if shift_views else base.shift_pad)
+    check_shifts(prof)  # before anything is recorded or collected
     console = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

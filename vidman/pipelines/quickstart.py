@@ -78,7 +78,8 @@ def vae_config(prof: Profile) -> VAETrainConfig:
 def stage_configs(prof: Profile) -> dict:
     """The quickstart's runs: stage 1, stage 2 from it, and the from-scratch baseline (stage 2 for the
     same total optimizer steps)."""
-    s2 = dict(batch_size=prof.batch_size, seed=prof.seed, wrist_cameras=prof.wrist_cameras, ckpt_every=250)
+    s2 = dict(batch_size=prof.batch_size, seed=prof.seed, wrist_cameras=prof.wrist_cameras, ckpt_every=250,
+              shift_views=prof.shift_views, shift_pad=prof.shift_pad)
     return {"stage1": Stage1Config.resolve(prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=prof.seed,
                                            window=WindowConfig(cameras=prof.cameras), ckpt_every=250,
                                            prediction_type=prof.stage1_prediction_type, residual=prof.stage1_residual),

@@ -31,7 +31,7 @@ from vidman.data.windows import window_indices
 from vidman.errors import InvalidInput
 from vidman.io import read_json, save_json
 from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet, pool_text, to_uint8
-from vidman.training.configs import BCTrainConfig, augment_record
+from vidman.training.configs import BCTrainConfig, augment_record, refuse_other_augment
 from vidman.training.trainer import TrainConfig, train
 
 PROBE_STEPS = 20  # steps timed to turn a seconds budget into a step count
@@ -145,6 +145,7 @@ def train_bc(data: list[str], out: str | Path, cfg: BCTrainConfig, *, progress: 
     out = Path(out)
     window = bc_window(cfg.window)
     image_size, seed, seconds = cfg.image_size, cfg.seed, cfg.seconds
+    refuse_other_augment(out, cfg)
     text, text_cfg = _text_encoder(cfg.text_encoder, cfg.text_encoder_path)
     encoded = load_frame_data(data, window.cameras, image_size, text)
     train_eps, val_eps = split_episodes(encoded, cfg.val_every)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import ClassVar
 
 from vidman.config import WindowConfig
@@ -26,7 +27,7 @@ def _check_positive(cfg, names) -> None:
             raise InvalidInput(f"{name} must be a positive integer (or unset for the preset's), got {v!r}")
 
 
-def _check_shifts(cfg) -> None:
+def check_shifts(cfg) -> None:
     """``shift_views`` / ``shift_pad``: non-negative integers with enough distinct shifts (``shift_offsets``)."""
     from vidman.data.frames import shift_offsets
 
@@ -43,8 +44,29 @@ def _check_shifts(cfg) -> None:
 
 
 def augment_record(cfg) -> dict:
-    """run.json's record of a run's image augmentation (absent without it, as runs before it had none)."""
-    return {"augment": {"shift_views": cfg.shift_views, "shift_pad": cfg.shift_pad}} if cfg.shift_views else {}
+    """run.json's record of a run's image augmentation, the shifts themselves included (absent without
+    it, as runs before it had none)."""
+    from vidman.data.frames import shift_offsets
+
+    if not cfg.shift_views:
+        return {}
+    shifts = [list(s) for s in shift_offsets(cfg.shift_views, cfg.shift_pad)[1:]]
+    return {"augment": {"shift_views": cfg.shift_views, "shift_pad": cfg.shift_pad, "shifts": shifts}}
+
+
+def refuse_other_augment(run_dir, cfg) -> None:
+    """Refuse a run directory made with other augmentation before any shifted view is encoded
+    (``write_run_json`` would refuse it too, but only after that work)."""
+    from vidman.io import read_json
+
+    path = Path(run_dir) / "run.json"
+    if not path.exists():
+        return
+    before = (read_json(path).get("config") or {}).get("augment")
+    now = augment_record(cfg).get("augment")
+    if before != now:
+        raise InvalidInput(f"{run_dir} holds a run with other settings ({path}): config.augment={before!r} there, "
+                           f"{now!r} now; use a new --out directory (or delete that one)")
 
 
 class _Resolvable:
@@ -176,13 +198,13 @@ class Stage2Config(_Resolvable):
     keep_checkpoints: int = 2  # checkpoints kept (more for learning curves)
     latent_dtype: str = "float32"  # the latent cache on disk ("float16" halves it)
     shift_views: int = 0  # image augmentation: this many shifted copies of every frame, encoded once into the cache
-    shift_pad: int = 4  # the most pixels (at the preset's image size) a shifted view moves each way
+    shift_pad: int = 4  # the most pixels a shifted view moves each way, at the model's image size (stage 1's with --init)
     compile: bool = False  # train under torch.compile
     fsdp: bool = False  # multi-process runs: shard weights, gradients, optimizer state and EMA (TrainConfig.fsdp)
 
     def __post_init__(self) -> None:
         _check_positive(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "keep_checkpoints"))
-        _check_shifts(self)
+        check_shifts(self)
         if self.token_grid is not None:
             _check_positive(self, ("token_grid",))
         for name in ("cameras", "wrist_cameras"):
@@ -233,7 +255,7 @@ class BCTrainConfig(_Resolvable):
     shift_pad: int = 4  # the most pixels a shifted view moves each way
 
     def __post_init__(self) -> None:
-        _check_shifts(self)
+        check_shifts(self)
         if (self.steps is None) == (self.seconds is None):
             raise InvalidInput(f"BCTrainConfig: give exactly one of steps ({self.steps}) or seconds ({self.seconds})")
         if self.steps is not None:

@@ -23,7 +23,7 @@ from vidman.errors import InvalidInput
 from vidman.io import load_safetensors, save_json
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor, load_world_model, save_world_model
-from vidman.training.configs import Stage1Config, Stage2Config, augment_record
+from vidman.training.configs import Stage1Config, Stage2Config, augment_record, refuse_other_augment
 from vidman.training.presets import run_preset
 from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first,
                                      refuse_other_settings, train, wait_for_everyone)
@@ -243,6 +243,7 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
         image_size = p.image_size
         wcfg = _world_config(window, p, tokenizer, text, "future", token_grid=cfg.token_grid)
         world = None
+    refuse_other_augment(out, cfg)
     with main_process_first():  # the main process fills the latent cache, the others read it
         encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
                                   camera_maps=camera_maps, latent_dtype=cfg.latent_dtype,
