@@ -10,10 +10,11 @@ import numpy as np
 out = Path(sys.argv[1])
 TASKS = ["door-open-v3", "drawer-open-v3", "push-v3"]
 ROWS = {"VidMan, 8 shifted views, 1000 + 1200": "vidman-v8", "image BC, 8 shifted views, 9500 steps": "bc-v8",
-        "VidMan, no augmentation, 1000 + 1200": "vidman-v0", "image BC, no augmentation, 9500 steps": "bc-v0"}
+        "VidMan, no augmentation, 1000 + 1200": "vidman-v0", "image BC, no augmentation, 9500 steps": "bc-v0",
+        "VidMan, 8 shifted views, 1000 + 3000": "vidman-v8-3000", "image BC, 8 shifted views, 17742 steps": "bc-v8-17742"}
 table = {}
 for name, sub in ROWS.items():
-    per, misses = [], {}
+    per, misses, wins = [], {}, []
     for k in range(3):
         ev, off = out / sub / f"seed{k}" / "eval" / "eval.json", out / sub / f"seed{k}" / "offline.json"
         if ev.exists() and off.exists():
@@ -21,12 +22,13 @@ for name, sub in ROWS.items():
             per.append([e["tasks"][t]["success_rate"] for t in TASKS] + [e["mean_success"], o["mse"], o["xyz_accuracy"],
                                                                          o["gripper_accuracy"]])
             misses[k] = [r["config_index"] for r in e["episodes"] if r["task"] == "drawer-open-v3" and not r["success"]]
+            wins.append(sum(r["success"] for r in e["episodes"]))
     if not per:
         continue
     a = np.array(per)
     cols = TASKS + ["mean_success", "mse", "xyz_accuracy", "gripper_accuracy"]
     table[name] = {"dir": sub, "seeds": sorted(misses), "per_seed_mean": a[:, 3].round(3).tolist(),
-                   "drawer_open_failed_configs": misses, "successes": int(round(a[:, :3].sum() * 10)),
+                   "drawer_open_failed_configs": misses, "successes": sum(wins), "episodes": sum(len(json.loads((out / sub / f"seed{k}" / "eval" / "eval.json").read_text())["episodes"]) for k in misses),
                    **{c: [round(float(m), 4), round(float(s), 4)] for c, m, s in zip(cols, a.mean(0), a.std(0))}}
 print("| run (seeds) | " + " | ".join(TASKS) + " | mean success (per seed) | offline MSE | xyz acc. | gripper acc. |")
 print("|---" * 8 + "|")
@@ -37,6 +39,6 @@ for name, r in table.items():
           + f" | **{r['mean_success'][0]:.2f} ± {r['mean_success'][1]:.2f}** ({per}) | {r['mse'][0]:.3f} ± {r['mse'][1]:.3f}"
           f" | {100 * r['xyz_accuracy'][0]:.1f}% | {100 * r['gripper_accuracy'][0]:.0f}% |")
 for name, r in table.items():
-    print(f"{name}: {r['successes']} successes; drawer-open failed configurations per seed {r['drawer_open_failed_configs']}")
+    print(f"{name}: {r['successes']} of {r['episodes']} episodes; drawer-open failed configurations per seed {r['drawer_open_failed_configs']}")
 if len(sys.argv) > 2:
     Path(sys.argv[2]).write_text(json.dumps(table, indent=1))
