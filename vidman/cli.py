@@ -19,7 +19,7 @@ from pathlib import Path
 from vidman.config import WindowConfig
 from vidman.errors import InvalidInput, MissingInput, UserError
 from vidman.io import read_json
-from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES
+from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES, Profile
 from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config, VAETrainConfig, _bc_default_window
 from vidman.training.presets import PRESETS
 
@@ -40,24 +40,21 @@ def _widths(s: str) -> tuple[int, ...]:
     return out
 
 
-def _positive(s: str) -> int:
-    try:
-        n = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer (leave it out for the default), got {n}")
-    return n
+def _int_at_least(lowest: int, what: str, hint: str = ""):
+    """An argparse type: an integer >= ``lowest`` (``what`` names it in the errors)."""
+    def parse(s: str) -> int:
+        try:
+            n = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {what} integer, got {s!r}") from None
+        if n < lowest:
+            raise argparse.ArgumentTypeError(f"must be a {what} integer{hint}, got {n}")
+        return n
+    return parse
 
 
-def _nonnegative(s: str) -> int:
-    try:
-        n = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {s!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {n}")
-    return n
+_positive = _int_at_least(1, "positive", " (leave it out for the default)")
+_nonnegative = _int_at_least(0, "non-negative")
 
 
 def _ints(s: str) -> list[int]:
@@ -212,6 +209,14 @@ def _config_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None,
                    help="JSON file of this command's option defaults, or a name under configs/ (e.g. paper/stage1); "
                         "flags given on the command line win")
+
+
+def _shift_args(p: argparse.ArgumentParser, cls, what: str, size_note: str = "") -> None:
+    """--shift-views / --shift-pad, defaulting to ``cls``'s (off)."""
+    p.add_argument("--shift-views", type=_nonnegative, default=_default(cls, "shift_views"),
+                   help=f"{what} (default: 0, none)")
+    p.add_argument("--shift-pad", type=_positive, default=_default(cls, "shift_pad"),
+                   help=f"the most pixels a shifted view moves each way, at the model's image size{size_note}")
 
 
 def _window_args(p: argparse.ArgumentParser, stage2: bool) -> None:
@@ -474,9 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_positive, default=1, help="repeat each variant with this many seeds")
     p.add_argument("--first-seed", type=int, default=0,
                    help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
-    p.add_argument("--shift-views", type=_nonnegative, default=0,
-                   help="image augmentation for VidMan's stage 2 and BC alike: K shifted views of every frame (default: 0)")
-    p.add_argument("--shift-pad", type=_positive, default=4, help="the most pixels a shifted view moves each way")
+    _shift_args(p, Profile, "image augmentation for VidMan's stage 2 and BC alike: K shifted views of every frame")
     _workers_arg(p)
 
     ds = sub.add_parser("dataset", help="dataset tools", formatter_class=_Help).add_subparsers(
@@ -550,11 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra stage-2 cameras (full keys or short names), e.g. gripperPOV (default: none, or stage 1's)")
     p.add_argument("--head-prediction", default=_default(Stage2Config, "head_prediction"), choices=["sample", "epsilon"],
                    help="what the diffusion action head predicts")
-    p.add_argument("--shift-views", type=_nonnegative, default=_default(Stage2Config, "shift_views"),
-                   help="image augmentation: K shifted copies of every frame (at most --shift-pad px each way), encoded "
-                        "once into the latent cache (K+1 times its size); each sample draws one (default: 0, none)")
-    p.add_argument("--shift-pad", type=_positive, default=_default(Stage2Config, "shift_pad"),
-                   help="the most pixels a shifted view moves each way, at the model's image size (stage 1's with --init)")
+    _shift_args(p, Stage2Config, "image augmentation: K shifted copies of every frame (at most --shift-pad px each way), "
+                "encoded once into the latent cache (K+1 times its size); each sample draws one",
+                " (stage 1's with --init)")
     _train_args(p, Stage2Config)
     _window_args(p, stage2=True)
 
@@ -579,10 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-every", type=int, default=_default(BCTrainConfig, "val_every"),
                    help="hold out every k-th episode per task, as VidMan's stage 2 does (0: none)")
     p.add_argument("--text-encoder-path", default=None, help="local path / hub id of the MiniLM encoder (default: the packaged one)")
-    p.add_argument("--shift-views", type=_nonnegative, default=_default(BCTrainConfig, "shift_views"),
-                   help="image augmentation: K shifted views of every frame, the same as `vidman finetune --shift-views K`")
-    p.add_argument("--shift-pad", type=_positive, default=_default(BCTrainConfig, "shift_pad"),
-                   help="the most pixels a shifted view moves each way")
+    _shift_args(p, BCTrainConfig, "image augmentation: K shifted views of every frame, the same as "
+                "`vidman finetune --shift-views K`")
     g = p.add_argument_group("window (VidMan's: BC sees the m history frames of every camera)")
     w = _bc_default_window()
     g.add_argument("--history", type=_positive, default=None, help=f"m history frames (default: {w.history})")
