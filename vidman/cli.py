@@ -526,6 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the STDiT predicts (default: the preset's; epsilon is the paper's)")
     p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=None,
                    help="diffuse each future frame's change from the last history frame (default: the preset's)")
+    _shift_args(p, Stage1Config, "image augmentation: K shifted copies of every frame (at most --shift-pad px each way), "
+                "encoded once into the latent cache (K+1 times its size); each sample's window draws one")
     _train_args(p, Stage1Config)
     _window_args(p, stage2=False)
 

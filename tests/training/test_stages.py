@@ -289,3 +289,38 @@ def test_shifted_views_train_stage2_from_the_cli_and_a_run_keeps_its_augmentatio
     monkeypatch.setattr(stages, "encode_datasets", lambda *k, **kw: pytest.fail("encoded before refusing"))
     with pytest.raises(ValueError, match=r"config.augment=.*'shift_views': 2.* there, .*'shift_views': 1.* now"):
         finetune([str(root)], run, dataclasses.replace(cfg, shift_views=1), vae=str(vae), progress=False)
+
+
+def test_shifted_views_train_stage1_from_the_cli_and_stage2_reuses_its_cached_views(data, tmp_path, monkeypatch):
+    """``vidman pretrain --shift-views 2 --shift-pad 3``: stage 1 samples windows from the frames and two
+    shifted views (one view for all frames of a window), run.json records the shifts, a run directory
+    refuses other ones, and a stage 2 with the same views on that run finds the video camera's views cached."""
+    from vidman.cli import build_parser, config_of
+    import vidman.training.stages as stages
+
+    monkeypatch.setenv("VIDMAN_CACHE", str(tmp_path / "cache"))
+    root, vae = data
+    a = build_parser().parse_args(["pretrain", "--data", str(root), "--out", str(tmp_path / "s1"), "--vae", str(vae),
+                                   "--shift-views", "2", "--shift-pad", "3", "--steps", "2", "--batch-size", "4",
+                                   "--val-every", "0"])
+    cfg = config_of(a)
+    assert (cfg.shift_views, cfg.shift_pad) == (2, 3) and Stage1Config.resolve().shift_views == 0
+    sizes, real_train = [], stages.train
+    monkeypatch.setattr(stages, "train", lambda net, source, *k, **kw: sizes.append((len(source), len(source.frames)))
+                        or real_train(net, source, *k, **kw))
+    s1 = pretrain([str(root)], tmp_path / "s1", cfg, vae=str(vae), progress=False)
+    assert sizes == [(3 * sizes[0][1], sizes[0][1])]
+    assert json.loads((s1 / "run.json").read_text())["config"]["augment"] == {
+        "shift_views": 2, "shift_pad": 3, "shifts": [list(s) for s in cfg.shifts[1:]]}
+    cache = tmp_path / "cache"
+    stage1_views = {p.parent for p in cache.glob("latents/*/*/*/latents.npy")}
+    assert len(stage1_views) == 3 and sum("shift" in p.name for p in stage1_views) == 2  # corner only: frame + 2 shifts
+    before = {p: p.stat().st_mtime_ns for p in cache.glob("latents/*/*/*/latents.npy")}
+    s2cfg = Stage2Config.resolve("tiny", steps=1, batch_size=4, val_every=0, shift_views=2, shift_pad=3,
+                                 wrist_cameras=("gripperPOV",))
+    finetune([str(root)], tmp_path / "s2", s2cfg, init=s1, progress=False)
+    after = {p: p.stat().st_mtime_ns for p in cache.glob("latents/*/*/*/latents.npy")}
+    assert len(after) == 6 and all(after[p] == t for p, t in before.items())  # gripperPOV's 3 views are new
+    monkeypatch.setattr(stages, "encode_datasets", lambda *k, **kw: pytest.fail("encoded before refusing"))
+    with pytest.raises(ValueError, match=r"config.augment=.*'shift_views': 2.* there, None now"):
+        pretrain([str(root)], s1, dataclasses.replace(cfg, shift_views=0), vae=str(vae), progress=False)

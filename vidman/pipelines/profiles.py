@@ -10,11 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from vidman.errors import InvalidInput
-from vidman.training.configs import VAETrainConfig
+from vidman.training.configs import VAETrainConfig, ShiftedViews
 
 
 @dataclass
-class Profile:
+class Profile(ShiftedViews):
     tasks: list[str]  # target tasks: stage-2 demos and closed-loop evaluation
     pretrain_tasks: list[str]  # extra tasks whose videos only stage 1 sees (pretraining on more than the target)
     demos_per_task: int  # scripted demos per target task (low-data regime)

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from vidman.config import WindowConfig, to_dict
-from vidman.data.frames import shift_frames, shift_offsets
+from vidman.data.frames import shift_frames
 from vidman.data.latents import EncodedData, encode_datasets, split_episodes
 from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import Normalizer, action_stats
@@ -151,7 +151,7 @@ def train_bc(data: list[str], out: str | Path, cfg: BCTrainConfig, *, progress: 
     train_eps, val_eps = split_episodes(encoded, cfg.val_every)
     train_frames = encoded.frames_of(train_eps)
     normalizer = Normalizer(action_stats(encoded, train_frames), NORMALIZATION)
-    source = BCSource(encoded, window, normalizer, train_frames, shifts=shift_offsets(cfg.shift_views, cfg.shift_pad))
+    source = BCSource(encoded, window, normalizer, train_frames, shifts=cfg.shifts)
     net_cfg = dataclasses.replace(BC_PRESETS[cfg.model], image_size=image_size, cameras=len(window.cameras),
                                   history=window.history, state_dim=encoded.state.shape[1], text_dim=source.text.shape[1],
                                   action_dim=encoded.action.shape[1], chunk=window.chunk)

@@ -29,8 +29,6 @@ def _check_positive(cfg, names) -> None:
 
 def check_shifts(cfg) -> None:
     """``shift_views`` / ``shift_pad``: non-negative integers with enough distinct shifts (``shift_offsets``)."""
-    from vidman.data.frames import shift_offsets
-
     for name in ("shift_views", "shift_pad"):
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -38,19 +36,28 @@ def check_shifts(cfg) -> None:
     if cfg.shift_views and not cfg.shift_pad:
         raise InvalidInput(f"shift_views={cfg.shift_views} needs shift_pad >= 1 (pixels a view may move)")
     try:
-        shift_offsets(cfg.shift_views, cfg.shift_pad)
+        cfg.shifts
     except ValueError as e:
         raise InvalidInput(f"shift_views / shift_pad: {e}") from None
+
+
+class ShiftedViews:
+    """A config with image augmentation by shifted views (``shift_views``, ``shift_pad`` fields)."""
+
+    @property
+    def shifts(self) -> list[tuple[int, int]]:
+        """The (dy, dx) of view 0 (the frame itself, (0, 0)) and of each shifted view (``shift_offsets``)."""
+        from vidman.data.frames import shift_offsets
+
+        return shift_offsets(self.shift_views, self.shift_pad)
 
 
 def augment_record(cfg) -> dict:
     """run.json's record of a run's image augmentation, the shifts themselves included (absent without
     it, as runs before it had none)."""
-    from vidman.data.frames import shift_offsets
-
     if not cfg.shift_views:
         return {}
-    shifts = [list(s) for s in shift_offsets(cfg.shift_views, cfg.shift_pad)[1:]]
+    shifts = [list(s) for s in cfg.shifts[1:]]
     return {"augment": {"shift_views": cfg.shift_views, "shift_pad": cfg.shift_pad, "shifts": shifts}}
 
 
@@ -118,7 +125,7 @@ class VAETrainConfig(_Resolvable):
 
 
 @dataclass
-class Stage1Config(_Resolvable):
+class Stage1Config(ShiftedViews, _Resolvable):
     """Stage 1, video diffusion pretraining (``pretrain``)."""
 
     FROM_PRESET: ClassVar[dict[str, str]] = {
@@ -142,11 +149,14 @@ class Stage1Config(_Resolvable):
     val_every: int = 5  # hold out every k-th episode of each task (0: none)
     ckpt_every: int = 500  # steps between checkpoints
     latent_dtype: str = "float32"  # the latent cache on disk ("float16" halves it)
+    shift_views: int = 0  # image augmentation: this many shifted copies of every frame, encoded once into the cache
+    shift_pad: int = 4  # the most pixels a shifted view moves each way, at the preset's image size
     compile: bool = False  # train under torch.compile
     fsdp: bool = False  # multi-process runs: shard weights, gradients, optimizer state and EMA (TrainConfig.fsdp)
 
     def __post_init__(self) -> None:
         _check_positive(self, ("steps", "batch_size", "grad_accum", "ckpt_every"))
+        check_shifts(self)
         if self.token_grid != 0:  # 0: the STDiT preset's own patch
             _check_positive(self, ("token_grid",))
         if not isinstance(self.window, WindowConfig):
@@ -158,7 +168,7 @@ STAGE1_WINDOW = ("history", "future", "interval", "cameras")  # fixed by the sta
 
 
 @dataclass
-class Stage2Config(_Resolvable):
+class Stage2Config(ShiftedViews, _Resolvable):
     """Stage 2, action fine-tuning (``finetune``), from a stage-1 run or from scratch.
 
     The window is given field by field: each unset one is stage 1's (from a stage-1 run) or
@@ -234,7 +244,7 @@ def _bc_default_window() -> WindowConfig:
 
 
 @dataclass
-class BCTrainConfig(_Resolvable):
+class BCTrainConfig(ShiftedViews, _Resolvable):
     """The image behaviour-cloning baseline (``training.bc.train_bc``), for a number of steps or a
     wall-clock budget. It has no RunPreset: ``model`` names a ``models.bc.BC_PRESETS`` network."""
 

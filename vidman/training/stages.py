@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from vidman.config import WindowConfig, to_dict
-from vidman.data.frames import shift_offsets
 from vidman.data.latents import encode_datasets, split_episodes
 from vidman.data.normalize import Normalizer, action_stats, per_dataset_stats
 from vidman.data.windows import WindowSource
@@ -130,19 +129,21 @@ def pretrain(data: list[str], out: str | Path, cfg: Stage1Config, *, vae: str, p
     window = cfg.window
     tokenizer = FrameTokenizer.from_pretrained(vae)
     text, text_cfg = _text_encoder(p.text_encoder, cfg.text_encoder_path)
+    refuse_other_augment(out, cfg)
     with main_process_first():  # the main process fills the latent cache, the others read it
         encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False,
-                                  camera_maps=camera_maps, latent_dtype=cfg.latent_dtype)
+                                  camera_maps=camera_maps, latent_dtype=cfg.latent_dtype, shifts=cfg.shifts)
     train_eps, val_eps = split_episodes(encoded, cfg.val_every)
     wcfg = _world_config(window, p, tokenizer, text, cfg.loss_frames, cfg.prediction_type, cfg.token_grid)
-    source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False, weights=weights)
+    source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False, weights=weights,
+                          views=1 + cfg.shift_views)  # a sample's view shifts all its frames, history and future alike
     if cfg.residual:
         wcfg = dataclasses.replace(wcfg, residual=True, residual_scale=_residual_scale(wcfg, source, cfg.seed))
     tcfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, ckpt_every=cfg.ckpt_every,
                        grad_accum=cfg.grad_accum, compile=cfg.compile, fsdp=cfg.fsdp, ema_decay=cfg.ema_decay,
                        progress=progress)
     write_run_json(out, "stage1", {"world": to_dict(wcfg), "train": to_dict(tcfg), "preset": cfg.preset,
-                                   "text": to_dict(text_cfg), "image_size": p.image_size}, data,
+                                   "text": to_dict(text_cfg), "image_size": p.image_size, **augment_record(cfg)}, data,
                    vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(),
                    **_mixture_fields(weights, camera_maps, cfg.latent_dtype))
     torch.manual_seed(cfg.seed)
@@ -247,7 +248,7 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
     with main_process_first():  # the main process fills the latent cache, the others read it
         encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
                                   camera_maps=camera_maps, latent_dtype=cfg.latent_dtype,
-                                  shifts=shift_offsets(cfg.shift_views, cfg.shift_pad))
+                                  shifts=cfg.shifts)
     train_eps, val_eps = split_episodes(encoded, cfg.val_every)
     train_frames = encoded.frames_of(train_eps)
     modes = {k: v for k, v in NORMALIZATION.items() if k != "observation.state" or encoded.has_state}  # no state: actions only
