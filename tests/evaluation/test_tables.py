@@ -77,3 +77,11 @@ def test_tables_render_from_the_results_record_alone(tmp_path):
     res["paper"] = [a for a in res["paper"] if a["axis"] == "Baseline"]
     md = tables.render_markdown(res)
     assert "**Baseline**" in md and "**Stage-2 future input**" not in md and tables.NEEDS_FUTURE not in md
+
+
+def test_tables_name_the_image_augmentation_when_there_is_one():
+    res = _fake_results()
+    assert "shifted views" not in tables.render_markdown(res) and "shifted views" not in tables.render_html(res)
+    res["profile"].update(shift_views=8, shift_pad=4)
+    note = "8 shifted views of every frame, at most 4 px each way, for VidMan's stage 2 and the BC baseline alike"
+    assert note in tables.render_markdown(res) and note.replace("'", "&#x27;") in tables.render_html(res)

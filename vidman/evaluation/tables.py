@@ -79,6 +79,15 @@ def _phase_minutes(results: dict) -> float:
     return results.get("phase_seconds", results["seconds"]) / 60
 
 
+def _augment_note(results: dict) -> str:
+    """The sentence naming a table's image augmentation (``--shift-views``), empty without it."""
+    prof = results["profile"]
+    if not prof.get("shift_views"):
+        return ""
+    return (f" Image augmentation: {prof['shift_views']} shifted views of every frame, at most {prof['shift_pad']} px "
+            "each way, for VidMan's stage 2 and the BC baseline alike.")
+
+
 def render_markdown(results: dict) -> str:
     rows = table_rows(results)
     header = rows[0]["header"]
@@ -87,7 +96,8 @@ def render_markdown(results: dict) -> str:
              f"stage 1 also on {len(results['pretrain_tasks'])} other tasks' videos. Seeds: {results['seeds']} "
              "(mean ± std over seeds). Closed-loop success on held-out configurations "
              f"({results['profile']['eval_episodes']} episodes per task); offline metrics on held-out episodes. "
-             "The paper column is the paper's number for the same row (docs/METHOD.md section 2).", "",
+             "The paper column is the paper's number for the same row (docs/METHOD.md section 2)."
+             + _augment_note(results), "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows[1:]:
         if "group" in r:
@@ -122,7 +132,7 @@ def render_html(results: dict) -> str:
             f"<body><h1>vidman ablate ({e(results['budget'])})</h1>"
             f"<p>Targets: {e(', '.join(results['tasks']))}; {results['profile']['demos_per_task']} demos per task; "
             f"seeds {e(str(results['seeds']))} (mean ± std). Closed-loop success on held-out configurations; "
-            f"offline metrics on held-out episodes; paper column from the VidMan paper.</p>"
+            f"offline metrics on held-out episodes; paper column from the VidMan paper.{e(_augment_note(results))}</p>"
             f"<table>{''.join(body)}</table>"
             f"<p>Machine: {e(m['platform'])}, {m['cpu_count']} CPUs, torch {e(m['torch'])}. "
             f"Compute: {_phase_minutes(results):.1f} min, the sum of every phase's time.</p>"
