@@ -324,3 +324,28 @@ def test_shifted_views_train_stage1_from_the_cli_and_stage2_reuses_its_cached_vi
     monkeypatch.setattr(stages, "encode_datasets", lambda *k, **kw: pytest.fail("encoded before refusing"))
     with pytest.raises(ValueError, match=r"config.augment=.*'shift_views': 2.* there, None now"):
         pretrain([str(root)], s1, dataclasses.replace(cfg, shift_views=0), vae=str(vae), progress=False)
+
+
+def test_a_wrist_token_grid_gives_the_wrist_camera_finer_tokens_than_the_backbone(data, tmp_path):
+    """``vidman finetune --wrist-token-grid 8`` on the tiny preset (4 x 4 backbone tokens on 8x8 latents):
+    64 wrist tokens (patch 1) with their 2D positions, the backbone unchanged; the saved policy acts on
+    raw frames, and a grid that does not divide the latents is refused naming the flag."""
+    from vidman.cli import build_parser, config_of
+    from tests.helpers.tiny import random_obs
+
+    root, vae = data
+    a = build_parser().parse_args(["finetune", "--data", str(root), "--out", str(tmp_path / "s2"), "--vae", str(vae),
+                                   "--wrist-token-grid", "8", "--wrist-cameras", "gripperPOV", "--steps", "2",
+                                   "--batch-size", "4", "--val-every", "0"])
+    cfg = config_of(a)
+    assert cfg.wrist_token_grid == 8 and Stage2Config.resolve().wrist_token_grid is None
+    run = finetune([str(root)], tmp_path / "s2", cfg, vae=str(vae), progress=False)
+    pol = VidManPolicy.from_pretrained(run / "model")
+    assert pol.cfg.wrist_patch == 1 and pol.cfg.world.stdit.patch_size == (1, 2, 2)
+    assert tuple(pol.net.wrist_pos.shape[:2]) == (1, 64)
+    pos = pol.net.wrist_pos[0]
+    assert not torch.allclose(pos[0], pos[1])  # each token its own position
+    pol.reset()
+    assert torch.isfinite(torch.as_tensor(pol.select_action(random_obs(seed=1)))).all()
+    with pytest.raises(ValueError, match="--wrist-token-grid 3: the 8x8 latents do not divide"):
+        finetune([str(root)], tmp_path / "bad", dataclasses.replace(cfg, wrist_token_grid=3), vae=str(vae), progress=False)

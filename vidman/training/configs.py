@@ -202,6 +202,7 @@ class Stage2Config(ShiftedViews, _Resolvable):
     head_state: bool = True  # proprioception also as a token of the action head (released code)
     wrist_history: bool = False  # wrist-camera tokens of the m history frames too, not only the current one
     token_grid: int | None = None  # spatial tokens per side (None: stage 1's, or the preset's from scratch)
+    wrist_token_grid: int | None = None  # wrist-camera tokens per side (None: the backbone's token grid)
     text_encoder_path: str | None = None  # as for stage 1 (from scratch only: a stage-1 run brings its encoder)
     val_every: int = 5  # hold out every k-th episode of each task (0: none)
     ckpt_every: int = 500  # steps between checkpoints
@@ -215,8 +216,9 @@ class Stage2Config(ShiftedViews, _Resolvable):
     def __post_init__(self) -> None:
         _check_positive(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "keep_checkpoints"))
         check_shifts(self)
-        if self.token_grid is not None:
-            _check_positive(self, ("token_grid",))
+        for name in ("token_grid", "wrist_token_grid"):
+            if getattr(self, name) is not None:
+                _check_positive(self, (name,))
         for name in ("cameras", "wrist_cameras"):
             if getattr(self, name) is not None:
                 setattr(self, name, tuple(getattr(self, name)))

@@ -199,7 +199,18 @@ def stage2_policy_config(p, cfg: Stage2Config, wcfg: WorldModelConfig, state_dim
                               state_dim=state_dim if cfg.head_state else 0),
         adapter=AdapterConfig(hidden_size=s.hidden_size, num_heads=s.num_heads, dropout=p.dropout, gate_init=cfg.gate_init),
         variant=cfg.variant, future_input=cfg.future_input, freeze_backbone=cfg.freeze_backbone,
-        wrist_history=cfg.wrist_history)
+        wrist_history=cfg.wrist_history, wrist_patch=_wrist_patch(cfg.wrist_token_grid, s))
+
+
+def _wrist_patch(grid: int | None, stdit) -> int:
+    """The wrist tokenizer's patch for ``grid`` wrist tokens per side (None: 0, the backbone's patch)."""
+    if grid is None:
+        return 0
+    h, w = stdit.input_size[1:]
+    if h % grid or w % grid:
+        raise InvalidInput(f"--wrist-token-grid {grid}: the {h}x{w} latents do not divide into a {grid}x{grid} grid; "
+                         f"use a grid that divides {h} and {w}")
+    return h // grid
 
 
 def _check_token_grid(token_grid: int | None, stdit, init) -> None:
