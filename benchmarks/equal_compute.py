@@ -39,9 +39,11 @@ def seconds_per_step(run: Path) -> float:
     return (timed[-1]["time"] - timed[0]["time"]) / (timed[-1]["step"] - timed[0]["step"])
 
 
-def worker(kind: str, q: str, steps: int, out: str, init: str | None, token_grid: int | None = None) -> None:
+def worker(kind: str, q: str, steps: int, out: str, init: str | None, token_grid: int | None = None,
+           wrist_token_grid: int | None = None) -> None:
     """Train ``kind`` (stage1 | stage2 | bc) for ``steps`` steps the way `vidman ablate --budget quick` does
-    (``token_grid``: stage 1's tokens per side instead of the preset's; stage 2 keeps stage 1's)."""
+    (``token_grid``: stage 1's tokens per side instead of the preset's; stage 2 keeps stage 1's;
+    ``wrist_token_grid``: stage 2's wrist tokens per side)."""
     import dataclasses
 
     from vidman.pipelines.ablate import VARIANTS, ablate_profile, bc_config, stage1_config, stage2_config
@@ -57,17 +59,18 @@ def worker(kind: str, q: str, steps: int, out: str, init: str | None, token_grid
             cfg = dataclasses.replace(cfg, token_grid=token_grid)
         pretrain(videos, out, cfg, vae=str(qd / "vae"), progress=False)
     elif kind == "stage2":
-        finetune([target], out, dataclasses.replace(stage2_config(v, prof, 0), steps=steps), init=str(init), progress=False)
+        cfg = dataclasses.replace(stage2_config(v, prof, 0), steps=steps, wrist_token_grid=wrist_token_grid)
+        finetune([target], out, cfg, init=str(init), progress=False)
     else:
         train_bc([target], out, bc_config(v, prof, 0, steps=steps), progress=False)
 
 
 def run_one(kind: str, q: str, steps: int, threads: int, tmp: Path, i: int, init: str | None,
-            token_grid: int | None = None) -> tuple[float, Path]:
+            token_grid: int | None = None, wrist_token_grid: int | None = None) -> tuple[float, Path]:
     out = tmp / f"{kind}-{i}"
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     code = (f"import importlib.util as u; s = u.spec_from_file_location('b', {str(Path(__file__).resolve())!r});"
-            f"m = u.module_from_spec(s); s.loader.exec_module(m); m.worker({kind!r}, {q!r}, {steps}, {str(out)!r}, {init!r}, {token_grid!r})")
+            f"m = u.module_from_spec(s); s.loader.exec_module(m); m.worker({kind!r}, {q!r}, {steps}, {str(out)!r}, {init!r}, {token_grid!r}, {wrist_token_grid!r})")
     subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
     return seconds_per_step(out), out
 
@@ -82,6 +85,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads of each timed process")
     ap.add_argument("--token-grid", type=int, default=None,
                     help="VidMan's spatial tokens per side (`vidman pretrain --token-grid`; default: the preset's)")
+    ap.add_argument("--wrist-token-grid", type=int, default=None,
+                    help="stage 2's wrist-camera tokens per side (`vidman finetune --wrist-token-grid`; default: the backbone's)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     a = ap.parse_args()
     if a.steps <= WARM + 10:
@@ -91,7 +96,8 @@ def main() -> None:
         init = None
         for i in range(a.repeats):
             for kind in times:
-                sec, out = run_one(kind, a.quickstart, a.steps, a.threads, Path(tmp), i, init, a.token_grid)
+                sec, out = run_one(kind, a.quickstart, a.steps, a.threads, Path(tmp), i, init, a.token_grid,
+                                   a.wrist_token_grid)
                 times[kind].append(sec)
                 if kind == "stage1" and init is None:
                     init = str(out)  # stage 2 starts from a (short) stage 1, as it would from a long one
@@ -100,7 +106,8 @@ def main() -> None:
     vidman_s = a.stage1_steps * med["stage1"] + a.stage2_steps * med["stage2"]
     bc_steps = int(vidman_s / med["bc"])
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    grid = f" --token-grid {a.token_grid}" if a.token_grid else ""
+    grid = (f" --token-grid {a.token_grid}" if a.token_grid else "") + (
+        f" --wrist-token-grid {a.wrist_token_grid}" if a.wrist_token_grid else "")
     print(f"\nequal compute, quickstart profile, batch 32, {a.threads} thread(s), {a.steps} steps x {a.repeats} "
           f"alternating rounds, commit {head}{grid}")
     print(f"{'loop':<10} {'s/step (median)':>16} {'all rounds':>24} {'x BC':>6}")
@@ -112,7 +119,7 @@ def main() -> None:
     if a.json:
         Path(a.json).write_text(json.dumps({"seconds_per_step": times, "median": med, "stage1_steps": a.stage1_steps,
                                             "stage2_steps": a.stage2_steps, "vidman_seconds": vidman_s,
-                                            "bc_steps": bc_steps, "threads": a.threads, "token_grid": a.token_grid,
+                                            "bc_steps": bc_steps, "threads": a.threads, "token_grid": a.token_grid, "wrist_token_grid": a.wrist_token_grid,
                                             "commit": head}, indent=2))
 
 
