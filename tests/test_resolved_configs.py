@@ -216,7 +216,7 @@ def _readme_commands() -> list[str]:
 # The README's training commands, then other flags of the same commands, run in this order (later
 # commands read earlier ones' outputs: Q is a quickstart output, DS a user dataset).
 CLI_COMMANDS = [
-    *[" ".join(c[1:]) for c in _readme_commands() if c[1] in ("train-vae", "pretrain", "finetune")],
+    *[" ".join(c[1:]) for c in _readme_commands() if c[1] in ("train-vae", "pretrain", "finetune", "train-bc")],
     "pretrain --data DS --out s1b --cameras image --history 1 --future 1 --interval 2 --prediction-type sample "
     "--no-residual --loss-frames all --grad-accum 2 --latent-dtype float16 --batch-size 8 --seed 3 --ckpt-every 7 "
     "--val-every 0 --preset small --steps 11",
@@ -227,6 +227,11 @@ CLI_COMMANDS = [
     "finetune --data DS --out s2d --init s1 --config paper/stage2",
     "pretrain --data DS --out s1c --config paper/stage1 --steps 50",
     "train-vae --data DS --out vae2 --cameras image --image-size 32 --latent-channels 8 --block-out 8,16,32 --lr 1e-3",
+    "train-bc --data DS --out bc1 --steps 5 --cameras image --wrist-cameras wrist --history 1 --chunk 6 --model tiny "
+    "--image-size 32 --shift-views 2 --shift-pad 3 --seed 4",
+    "train-bc --data DS --out bc2 --seconds 30 --cameras image --wrist-cameras wrist",
+    "finetune --data DS --out s2e --init s1 --wrist-cameras wrist --wrist-token-grid 8 --shift-views 2",
+    "pretrain --data DS --out s1d --cameras image --shift-views 3 --shift-pad 2 --steps 4",
 ]
 
 

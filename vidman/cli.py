@@ -364,6 +364,9 @@ def _cmd_finetune(a) -> None:
 
 def bc_config_of(a: argparse.Namespace):
     """The BCTrainConfig ``vidman train-bc``'s flags resolve to: VidMan's default window with the flags given."""
+    if (a.steps is None) == (a.seconds is None):
+        raise InvalidInput("vidman train-bc needs one budget, --steps N or --seconds S (on the command line or in its "
+                           f"--config); got steps={a.steps}, seconds={a.seconds}")
     window = {k: getattr(a, k) for k in ("history", "interval", "chunk", "cameras", "wrist_cameras") if getattr(a, k) is not None}
     given = {f.name: getattr(a, f.name) for f in dataclasses.fields(BCTrainConfig) if hasattr(a, f.name) and f.name != "window"}
     return BCTrainConfig.resolve(window=dataclasses.replace(_bc_default_window(), **window), **given)
@@ -567,7 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = command(sub, "train-bc", _cmd_train_bc, "the image behaviour-cloning baseline: a small CNN on VidMan's window of pixels")
     p.add_argument("--data", nargs="+", required=True, help="dataset directories or hub ids (required)")
     p.add_argument("--out", required=True, help="run directory (required; re-run to resume)")
-    budget = p.add_mutually_exclusive_group(required=True)
+    budget = p.add_mutually_exclusive_group()  # one of them is required, on the command line or in --config
     budget.add_argument("--steps", type=_positive, default=None, help="optimizer steps (this or --seconds is required)")
     budget.add_argument("--seconds", type=float, default=None,
                         help="a wall-clock budget instead: steps = seconds / the time of a 20-step probe "
@@ -595,6 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cameras", type=_csv, default=None, help=f"cameras, comma list (default: {','.join(w.cameras)})")
     g.add_argument("--wrist-cameras", type=_csv, default=None,
                    help=f"more cameras, comma list; '' for none (default: {','.join(w.wrist_cameras)})")
+    _config_arg(p)
 
     p = command(sub, "predict-video", _cmd_predict_video, "sample future frames with a stage-1 run; PNG grid + PSNR/SSIM")
     p.add_argument("run_dir", help="stage-1 run directory")

@@ -131,3 +131,20 @@ def test_train_bc_flags_resolve_to_vidmans_window_with_what_is_given():
     assert (cfg.window.cameras, cfg.window.wrist_cameras, cfg.window.history, cfg.model, cfg.steps, cfg.seconds) == (
         ("top",), (), 3, "tiny", None, 60.0)
     assert bcmod.bc_window(cfg.window).cameras == ("top",)
+
+
+def test_train_bc_takes_a_config_file_and_needs_one_budget(tmp_path):
+    """``vidman train-bc --config FILE``, like the stages: the file's values are defaults, flags win; the
+    budget may come from either, and a command without one is refused naming both flags."""
+    from vidman.cli import bc_config_of, parse_args
+    from vidman.errors import InvalidInput
+
+    f = tmp_path / "bc.json"
+    f.write_text(json.dumps({"args": {"steps": 7, "model": "tiny", "shift_views": 2, "wrist_cameras": []}}))
+    cfg = bc_config_of(parse_args(["train-bc", "--data", "D", "--out", "O", "--config", str(f), "--shift-views", "3"]))
+    assert (cfg.steps, cfg.model, cfg.shift_views, cfg.window.wrist_cameras) == (7, "tiny", 3, ())
+    with pytest.raises(InvalidInput, match="needs one budget, --steps N or --seconds S"):
+        bc_config_of(parse_args(["train-bc", "--data", "D", "--out", "O"]))
+    f.write_text(json.dumps({"args": {"stepz": 7}}))
+    with pytest.raises(InvalidInput, match=r"unknown option\(s\) \['stepz'\] for `vidman train-bc`"):
+        parse_args(["train-bc", "--data", "D", "--out", "O", "--config", str(f), "--steps", "1"])
