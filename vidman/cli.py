@@ -554,7 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wrist-camera tokens of the m history frames too, not only of the current frame")
     p.add_argument("--wrist-token-grid", type=_positive, default=None,
                    help="wrist-camera tokens per side of a frame, e.g. 8 = 64 tokens from 8x8 latents "
-                        "(default: the backbone's token grid); they are adapter keys, so a finer grid costs little")
+                        "(default: the backbone's token grid); they are adapter keys only: the backbone's cost is unchanged")
     p.add_argument("--keep-checkpoints", type=_positive, default=_default(Stage2Config, "keep_checkpoints"),
                    help="checkpoints to keep (more for learning curves: `vidman eval ... --checkpoint STEP`)")
     p.add_argument("--wrist-cameras", type=_csv, default=None,
