@@ -364,9 +364,6 @@ def _cmd_finetune(a) -> None:
 
 def bc_config_of(a: argparse.Namespace):
     """The BCTrainConfig ``vidman train-bc``'s flags resolve to: VidMan's default window with the flags given."""
-    if (a.steps is None) == (a.seconds is None):
-        raise InvalidInput("vidman train-bc needs one budget, --steps N or --seconds S (on the command line or in its "
-                           f"--config); got steps={a.steps}, seconds={a.seconds}")
     window = {k: getattr(a, k) for k in ("history", "interval", "chunk", "cameras", "wrist_cameras") if getattr(a, k) is not None}
     given = {f.name: getattr(a, f.name) for f in dataclasses.fields(BCTrainConfig) if hasattr(a, f.name) and f.name != "window"}
     return BCTrainConfig.resolve(window=dataclasses.replace(_bc_default_window(), **window), **given)

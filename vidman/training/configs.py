@@ -269,7 +269,8 @@ class BCTrainConfig(ShiftedViews, _Resolvable):
     def __post_init__(self) -> None:
         check_shifts(self)
         if (self.steps is None) == (self.seconds is None):
-            raise InvalidInput(f"BCTrainConfig: give exactly one of steps ({self.steps}) or seconds ({self.seconds})")
+            raise InvalidInput(f"BCTrainConfig needs one budget, --steps N or --seconds S (`vidman train-bc`, or its "
+                               f"--config): give exactly one of steps ({self.steps}) or seconds ({self.seconds})")
         if self.steps is not None:
             _check_positive(self, ("steps",))
         if self.seconds is not None and not self.seconds > 0:

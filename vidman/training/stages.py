@@ -67,10 +67,15 @@ def _patch_for(preset, h: int, w: int, token_grid: int | None = None) -> tuple[i
     g = preset.token_grid if token_grid is None else token_grid
     if not g:
         return STDIT_PRESETS[preset.stdit].patch_size
+    return _grid_patch(h, w, g, f"--token-grid {g} (or RunPreset.token_grid)")
+
+
+def _grid_patch(h: int, w: int, g: int, setting: str) -> tuple[int, int, int]:
+    """The (1, ph, pw) patch that cuts h x w latents into g x g tokens; refused, naming ``setting``,
+    when g does not divide both sides."""
     if h % g or w % g:
-        raise InvalidInput(f"the VAE's {h}x{w} latents do not divide into a {g}x{g} token grid "
-                         f"(--token-grid / RunPreset.token_grid); use a grid that divides {h} and {w}, "
-                         f"or a VAE whose latent side is a multiple of {g}")
+        raise InvalidInput(f"{setting}: the {h}x{w} latents do not divide into a {g}x{g} token grid; use a "
+                         f"grid that divides {h} and {w}, or a VAE whose latent side is a multiple of {g}")
     return (1, h // g, w // g)
 
 
@@ -206,11 +211,7 @@ def _wrist_patch(grid: int | None, stdit) -> int:
     """The wrist tokenizer's patch for ``grid`` wrist tokens per side (None: 0, the backbone's patch)."""
     if grid is None:
         return 0
-    h, w = stdit.input_size[1:]
-    if h % grid or w % grid:
-        raise InvalidInput(f"--wrist-token-grid {grid}: the {h}x{w} latents do not divide into a {grid}x{grid} grid; "
-                         f"use a grid that divides {h} and {w}")
-    return h // grid
+    return _grid_patch(*stdit.input_size[1:], grid, f"--wrist-token-grid {grid}")[1]
 
 
 def _check_token_grid(token_grid: int | None, stdit, init) -> None:
