@@ -479,7 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_positive, default=1, help="repeat each variant with this many seeds")
     p.add_argument("--first-seed", type=int, default=0,
                    help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
-    _shift_args(p, Profile, "image augmentation for VidMan's stage 2 and BC alike: K shifted views of every frame")
+    _shift_args(p, Profile, "image augmentation for VidMan's two stages and BC alike: K shifted views of every frame")
     _workers_arg(p)
 
     ds = sub.add_parser("dataset", help="dataset tools", formatter_class=_Help).add_subparsers(

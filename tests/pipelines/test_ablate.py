@@ -71,6 +71,17 @@ def test_stage2_only_and_bc():
     assert not ab.VARIANTS["clean"].closed_loop and all(v.closed_loop for n, v in ab.VARIANTS.items() if n != "clean")
 
 
+def test_a_profile_with_shifted_views_gives_them_to_both_stages_and_bc():
+    prof = dataclasses.replace(PROF, shift_views=8, shift_pad=4)
+    two = ab.VARIANTS["vidman"]
+    s1, s2 = ab.stage1_config(two, prof, 0), ab.stage2_config(two, prof, 0)
+    scratch, bc = ab.stage2_config(ab.VARIANTS["stage2_only"], prof, 0), ab.bc_config(ab.VARIANTS["bc"], prof, 0, steps=5)
+    for cfg in (s1, s2, scratch, bc):
+        assert (cfg.shift_views, cfg.shift_pad) == (8, 4) and len(cfg.shifts) == 9  # view 0 and 8 shifted
+    assert s1.shifts == s2.shifts  # stage 2 finds stage 1's views of the video camera in the cache
+    assert (_configs("vidman")[0].shift_views, _configs("vidman")[1].shift_views) == (0, 0)  # off by default
+
+
 def test_every_axis_row_names_a_variant_and_carries_its_paper_number():
     """Each row of the table is a variant that ``ablate`` can train, and its paper number is the one
     evaluation/paper.py holds for that setting (the one copy, checked against docs/METHOD.md in

@@ -56,12 +56,14 @@ def run_dir(out: Path, name: str, seed: int) -> Path:
 
 
 def stage1_config(v: Variant, prof: Profile, seed: int) -> Stage1Config | None:
-    """The variant's stage 1; None = no stage 1."""
+    """The variant's stage 1; None = no stage 1. A profile's shifted views serve stage 1 too: views in both
+    stages scored at least as well as views in stage 2 alone at every checkpoint measured (docs/results/stage2.md,
+    "Shifted views in stage 1 too")."""
     if v.kind != "two_stage":
         return None
     return Stage1Config.resolve(prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=seed,
                                 window=window_of(v, prof), ckpt_every=250, prediction_type=prof.stage1_prediction_type,
-                                residual=prof.stage1_residual)
+                                residual=prof.stage1_residual, shift_views=prof.shift_views, shift_pad=prof.shift_pad)
 
 
 def stage2_config(v: Variant, prof: Profile, seed: int) -> Stage2Config | None:
@@ -140,7 +142,7 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
 def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[str] | None = None, seeds: int = 1,
            workers: int = 2, first_seed: int = 0, shift_views: int = 0, shift_pad: int = 4) -> dict:
     """Run the ablation variants (None = all) for ``seeds`` seeds on one dataset; write OUT/results.{md,html,json}.
-    ``shift_views`` / ``shift_pad``: image augmentation by shifted views, for VidMan's stage 2 and BC alike.
+    ``shift_views`` / ``shift_pad``: image augmentation by shifted views, for VidMan's two stages and BC alike.
 
     Re-running resumes: finished phases are skipped and training resumes from its checkpoints."""
     from rich.console import Console

@@ -82,7 +82,8 @@ def stage_configs(prof: Profile) -> dict:
               shift_views=prof.shift_views, shift_pad=prof.shift_pad)
     return {"stage1": Stage1Config.resolve(prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=prof.seed,
                                            window=WindowConfig(cameras=prof.cameras), ckpt_every=250,
-                                           prediction_type=prof.stage1_prediction_type, residual=prof.stage1_residual),
+                                           prediction_type=prof.stage1_prediction_type, residual=prof.stage1_residual,
+                                           shift_views=prof.shift_views, shift_pad=prof.shift_pad),  # views in both stages
             "stage2": Stage2Config.resolve(prof.preset, steps=prof.stage2_steps, **s2),
             "stage2_scratch": Stage2Config.resolve(prof.preset, steps=prof.stage1_steps + prof.stage2_steps,
                                                    cameras=prof.cameras, **s2)}
