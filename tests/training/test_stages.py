@@ -287,7 +287,7 @@ def test_shifted_views_train_stage2_from_the_cli_and_a_run_keeps_its_augmentatio
     assert len(views) == 6 and sum("shift" in v for v in views) == 4  # 2 cameras x (frame + 2 shifts)
     assert VidManPolicy.from_pretrained(run / "model").metadata["cameras"] == ["corner", "gripperPOV"]
     monkeypatch.setattr(stages, "encode_datasets", lambda *k, **kw: pytest.fail("encoded before refusing"))
-    with pytest.raises(ValueError, match=r"config.augment=.*'shift_views': 2.* there, .*'shift_views': 1.* now"):
+    with pytest.raises(ValueError, match=r"config.augment.shift_views=2 there, 1 now"):
         finetune([str(root)], run, dataclasses.replace(cfg, shift_views=1), vae=str(vae), progress=False)
 
 

@@ -64,16 +64,9 @@ def augment_record(cfg) -> dict:
 def refuse_other_augment(run_dir, cfg) -> None:
     """Refuse a run directory made with other augmentation before any shifted view is encoded
     (``write_run_json`` would refuse it too, but only after that work)."""
-    from vidman.io import read_json
+    from vidman.training.trainer import refuse_other_settings
 
-    path = Path(run_dir) / "run.json"
-    if not path.exists():
-        return
-    before = (read_json(path).get("config") or {}).get("augment")
-    now = augment_record(cfg).get("augment")
-    if before != now:
-        raise InvalidInput(f"{run_dir} holds a run with other settings ({path}): config.augment={before!r} there, "
-                           f"{now!r} now; use a new --out directory (or delete that one)")
+    refuse_other_settings(run_dir, {"config": {"augment": augment_record(cfg).get("augment")}}, only=("config.augment",))
 
 
 class _Resolvable:

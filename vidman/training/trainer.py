@@ -490,16 +490,19 @@ def schedule_conflicts(before: dict, cfg: TrainConfig, taken: int) -> list[str]:
     return []
 
 
-def refuse_other_settings(run_dir: Path, record: dict, ignore: tuple[str, ...] = ("created", "code_version")) -> None:
+def refuse_other_settings(run_dir: Path, record: dict, ignore: tuple[str, ...] = ("created", "code_version"),
+                          only: tuple[str, ...] | None = None) -> None:
     """Refuse to write ``record`` as RUN_DIR/run.json over one made with other settings.
 
     Raises ValueError naming each differing field (dotted keys). ``record["config"]["train"]`` is
-    compared with ``schedule_conflicts``, so a longer ``--steps`` that keeps the past is allowed."""
+    compared with ``schedule_conflicts``, so a longer ``--steps`` that keeps the past is allowed.
+    ``only``: compare just the fields under these dotted keys (an early check of part of a record)."""
     path = Path(run_dir) / "run.json"
     if not path.exists():
         return
     before, now = read_json(path), _jsonable(record)
-    lines = [ln for ln in _differing(before, now, "") if not ln.startswith(tuple(ignore) + ("config.train",))]
+    lines = [ln for ln in _differing(before, now, "") if not ln.startswith(tuple(ignore) + ("config.train",))
+             and (only is None or ln.startswith(only))]
     train_before = (before.get("config") or {}).get("train")
     train_now = (now.get("config") or {}).get("train")
     if isinstance(train_before, dict) and isinstance(train_now, dict):
