@@ -32,14 +32,19 @@ class ActionQueue:
 
     def __init__(self, n_action_steps: int, temporal_ensemble: float = 0.0, chunk: int | None = None) -> None:
         """chunk: the predicted chunk's length h, when known: n_action_steps must then be <= h too."""
+        self.check(n_action_steps, temporal_ensemble, chunk)
+        self.n_action_steps, self.temporal_ensemble = n_action_steps, temporal_ensemble
+        self.reset()
+
+    @staticmethod
+    def check(n_action_steps: int, temporal_ensemble: float = 0.0, chunk: int | None = None) -> None:
+        """Raise InvalidInput unless these are settings a queue can run (``__init__``'s arguments)."""
         if chunk is not None:
             check_horizon(n_action_steps, chunk)
-        if n_action_steps < 1:
+        elif n_action_steps < 1:
             raise InvalidInput(f"ActionQueue.n_action_steps must be >= 1, got {n_action_steps}")
         if not temporal_ensemble >= 0:
             raise InvalidInput(f"ActionQueue.temporal_ensemble must be >= 0, got {temporal_ensemble}")
-        self.n_action_steps, self.temporal_ensemble = n_action_steps, temporal_ensemble
-        self.reset()
 
     def reset(self) -> None:
         self.actions: deque[np.ndarray] = deque()

@@ -218,7 +218,7 @@ class Policy:
         new episode; returns self."""
         n = self.executed_steps if n_action_steps is None else int(n_action_steps)
         te = self.temporal_ensemble if temporal_ensemble is None else float(temporal_ensemble)
-        ActionQueue(n, te, chunk=self.window.chunk)  # checks both before anything changes
+        ActionQueue.check(n, te, chunk=self.window.chunk)  # both, before anything changes
         self.executed_steps, self.temporal_ensemble = n, te
         self.reset()
         return self
