@@ -71,8 +71,9 @@ def synthetic_stage2(preset: str, window):
     return pcfg, data, normalizer
 
 
-def worker(steps: int, batch_size: int, out: str, compile: bool = False) -> None:
-    """Train the tiny preset's stage 2 for ``steps`` steps on synthetic data; write timings as JSON."""
+def setup(steps: int, batch_size: int, compile: bool = False):
+    """(network, WindowSource, TrainConfig) of the tiny preset's stage 2 on synthetic data, as the
+    checkout on the path builds them (its own ``finetune``'s construction, at old commits too)."""
     import torch
 
     from vidman.config import WindowConfig
@@ -83,7 +84,7 @@ def worker(steps: int, batch_size: int, out: str, compile: bool = False) -> None
     except ImportError:  # a baseline commit from before the data path moved to vidman/data
         from vidman.training.data import WindowSource
     from vidman.training.presets import run_preset
-    from vidman.training.trainer import TrainConfig, train
+    from vidman.training.trainer import TrainConfig
 
     p = run_preset("tiny")
     window = WindowConfig(cameras=("corner",), wrist_cameras=("gripperPOV",))
@@ -110,8 +111,16 @@ def worker(steps: int, batch_size: int, out: str, compile: bool = False) -> None
     cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=p.stage2_lr, schedule=schedule, warmup_steps=max(steps // 10, 1),
                       seed=0, log_every=1, ckpt_every=10**9, ema_decay=p.ema_decay, progress=False,
                       **({"compile": True} if compile else {}))
+    return net, WindowSource(data, window, normalizer=normalizer), cfg
+
+
+def worker(steps: int, batch_size: int, out: str, compile: bool = False) -> None:
+    """Train the tiny preset's stage 2 for ``steps`` steps on synthetic data; write timings as JSON."""
+    from vidman.training.trainer import train
+
+    net, source, cfg = setup(steps, batch_size, compile)
     with tempfile.TemporaryDirectory() as run:
-        train(net, WindowSource(data, window, normalizer=normalizer), cfg, run, params=net.trainable_parameters())
+        train(net, source, cfg, run, params=net.trainable_parameters())
         rows = [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines()]
     warm = 5  # the first steps allocate; time the rest
     per_step = (rows[-1]["time"] - rows[warm - 1]["time"]) / (len(rows) - warm)
