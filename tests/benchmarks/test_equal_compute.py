@@ -1,18 +1,13 @@
 """benchmarks/equal_compute.py: the per-step time it prices a run with, from a run's metrics.jsonl."""
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.helpers.benchmarks import load_benchmark
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("equal_compute", ROOT / "benchmarks" / "equal_compute.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("equal_compute")
 
 
 def test_seconds_per_step_leaves_out_the_first_logged_steps(tmp_path):

@@ -1,18 +1,13 @@
 """benchmarks/stage2_profile.py: its op-group shares and its GELU forms (the profile itself is a benchmark run)."""
-import importlib.util
 import types
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.helpers.benchmarks import load_benchmark
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("stage2_profile", ROOT / "benchmarks" / "stage2_profile.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("stage2_profile")
 
 
 def test_shares_group_the_self_times_and_sum_to_one():
@@ -31,8 +26,5 @@ def test_gelu_forms_time_both_forms():
 
 
 def test_the_setup_is_the_step_benchmarks_own():
-    spec = importlib.util.spec_from_file_location("stage2_step", ROOT / "benchmarks" / "stage2_step.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    net, source, cfg = mod.setup(3, 4)
+    net, source, cfg = load_benchmark("stage2_step").setup(3, 4)
     assert (cfg.steps, cfg.batch_size) == (3, 4) and len(list(net.trainable_parameters())) > 0

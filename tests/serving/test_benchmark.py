@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.timeout(60)
+from tests.helpers.benchmarks import load_benchmark
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "serve_latency.py"
+pytestmark = pytest.mark.timeout(60)
 
 
 def test_serve_latency_fake(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("serve_latency", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("serve_latency")
     out = tmp_path / "lat.json"
     result = mod.main(["--fake", "-n", "8", "--warmup", "2", "--image-size", "32", "--json", str(out)])
     assert json.loads(out.read_text()) == result
