@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import vidman.evaluation.tables as tables
+from vidman.pipelines import ablate as ab
 from vidman.pipelines.ablate import machine_info
 from vidman.pipelines.ablation_axes import paper_axes
 from vidman.pipelines.profiles import ablate_profile
@@ -85,3 +86,6 @@ def test_tables_name_the_image_augmentation_when_there_is_one():
     res["profile"].update(shift_views=8, shift_pad=4)
     note = "8 shifted views of every frame, at most 4 px each way, for VidMan's stage 2 and the BC baseline alike"
     assert note in tables.render_markdown(res) and note.replace("'", "&#x27;") in tables.render_html(res)
+    res["augmented"] = ab.AUGMENTED  # what ablate records since its stage 1 takes the views too
+    note = "at most 4 px each way, for both VidMan stages (stage 2 from scratch too) and the BC baseline alike"
+    assert note in tables.render_markdown(res) and note in tables.render_html(res)

@@ -84,8 +84,10 @@ def _augment_note(results: dict) -> str:
     prof = results["profile"]
     if not prof.get("shift_views"):
         return ""
+    # results of ablate before 5a6fd6f name no stages: their stage 1 had no views
+    stages = results.get("augmented", ["VidMan's stage 2", "the BC baseline"])
     return (f" Image augmentation: {prof['shift_views']} shifted views of every frame, at most {prof['shift_pad']} px "
-            "each way, for VidMan's stage 2 and the BC baseline alike.")
+            f"each way, for {', '.join(stages[:-1])} and {stages[-1]} alike.")
 
 
 def render_markdown(results: dict) -> str:

@@ -39,6 +39,7 @@ from vidman.training.stages import finetune, pretrain
 
 CKPT_EVERY = 250  # stage-2 and BC checkpoints: the points of the learning curves (``vidman curves``)
 KEEP_CHECKPOINTS = 1000  # keep them all
+AUGMENTED = ["both VidMan stages (stage 2 from scratch too)", "the BC baseline"]  # what a profile's shifted views serve
 
 
 def window_of(v: Variant, prof: Profile) -> WindowConfig:
@@ -174,6 +175,7 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
                + (f" --shift-views {shift_views} --shift-pad {shift_pad}" if shift_views else ""))
     results = {"budget": budget, "profile": asdict(prof), "tasks": targets, "pretrain_tasks": extra,
                "seeds": seed_list, "variants": summary, "runs": records,
+               **({"augmented": AUGMENTED} if prof.shift_views else {}),
                "command": command, "argv": sys.argv, "machine": machine_info(),
                "seconds": time.time() - t_start,
                # a resumed run's own wall time says little: the sum of every phase's recorded time does
