@@ -10,7 +10,8 @@ bit-equality).
 
     .venv/bin/python benchmarks/stage2_step.py --baseline-rev e2af298 [--steps 40] [--batch-size 32] [--threads 2] [--compile]
 
-``--compile`` trains this checkout's side under ``torch.compile`` (``TrainConfig.compile``; the
+``--gelu erf`` makes this checkout's side compute the exact GELU instead of the presets' tanh form
+(a change of the network's function, measured, not made). ``--compile`` trains this checkout's side under ``torch.compile`` (``TrainConfig.compile``; the
 baseline side as its commit defaults). The one-off compile falls in the untimed first steps.
 """
 
@@ -114,9 +115,17 @@ def setup(steps: int, batch_size: int, compile: bool = False):
     return net, WindowSource(data, window, normalizer=normalizer), cfg
 
 
-def worker(steps: int, batch_size: int, out: str, compile: bool = False) -> None:
-    """Train the tiny preset's stage 2 for ``steps`` steps on synthetic data; write timings as JSON."""
+def worker(steps: int, batch_size: int, out: str, compile: bool = False, gelu: str = "tanh") -> None:
+    """Train the tiny preset's stage 2 for ``steps`` steps on synthetic data; write timings as JSON.
+    ``gelu="erf"``: every ``nn.GELU`` computes the exact (erf) form instead of its own (the presets'
+    tanh form): what that one change of the network's function would buy."""
+    import torch
+    import torch.nn.functional as F
+
     from vidman.training.trainer import train
+
+    if gelu == "erf":
+        torch.nn.GELU.forward = lambda self, x: F.gelu(x)
 
     net, source, cfg = setup(steps, batch_size, compile)
     with tempfile.TemporaryDirectory() as run:
@@ -128,12 +137,12 @@ def worker(steps: int, batch_size: int, out: str, compile: bool = False) -> None
                                      "params": sum(p.numel() for p in net.parameters())}))
 
 
-def run_side(src: Path, steps: int, batch_size: int, threads: int, compile: bool = False) -> dict:
+def run_side(src: Path, steps: int, batch_size: int, threads: int, compile: bool = False, gelu: str = "tanh") -> dict:
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
         code = (f"import sys; sys.path.insert(0, {str(src)!r}); sys.argv = ['x'];"
                 f"import importlib.util as u; s = u.spec_from_file_location('b', {str(Path(__file__).resolve())!r});"
-                f"m = u.module_from_spec(s); s.loader.exec_module(m); m.worker({steps}, {batch_size}, {f.name!r}, {compile})")
+                f"m = u.module_from_spec(s); s.loader.exec_module(m); m.worker({steps}, {batch_size}, {f.name!r}, {compile}, {gelu!r})")
         subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=src)
         return json.loads(Path(f.name).read_text())
 
@@ -146,6 +155,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--compile", action="store_true", help="train this checkout's side under torch.compile")
+    ap.add_argument("--gelu", choices=["tanh", "erf"], default="tanh",
+                    help="erf: this checkout's side computes the exact GELU, not the presets' tanh form (a measurement "
+                         "of that change of the network's function; the presets keep tanh)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "baseline"
@@ -154,20 +166,22 @@ def main() -> None:
             res = {"baseline": [], "this": []}
             for _ in range(a.repeats):
                 res["baseline"].append(run_side(base, a.steps, a.batch_size, a.threads))
-                res["this"].append(run_side(ROOT, a.steps, a.batch_size, a.threads, a.compile))
+                res["this"].append(run_side(ROOT, a.steps, a.batch_size, a.threads, a.compile, a.gelu))
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False)
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     med = {k: statistics.median(r["seconds_per_step"] for r in v) for k, v in res.items()}
     print(f"stage-2 step, tiny preset, batch {a.batch_size}, {a.threads} threads, {a.steps} steps x {a.repeats} alternating runs")
     print(f"{'side':<28} {'params':>9} {'s/step (median)':>16} {'all runs':>22} {'loss @10':>9} {'@' + str(a.steps):>8}")
-    for k, label in (("baseline", f"baseline {a.baseline_rev}"), ("this", f"this checkout {head}" + (" compiled" if a.compile else ""))):
+    for k, label in (("baseline", f"baseline {a.baseline_rev}"), ("this", f"this checkout {head}" + (" compiled" if a.compile else "")
+                                                                      + (" erf GELU" if a.gelu == "erf" else ""))):
         r = res[k][0]
         runs = ", ".join(f"{x['seconds_per_step']:.3f}" for x in res[k])
         print(f"{label:<28} {r['params']:>9,} {med[k]:>16.3f} {runs:>22} {r['loss'][9]:>9.4f} {r['loss'][-1]:>8.4f}")
     print(f"speed-up: {med['baseline'] / med['this']:.2f}x")
     print(f"reproduce: .venv/bin/python benchmarks/stage2_step.py --baseline-rev {a.baseline_rev} --steps {a.steps} "
-          f"--batch-size {a.batch_size} --threads {a.threads} --repeats {a.repeats}" + (" --compile" if a.compile else ""))
+          f"--batch-size {a.batch_size} --threads {a.threads} --repeats {a.repeats}" + (" --compile" if a.compile else "")
+          + (" --gelu erf" if a.gelu == "erf" else ""))
 
 
 if __name__ == "__main__":
