@@ -13,14 +13,10 @@ seconds grow, the shares much less.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import statistics
 import tempfile
 import time
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
 
 GROUPS = {  # aten op -> group; copy_ carries the work of _to_copy (dtype casts) and clone (layout copies)
     "copies (casts, layout)": ("aten::copy_",),
@@ -33,13 +29,6 @@ GROUPS = {  # aten op -> group; copy_ carries the work of _to_copy (dtype casts)
     "optimizer and EMA": ("aten::_fused_adamw_", "aten::lerp_", "aten::linalg_vector_norm", "aten::_foreach_mul_",
                           "aten::_foreach_add_", "aten::_foreach_lerp_", "aten::_foreach_norm"),
 }
-
-
-def _stage2_step():
-    spec = importlib.util.spec_from_file_location("stage2_step", ROOT / "benchmarks" / "stage2_step.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def shares(events) -> tuple[dict[str, float], float]:
@@ -82,10 +71,12 @@ def main() -> None:
     import torch
     from torch.profiler import ProfilerActivity, profile
 
+    from stage2_step import setup  # benchmarks/, the script's own folder, is first on sys.path
+
     from vidman.training.trainer import train
 
     torch.set_num_threads(a.threads)
-    net, source, cfg = _stage2_step().setup(a.steps, a.batch_size)
+    net, source, cfg = setup(a.steps, a.batch_size)
     gelu_shapes = []
     hooks = [m.register_forward_hook(lambda mod, inp, out: gelu_shapes.append(tuple(inp[0].shape)))
              for m in net.modules() if isinstance(m, torch.nn.GELU)]
