@@ -1,9 +1,0 @@
-#!/usr/bin/env bash
-# start seed K's wrist run once fewer than 3 vidman processes run (twice in a row, a minute apart)
-K=$1
-while true; do
-  a=$(pgrep -fc "python -m vidman.cli"); sleep 60; b=$(pgrep -fc "python -m vidman.cli")
-  if [ "$a" -lt 3 ] && [ "$b" -lt 3 ] && mkdir /work/exp/wrist/lock 2>/dev/null; then break; fi
-done
-( sleep 90; rmdir /work/exp/wrist/lock ) &
-OMP_NUM_THREADS=1 bash /work/main/scripts/stage2_wrist/run.sh /work/wt-wrist /work/exp/q /work/exp/wrist "$K"
