@@ -1,5 +1,6 @@
-"""Score one run of the long study as `vidman ablate` scores it (wt-exp code): offline on the held-out demos,
-closed loop on 10 held-out configurations per task, seed K. KIND vidman|bc; STEP: a kept checkpoint instead of the end."""
+"""Score one run of the long study as `vidman ablate` scores it (API of 9adf9bd): offline on the held-out demos,
+closed loop on 10 held-out configurations per task, seed K. KIND vidman|bc; STEP: a kept checkpoint instead of the end.
+    python experiments/stage2_long/eval_run.py vidman|bc RUN K [STEP]"""
 import sys, json
 from pathlib import Path
 kind, run, k = sys.argv[1], sys.argv[2], int(sys.argv[3])

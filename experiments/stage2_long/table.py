@@ -1,9 +1,10 @@
 """The long study's table: VidMan 1000 + 3000 steps against image BC at equal compute (17742 steps), and BC of the
-first study at its equal-compute step (9500) for VidMan 1000 + 1200. Mean ± population std over seeds 0, 1, 2."""
+first study at its equal-compute step (9500) for VidMan 1000 + 1200. Mean ± population std over seeds 0, 1, 2.
+    python experiments/stage2_long/table.py OUT [OUT.json]"""
 import json, sys
 from pathlib import Path
 import numpy as np
-L, S = Path("/work/exp/long"), Path("/work/exp/study")
+L = Path(sys.argv[1])
 T = ["door-open-v3", "drawer-open-v3", "push-v3"]
 def row(ev, off):
     e, o = json.loads(Path(ev).read_text()), json.loads(Path(off).read_text())
@@ -26,5 +27,5 @@ for name, files in sets.items():
     cells = [f"{m:.2f} ± {s:.2f}" for m, s in zip(r.mean(0)[:4], r.std(0)[:4])]
     cells += [f"{r[:, 4].mean():.3f} ± {r[:, 4].std():.3f}", f"{100 * r[:, 5].mean():.1f}%", f"{100 * r[:, 6].mean():.1f}%"]
     print(f"| {name} ({len(rows)} seeds) | " + " | ".join(cells) + " |", "per seed:", [round(x[3], 2) for x in rows])
-if len(sys.argv) > 1:
-    Path(sys.argv[1]).write_text(json.dumps(out, indent=2))
+if len(sys.argv) > 2:
+    Path(sys.argv[2]).write_text(json.dumps(out, indent=2))

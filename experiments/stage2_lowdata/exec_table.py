@@ -1,8 +1,9 @@
-"""Table of the receding-horizon study: mean success (3 seeds) per policy and n_action_steps."""
+"""Table of the receding-horizon study: mean success (3 seeds) per policy and n_action_steps.
+    python experiments/stage2_lowdata/exec_table.py LONG [OUT.json]   (LONG: experiments/stage2_long's output)"""
 import json, sys
 from pathlib import Path
 import numpy as np
-L = Path("/work/exp/long")
+L = Path(sys.argv[1])
 tasks = ["door-open-v3", "drawer-open-v3", "push-v3"]
 out = {}
 for kind in ("vidman", "bc"):
@@ -19,5 +20,5 @@ for kind in ("vidman", "bc"):
                                    **{c: f"{m:.2f} ± {s:.2f}" for c, m, s in zip(tasks + ["mean"], a.mean(0), a.std(0))}}
 for k, v in out.items():
     print(k, v)
-if len(sys.argv) > 1:
-    Path(sys.argv[1]).write_text(json.dumps(out, indent=1))
+if len(sys.argv) > 2:
+    Path(sys.argv[2]).write_text(json.dumps(out, indent=1))

@@ -1,18 +1,21 @@
-#!/bin/bash
-# #15 low-data profile, after low_prep.py: vidman (seeds 0-2) | stage2_only seeds 0-1 | stage2_only seed 2,
-# each one torch thread, separate --out dirs sharing the data and VAE (code of b69c45d, worktree /work/wt-low)
-export PYTHONPATH=/work/wt-low MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
-VM=/work/main/.venv/bin/vidman
-cd /work/exp
-while pgrep -f "[l]ow_prep.py" > /dev/null; do sleep 10; done
-grep -q "train VAE" low/phases.json || { echo "prep failed"; exit 1; }
-echo "prep done $(date)"
-for d in lowB lowC; do
-  mkdir -p $d/data; cp low/profile.json low/phases.json $d/
-  ln -sfn /work/exp/low/data/target $d/data/target; ln -sfn /work/exp/low/data/pretrain $d/data/pretrain; ln -sfn /work/exp/low/vae $d/vae
+#!/usr/bin/env bash
+# The low-data profile split over four `vidman ablate` processes of one torch thread each: vidman seeds 0-1 in
+# OUT, vidman seed 2 in OUT_D, stage2_only seeds 0-1 in OUT_B, stage2_only seed 2 in OUT_C. Each split directory's
+# data and VAE are links to OUT's (low_prep.py, run first, here), so no two processes write one phases.json.
+#   bash experiments/stage2_lowdata/low_launch.sh OUT        then low_merge.sh OUT
+set -euo pipefail
+source "$(dirname "$0")/../env.sh"
+OUT=$(realpath -m "$1")
+OMP_NUM_THREADS=2 "$PY" "$EXP/stage2_lowdata/low_prep.py" "$OUT"
+grep -q "train VAE" "$OUT/phases.json" || { echo "error: the shared phases did not finish" >&2; exit 1; }
+for d in B C D; do
+  mkdir -p "${OUT}_$d/data"; cp "$OUT/profile.json" "$OUT/phases.json" "${OUT}_$d/"
+  ln -sfn "$OUT/data/target" "${OUT}_$d/data/target"; ln -sfn "$OUT/data/pretrain" "${OUT}_$d/data/pretrain"; ln -sfn "$OUT/vae" "${OUT}_$d/vae"
 done
-$VM ablate --out low --budget ablate --variants vidman --seeds 3 --workers 1 > low_A.log 2>&1 &
-$VM ablate --out lowB --budget ablate --variants stage2_only --seeds 2 --workers 1 > low_B.log 2>&1 &
-$VM ablate --out lowC --budget ablate --variants stage2_only --seeds 1 --first-seed 2 --workers 1 > low_C.log 2>&1 &
-wait
-echo "all done $(date)"
+pids=()
+$V ablate --out "$OUT" --budget ablate --variants vidman --seeds 2 --workers 1 > "$OUT.A.log" 2>&1 & pids+=($!)
+$V ablate --out "${OUT}_D" --budget ablate --variants vidman --seeds 1 --first-seed 2 --workers 1 > "$OUT.D.log" 2>&1 & pids+=($!)
+$V ablate --out "${OUT}_B" --budget ablate --variants stage2_only --seeds 2 --workers 1 > "$OUT.B.log" 2>&1 & pids+=($!)
+$V ablate --out "${OUT}_C" --budget ablate --variants stage2_only --seeds 1 --first-seed 2 --workers 1 > "$OUT.C.log" 2>&1 & pids+=($!)
+status=0; for p in "${pids[@]}"; do wait "$p" || status=1; done
+echo "all done $(date)"; exit $status

@@ -1,23 +1,25 @@
-#!/bin/bash
-# merge the split low-data runs into /work/exp/low and write its results.{md,json,html} (every phase done)
-set -e
-export PYTHONPATH=/work/wt-low MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 OMP_NUM_THREADS=1
-cd /work/exp
-mkdir -p low/runs/stage2_only low/stage1/m2n2s3
-ln -sfn /work/exp/lowB/runs/stage2_only/seed0 low/runs/stage2_only/seed0
-ln -sfn /work/exp/lowB/runs/stage2_only/seed1 low/runs/stage2_only/seed1
-ln -sfn /work/exp/lowC/runs/stage2_only/seed2 low/runs/stage2_only/seed2
-rm -rf low/runs/vidman/seed2 low/stage1/m2n2s3/seed2   # A's start of seed 2, stopped: D ran it
-ln -sfn /work/exp/lowD/runs/vidman/seed2 low/runs/vidman/seed2
-ln -sfn /work/exp/lowD/stage1/m2n2s3/seed2 low/stage1/m2n2s3/seed2
-python3 - <<'PY'
-import json
-d = json.load(open("/work/exp/low/phases.json"))
-for o in ("lowB", "lowC", "lowD"):
-    for k, v in json.load(open(f"/work/exp/{o}/phases.json")).items():
+#!/usr/bin/env bash
+# Merge low_launch.sh's split runs into OUT and write its results.{md,json,html} (every phase is done, so
+# `vidman ablate` only scores and tabulates).
+#   bash experiments/stage2_lowdata/low_merge.sh OUT
+set -euo pipefail
+source "$(dirname "$0")/../env.sh"
+OUT=$(realpath -m "$1")
+mkdir -p "$OUT/runs/stage2_only" "$OUT/runs/vidman" "$OUT/stage1/m2n2s3"
+ln -sfn "${OUT}_B/runs/stage2_only/seed0" "$OUT/runs/stage2_only/seed0"
+ln -sfn "${OUT}_B/runs/stage2_only/seed1" "$OUT/runs/stage2_only/seed1"
+ln -sfn "${OUT}_C/runs/stage2_only/seed2" "$OUT/runs/stage2_only/seed2"
+ln -sfn "${OUT}_D/runs/vidman/seed2" "$OUT/runs/vidman/seed2"
+ln -sfn "${OUT}_D/stage1/m2n2s3/seed2" "$OUT/stage1/m2n2s3/seed2"
+"$PY" - "$OUT" <<'PY'
+import json, sys
+out = sys.argv[1]
+d = json.load(open(f"{out}/phases.json"))
+for o in ("B", "C", "D"):
+    for k, v in json.load(open(f"{out}_{o}/phases.json")).items():
         if "seed" in k:
             d[k] = v
-json.dump(d, open("/work/exp/low/phases.json", "w"), indent=2, default=str)
+json.dump(d, open(f"{out}/phases.json", "w"), indent=2, default=str)
 print(sorted(d))
 PY
-/work/main/.venv/bin/vidman ablate --out low --budget ablate --variants vidman,stage2_only --seeds 3 --workers 1
+$V ablate --out "$OUT" --budget ablate --variants vidman,stage2_only --seeds 3 --workers 1

@@ -1,21 +1,23 @@
-#!/bin/bash
-# #15 bar 2 with shifted views, after prep.py: three `vidman ablate --budget ablate --shift-views 8` processes,
-# one seed each (vidman, then stage2_only), one torch thread each, in separate --out dirs whose data and VAE
-# are links to prep.py's (code of 5a6fd6f, worktree /work/wt-lowv2).
-export PYTHONPATH=/work/wt-lowv2 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
-VM=/work/main/.venv/bin/vidman
-cd /work/exp
-while pgrep -f "[p]rep_lowv.py" > /dev/null; do sleep 10; done
-grep -q "train VAE" low2/phases.json || { echo "prep failed"; exit 1; }
-echo "prep done $(date)"
-for d in low2B low2C; do
-  mkdir -p $d/data; cp low2/profile.json low2/phases.json $d/
-  ln -sfn /work/exp/low2/data/target $d/data/target; ln -sfn /work/exp/low2/data/pretrain $d/data/pretrain; ln -sfn /work/exp/low2/vae $d/vae
+#!/usr/bin/env bash
+# The low-data profile with 8 shifted views, split over three `vidman ablate --shift-views 8` processes of one
+# torch thread each, one seed each (vidman, then stage2_only): seed 0 in OUT, seeds 1 and 2 in OUT_B and OUT_C,
+# whose data and VAE are links to OUT's (prep.py, run first, here). The first process encodes the shifted views
+# into the shared latent cache; the others start 240 s later and wait on its lock.
+#   bash experiments/stage2_lowviews/launch.sh OUT      then bc.sh OUT, merge.sh OUT
+set -euo pipefail
+source "$(dirname "$0")/../env.sh"
+OUT=$(realpath -m "$1")
+OMP_NUM_THREADS=2 "$PY" "$EXP/stage2_lowviews/prep.py" "$OUT"
+grep -q "train VAE" "$OUT/phases.json" || { echo "error: the shared phases did not finish" >&2; exit 1; }
+for d in B C; do
+  mkdir -p "${OUT}_$d/data"; cp "$OUT/profile.json" "$OUT/phases.json" "${OUT}_$d/"
+  ln -sfn "$OUT/data/target" "${OUT}_$d/data/target"; ln -sfn "$OUT/data/pretrain" "${OUT}_$d/data/pretrain"; ln -sfn "$OUT/vae" "${OUT}_$d/vae"
 done
 A="--budget ablate --variants vidman,stage2_only --seeds 1 --workers 1 --shift-views 8 --shift-pad 4"
-$VM ablate --out low2 $A > low2_A.log 2>&1 &
-sleep 240  # the first process encodes the shared views; the others then find them in the cache
-$VM ablate --out low2B $A --first-seed 1 > low2_B.log 2>&1 &
-$VM ablate --out low2C $A --first-seed 2 > low2_C.log 2>&1 &
-wait
-echo "all done $(date)"
+pids=()
+$V ablate --out "$OUT" $A > "$OUT.A.log" 2>&1 & pids+=($!)
+sleep 240
+$V ablate --out "${OUT}_B" $A --first-seed 1 > "$OUT.B.log" 2>&1 & pids+=($!)
+$V ablate --out "${OUT}_C" $A --first-seed 2 > "$OUT.C.log" 2>&1 & pids+=($!)
+status=0; for p in "${pids[@]}"; do wait "$p" || status=1; done
+echo "all done $(date)"; exit $status

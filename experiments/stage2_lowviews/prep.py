@@ -1,6 +1,8 @@
-"""#15 bar 2 with shifted views: the low-data profile's shared phases (demos, pretraining videos, VAE) into
-/work/exp/low2, as `vidman ablate --budget ablate --shift-views 8` runs them (the profile it records included)."""
+"""The low-data profile's shared phases (demos, pretraining videos, VAE) into OUT, as
+`vidman ablate --budget ablate --shift-views 8 --shift-pad 4` runs them (the profile it records included).
+    python experiments/stage2_lowviews/prep.py OUT"""
 import dataclasses
+import sys
 from pathlib import Path
 
 from rich.console import Console
@@ -9,8 +11,8 @@ from vidman.pipelines.profiles import ablate_profile
 from vidman.pipelines.quickstart import Phases, prepare_data, write_profile
 
 if __name__ == "__main__":
-    out = Path("/work/exp/low2")
-    out.mkdir(exist_ok=True)
+    out = Path(sys.argv[1])
+    out.mkdir(parents=True, exist_ok=True)
     prof = dataclasses.replace(ablate_profile("ablate"), shift_views=8, shift_pad=4)
     write_profile(out, "ablate", prof)
     prepare_data(out, prof, Phases(out), Console(), 2)

@@ -1,9 +1,12 @@
-#!/bin/bash
-# stage 2 from scratch scored in closed loop at its step 2000 (two-stage's stage-2 steps), the same configurations
-export PYTHONPATH=/work/wt-lowv2 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 OMP_NUM_THREADS=1
-VM=/work/main/.venv/bin/vidman
-R=/work/exp/low2/runs
+#!/usr/bin/env bash
+# Stage 2 from scratch scored in closed loop at its step 2000 (two-stage's stage-2 steps), the same configurations,
+# three processes at once; each seed's log goes to OUT/stage2_only_step2000_K.log.
+#   bash experiments/stage2_lowviews/s2k.sh OUT
+set -euo pipefail
+source "$(dirname "$0")/../env.sh"
+OUT=$1 pids=()
 for k in 0 1 2; do
-  $VM eval metaworld $R/stage2_only/seed$k --checkpoint 2000 --episodes-per-task 10 --seed $k --workers 1 --max-steps 300 > /work/exp/low2_s2k_$k.log 2>&1 &
+  $V eval metaworld "$OUT/runs/stage2_only/seed$k" --checkpoint 2000 --episodes-per-task 10 --seed $k --workers 1 \
+    --max-steps 300 > "$OUT/stage2_only_step2000_$k.log" 2>&1 & pids+=($!)
 done
-wait
+status=0; for p in "${pids[@]}"; do wait "$p" || status=1; done; exit $status

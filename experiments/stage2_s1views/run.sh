@@ -2,15 +2,13 @@
 # Shifted views in stage 1 too (docs/results/stage2.md, "Shifted views in stage 1 too"): the
 # quickstart's 1000-step seed-0 stage 1 re-trained with the 8 shifted views stage 2 takes, then
 # stage 2 with those views for 3000 steps per seed (checkpoints 1200 and 2000 kept and scored).
-# Code: a frozen worktree W of the commit named in the docs (git worktree add --detach W REV).
-#   bash run.sh W Q OUT stage1          train the shifted-view stage 1 (OUT/stage1-v8; S1STEPS=5000: OUT/stage1-v8-5000)
-#   bash run.sh W Q OUT stage2 K        stage 2 of seed K on it, then offline and closed-loop scores
-#   bash run.sh W Q OUT eval K STEP     score seed K's kept checkpoint STEP (closed loop)
+#   bash experiments/stage2_s1views/run.sh Q OUT stage1          train the shifted-view stage 1 (OUT/stage1-v8; S1STEPS=5000: OUT/stage1-v8-5000)
+#   bash experiments/stage2_s1views/run.sh Q OUT stage2 K        stage 2 of seed K on it, then offline and closed-loop scores
+#   bash experiments/stage2_s1views/run.sh Q OUT eval K STEP     score seed K's kept checkpoint STEP (closed loop)
 # Q: a `vidman quickstart` output (its data and VAE); OUT: this study's output. Resumable.
 set -euo pipefail
-W=$1 Q=$2 OUT=$3 PART=$4 K=${5:-0} VIEWS=8 PAD=4 S1STEPS=${S1STEPS:-1000}
-export PYTHONPATH=$W MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
-V="/work/main/.venv/bin/python -m vidman.cli"
+Q=$1 OUT=$2 PART=$3 K=${4:-0} VIEWS=8 PAD=4 S1STEPS=${S1STEPS:-1000}
+source "$(dirname "$0")/../env.sh"
 TAG=v$VIEWS$([ "$S1STEPS" = 1000 ] || echo "-$S1STEPS")
 S1=$OUT/stage1-$TAG R=$OUT/vidman-s1$TAG/seed$K
 case "$PART" in
@@ -25,5 +23,5 @@ case "$PART" in
             --wrist-cameras gripperPOV --ckpt-every 200 --keep-checkpoints 1000 --shift-views $VIEWS --shift-pad $PAD
           [ -f "$R/offline.json" ] || $V eval offline "$R" --seed "$K"
           [ -f "$R/eval/eval.json" ] || $V eval metaworld "$R" --episodes-per-task 10 --seed "$K" --workers 1 --max-steps 300 ;;
-  eval) $V eval metaworld "$R" --checkpoint "$6" --episodes-per-task 10 --seed "$K" --workers 1 --max-steps 300 ;;
+  eval) $V eval metaworld "$R" --checkpoint "$5" --episodes-per-task 10 --seed "$K" --workers 1 --max-steps 300 ;;
 esac

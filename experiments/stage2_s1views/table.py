@@ -1,10 +1,12 @@
 """The stage-1 shifted-views study's table (mean ± population std over seeds 0, 1, 2), with its 6000-step
-continuation, the finer-wrist-token runs (scripts/stage2_wrist) and the shifted-views study's rows with the
+continuation, the finer-wrist-token runs (experiments/stage2_wrist) and the shifted-views study's rows with the
 quickstart's unshifted stage 1 (docs/results/stage2.md).
 A row is a run directory's final evaluation (RUN/eval) or a kept checkpoint's (RUN/curve/step-N/eval);
 offline metrics are the final model's (RUN/offline.json), or the checkpoint's where it has them.
-    python table.py OUT SHIFT_OUT WRIST_OUT [OUT.json]"""
+A row's "dir" is relative to OUT (the other studies' as ../NAME when they sit beside it).
+    python experiments/stage2_s1views/table.py OUT SHIFT_OUT WRIST_OUT [OUT.json]"""
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -49,7 +51,7 @@ for name, (root, sub, step) in ROWS.items():
         continue
     a = np.array(per, dtype=float)
     cols = TASKS + ["mean_success", "mse", "xyz_accuracy", "gripper_accuracy"]
-    table[name] = {"dir": str(root / sub), "checkpoint": step, "seeds": sorted(misses),
+    table[name] = {"dir": os.path.relpath(root / sub, out), "checkpoint": step, "seeds": sorted(misses),
                    "per_seed_mean": a[:, 3].round(3).tolist(), "failed_configs": misses,
                    "successes": int(wins), "episodes": episodes,
                    **{c: None if np.isnan(m) else [round(float(m), 4), round(float(s), 4)]

@@ -1,6 +1,6 @@
 """The shifted-views study's table (mean ± population std over seeds 0, 1, 2) and each seed's failed
 drawer-open configurations, from OUT/{vidman,bc}-v{0,8}/seedK/{eval/eval.json,offline.json}.
-    python table.py OUT [OUT.json]"""
+    python experiments/stage2_shift/table.py OUT [OUT.json]"""
 import json
 import sys
 from pathlib import Path

@@ -1,6 +1,6 @@
 """The finer-token study's table (mean ± population std over seeds 0, 1, 2): VidMan at --token-grid 8
 (this study, OUT) against the long study's VidMan (4 x 4 tokens) and image BC (L), same data,
-configurations and seeds.  python table.py OUT L [OUT.json]"""
+configurations and seeds.  python experiments/stage2_tokens/table.py OUT L [OUT.json]"""
 import json
 import sys
 from pathlib import Path
