@@ -1,14 +1,15 @@
 """Merge a second `vidman ablate` process's finished phases and runs into the first's output directory.
 
 How the recorded ablate-cpu table was produced on 2 cores: two `vidman ablate` processes ran at once,
-one thread each, on disjoint --variants subsets, into /tmp/abl_cpu and /tmp/abl_cpu_b. This script
-copies B's stage-1 runs, variant runs and phases.json entries into A; `vidman ablate --out /tmp/abl_cpu
+one thread each, on disjoint --variants subsets, into two output directories A and B. This script
+copies B's stage-1 runs, variant runs and phases.json entries into A; `vidman ablate --out A
 --budget ablate-cpu --workers 1` then found every phase done and wrote the table of all variants.
+    python docs/results/ablate-cpu/merge_parallel_runs.py A B
 (Two processes must not share one output directory: each rewrites phases.json from its own record.)
 """
-import json, shutil
+import json, shutil, sys
 from pathlib import Path
-A, B = Path("/tmp/abl_cpu"), Path("/tmp/abl_cpu_b")
+A, B = Path(sys.argv[1]), Path(sys.argv[2])
 pa, pb = json.loads((A / "phases.json").read_text()), json.loads((B / "phases.json").read_text())
 for sub in ["stage1", "runs"]:
     for d in (B / sub).iterdir():
