@@ -23,6 +23,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -300,7 +301,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--clients", type=int, default=20)
     ap.add_argument("--requests", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="/tmp/vidman_reliability_probe")
+    ap.add_argument("--out", default=str(Path(tempfile.gettempdir()) / "vidman_reliability_probe"),
+                    help="scratch directory (default: the system temporary directory's vidman_reliability_probe)")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
