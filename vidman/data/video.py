@@ -2,9 +2,10 @@
 
 LeRobot v3.0 stores many episodes back to back in one mp4 per camera; a frame of episode ``e`` at
 time ``t`` (seconds from the episode start) lives at ``from_timestamp[e] + t`` in that file.
-Frame conversion to RGB runs single-threaded (``threads=1``): swscale's automatic thread pool
-survives in a cached context, and a DataLoader worker forked after the parent converted a frame
-deadlocks on it. Decoding a range seeks to the keyframe at or before its start and decodes forward
+Frame conversion to RGB runs single-threaded: PyAV >= 16 gives swscale an automatic thread pool
+(``to_ndarray(threads=0)``) that survives in a cached context, and a DataLoader worker forked after
+the parent converted a frame deadlocks on it, so ``threads=1`` is passed there. PyAV 15 (what
+lerobot[dataset] installs) has no ``threads`` argument and converts on the calling thread already. Decoding a range seeks to the keyframe at or before its start and decodes forward
 (``iter_decode``), so a short GOP (the writer's default is 10) keeps episode reads cheap.
 """
 
@@ -21,6 +22,9 @@ os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration 
 import av  # noqa: E402
 
 from vidman.io import atomic_file  # noqa: E402
+
+# to_ndarray's keyword arguments: threads=1 where PyAV has the argument (>= 16; see the docstring)
+RGB_KWARGS = {"threads": 1} if int(av.__version__.split(".")[0]) >= 16 else {}
 
 # Encoder names for the codecs the writer accepts (lerobot's VALID_VIDEO_CODECS minus hevc).
 ENCODERS = {"h264": "libx264", "libx264": "libx264", "av1": "libsvtav1", "libsvtav1": "libsvtav1"}
@@ -139,7 +143,7 @@ def iter_decode(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, t
                     continue
                 if t >= end_s - eps:
                     break
-                yield frame.to_ndarray(format="rgb24", threads=1)
+                yield frame.to_ndarray(format="rgb24", **RGB_KWARGS)
         except av.error.FFmpegError as e:
             raise VideoError(f"cannot decode {path}: {e}") from e
 

@@ -223,6 +223,31 @@ def _check_token_grid(token_grid: int | None, stdit, init) -> None:
                          "latents); stage 2 keeps stage 1's grid, so leave --token-grid unset")
 
 
+def stage2_parts(cfg: Stage2Config, *, init: str | Path | None = None, vae: str | None = None):
+    """What a stage-2 network is built on, from a stage-1 run (``init``) or from scratch (``vae``):
+    (the world-model config with the stage-2 window and dropout, the stage-1 VideoWorldModel or None,
+    the FrameTokenizer, the TextEncoder, its TextConfig, the model's image size). ``finetune`` and
+    the LeRobot plugin (lerobot_policy_vidman) build stage 2 from these."""
+    from vidman.models.text import TextEncoder
+    from vidman.models.vae import FrameTokenizer
+
+    p = run_preset(cfg.preset)
+    if init:
+        world, tokenizer, text_cfg, image_size = load_world_model(init)
+        window = cfg.window_on(world.cfg.window, from_stage1=True)
+        _check_token_grid(cfg.token_grid, world.cfg.stdit, init)
+        # stage 2 trains with the preset's dropout, whatever stage 1 used
+        wcfg = dataclasses.replace(world.cfg, window=window, stdit=dataclasses.replace(world.cfg.stdit, dropout=p.dropout))
+        return wcfg, world, tokenizer, TextEncoder(text_cfg), text_cfg, image_size
+    if not vae:
+        raise InvalidInput("finetune without --init (no video pretraining) needs --vae")
+    tokenizer = FrameTokenizer.from_pretrained(vae)
+    text, text_cfg = _text_encoder(p.text_encoder, cfg.text_encoder_path)
+    window = cfg.window_on(WindowConfig(), from_stage1=False)
+    wcfg = _world_config(window, p, tokenizer, text, "future", token_grid=cfg.token_grid)
+    return wcfg, None, tokenizer, text, text_cfg, p.image_size
+
+
 def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str | Path | None = None,
              vae: str | None = None, progress: bool = True, weights: list[float] | None = None,
              camera_maps: list[dict[str, str]] | None = None, grippers: list[dict | None] | None = None) -> Path:
@@ -233,29 +258,12 @@ def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str |
     then each dataset is normalised with its own statistics; ``camera_maps``: each dataset's camera
     for each camera role, from a mixture file; ``grippers``: each dataset's gripper convention in a
     mixture (``per_dataset_stats``)."""
-    from vidman.models.vae import FrameTokenizer
     from vidman.models.vidman import VidManNet, VidManPolicy
 
     out = Path(out)
     p = run_preset(cfg.preset)
-    if init:
-        world, tokenizer, text_cfg, image_size = load_world_model(init)
-        from vidman.models.text import TextEncoder
-
-        text = TextEncoder(text_cfg)
-        window = cfg.window_on(world.cfg.window, from_stage1=True)
-        _check_token_grid(cfg.token_grid, world.cfg.stdit, init)
-        # stage 2 trains with the preset's dropout, whatever stage 1 used
-        wcfg = dataclasses.replace(world.cfg, window=window, stdit=dataclasses.replace(world.cfg.stdit, dropout=p.dropout))
-    else:
-        if not vae:
-            raise InvalidInput("finetune without --init (no video pretraining) needs --vae")
-        tokenizer = FrameTokenizer.from_pretrained(vae)
-        text, text_cfg = _text_encoder(p.text_encoder, cfg.text_encoder_path)
-        window = cfg.window_on(WindowConfig(), from_stage1=False)
-        image_size = p.image_size
-        wcfg = _world_config(window, p, tokenizer, text, "future", token_grid=cfg.token_grid)
-        world = None
+    wcfg, world, tokenizer, text, text_cfg, image_size = stage2_parts(cfg, init=init, vae=vae)
+    window = wcfg.window
     refuse_other_augment(out, cfg)
     with main_process_first():  # the main process fills the latent cache, the others read it
         encoded = encode_datasets(data, (*window.cameras, *window.wrist_cameras), tokenizer, text, image_size,
