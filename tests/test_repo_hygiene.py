@@ -91,7 +91,7 @@ def test_a_relative_path_or_url_is_not(line):
 @pytest.mark.parametrize("line, found", [
     ('p' 'kill -f "ablate --out low"', True), ("kill" "all python", True), ("while p" 'grep -f "x"; do', True),
     ('a=$(p' 'grep -fc "vidman")', True), ("p" "grep -af name", True), ("pgrep -u me", False),
-    ('kill "$pid"; wait "$pid"', False), ("s" "killall", False),
+    ('kill "$pid"; wait "$pid"', False), ("sk" "ill" "all", False),
 ])
 def test_process_name_matching_is_found(line, found):
     assert bool(BY_NAME.search(line)) is found
