@@ -20,6 +20,12 @@ queued, and handed over together to ``policy.predict_action_chunk_batch(obs_list
 when the policy has it, so a client with a slow network never holds the policy. A new instruction
 is encoded first, by ``policy.prepare_instruction`` in a second thread, so encoding it does not hold
 other connections' inference either.
+
+Only the inference thread keeps OpenMP worker threads: the thread that runs the event loop (and
+``ServerThread.start``'s caller) frees its own, and the text thread frees its own after each
+instruction, because libgomp stops spin-waiting in every pool once the process has more OpenMP
+workers than CPUs, which made inference here 1.5x to 3.3x slower than on the main thread
+(vidman/serving/openmp.py).
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ from websockets.asyncio.server import serve as ws_serve
 import vidman
 from vidman.errors import InvalidInput
 from vidman.models.action_queue import check_horizon
+from vidman.serving.openmp import release_thread_pool
 from vidman.serving.protocol import (
     CONTROL_KEYS,
     ObservationError,
@@ -287,6 +294,14 @@ class PolicyServer:
                     timing = {"infer_ms": ms, "queue_ms": (started - job.enqueued) * 1e3, "batch_size": len(jobs)}
                     job.future.set_result((res, timing))
 
+    def _prepare_instruction(self, instruction: str) -> None:
+        """Text thread: encode the instruction, then free this thread's OpenMP workers, which would
+        otherwise slow every later inference (vidman/serving/openmp.py)."""
+        try:
+            self._prepare(instruction)
+        finally:
+            release_thread_pool()
+
     async def _new_history(self) -> Any:
         # In the inference thread: the policy is only ever touched from one thread.
         return await asyncio.get_running_loop().run_in_executor(self._executor, self.policy.new_history)
@@ -341,7 +356,7 @@ class PolicyServer:
                                    "statistics; the server was started with out_of_range='error')")
         if self._prepare is not None and "instruction" in obs and not self._knows(obs["instruction"]):
             try:
-                await asyncio.get_running_loop().run_in_executor(self._text_executor, self._prepare, obs["instruction"])
+                await asyncio.get_running_loop().run_in_executor(self._text_executor, self._prepare_instruction, obs["instruction"])
             except (ValueError, KeyError, TypeError) as e:
                 raise RequestError(f"{type(e).__name__}: {e.args[0] if isinstance(e, KeyError) and e.args else e}") from None
         assert self._queue is not None
@@ -397,6 +412,7 @@ class PolicyServer:
 
     async def run(self, stop: asyncio.Event, on_ready: Callable[[int], None] | None = None) -> None:
         """Serve until ``stop`` is set, then: stop accepting, answer in-flight requests, close, return."""
+        release_thread_pool()  # this thread does no torch work: only the inference thread keeps OpenMP workers
         self.warmup()
         self._queue = asyncio.Queue()
         worker = asyncio.create_task(self._worker())
@@ -518,7 +534,12 @@ class ServerThread:
             self._ready.set()
 
     def start(self, timeout: float = 60.0) -> "ServerThread":
-        """Warm the policy, bind, and return once the server accepts connections."""
+        """Warm the policy, bind, and return once the server accepts connections.
+
+        Frees the calling thread's OpenMP worker threads (it built the policy, or ran it in-process):
+        while they exist, inference in the server's thread is up to 3x slower. Torch work the caller
+        does while serving starts new ones, and slows both down again (vidman/serving/openmp.py)."""
+        release_thread_pool()
         self._thread.start()
         if not self._ready.wait(timeout):
             raise TimeoutError(f"policy server did not start within {timeout} s")
