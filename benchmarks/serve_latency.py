@@ -7,8 +7,14 @@
 Both paths see the same N observations (varying state, fixed random images in the policy's
 cameras/image size) and keep one episode history for the whole run. The server runs in a
 background thread of this process (``ServerThread``, loopback), as in the evaluator's ``--server``
-mode; the client is vidman's synchronous ``Client``. Prints p50/p99 of each, their difference
-(protocol overhead: msgpack, websocket, queue hop) and the command to reproduce.
+mode; the client is vidman's synchronous ``Client``. Prints p50/p99 of the in-process call (before
+serving, and again after it, to show the load drifting), the served round trip, the server-side inference and queueing, the protocol overhead (round trip minus
+in-process), and the served / in-process ratios, then the command to reproduce.
+
+For a torch policy it also times the served path once more with this (calling) thread's OpenMP
+worker threads alive again, as they were before the server freed them (issue 25): two OpenMP pools
+in one process make libgomp stop spin-waiting once they outnumber the CPUs (vidman/serving/openmp.py).
+``--no-caller-pool`` skips that row.
 """
 
 from __future__ import annotations
@@ -75,6 +81,21 @@ def time_calls(fn, observations: list[dict], warmup: int) -> list[float]:
     return out
 
 
+def served(client: Client, observations: list[dict], warmup: int) -> tuple[list[float], list[dict]]:
+    """Round-trip ms of each timed request, and the server_timing of each."""
+    server_ms: list[dict] = []
+
+    def remote(obs: dict) -> None:
+        client.predict_action_chunk(obs)
+        server_ms.append(client.last_timing)
+
+    return time_calls(remote, observations, warmup), server_ms[warmup:]
+
+
+def torch_threads() -> int | None:
+    return sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", nargs="?", type=Path, help="stage-2 run directory (loads RUN_DIR/model)")
@@ -84,6 +105,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--warmup", type=int, default=10, help="untimed requests first, per path")
     ap.add_argument("--image-size", type=int, default=128, help="synthetic policy camera size (px)")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--no-caller-pool", action="store_true",
+                    help="skip the served row with this thread's OpenMP workers alive (the issue-25 slowdown)")
     args = ap.parse_args(argv)
     if (args.run_dir is not None) + args.fake + args.tiny != 1:
         ap.error("give exactly one of RUN_DIR, --tiny, --fake")
@@ -105,34 +128,54 @@ def main(argv: list[str] | None = None) -> dict:
     history = policy.new_history()
     local = time_calls(lambda o: policy.predict_action_chunk(o, history=history), observations, args.warmup)
 
-    with ServerThread(policy) as server, Client(server.uri) as client:
-        server_ms: list[dict] = []
+    with ServerThread(policy) as server, Client(server.uri) as client:  # start() frees this thread's OpenMP workers
+        rtt, timed = served(client, observations, args.warmup)
+        caller_pool = None
+        if not args.no_caller_pool and not args.fake:
+            import torch
 
-        def remote(obs: dict) -> None:
-            client.predict_action_chunk(obs)
-            server_ms.append(client.last_timing)
-
-        rtt = time_calls(remote, observations, args.warmup)
-    timed = server_ms[args.warmup:]
+            torch.ones(1 << 20).add_(1)  # one parallel region: this thread's OpenMP pool is back
+            caller_pool = served(client, observations, args.warmup)
+    local_after = time_calls(lambda o: policy.predict_action_chunk(o, history=history), observations, args.warmup)
 
     result = {
         "policy": "synthetic" if args.fake else "tiny preset (fresh weights)" if args.tiny else str(args.run_dir),
         "cameras": {c: list(s) for c, s in image_shapes(policy.metadata).items()},
         "requests": args.requests,
+        "torch_threads": torch_threads(),
         "in_process": percentiles(local),
+        "in_process_after": percentiles(local_after),  # the same calls once the server has stopped (load drift)
         "round_trip": percentiles(rtt),
         "server_infer": percentiles([t["infer_ms"] for t in timed]),
         "server_queue": percentiles([t["queue_ms"] for t in timed]),
     }
     result["overhead"] = {k: result["round_trip"][k] - result["in_process"][k] for k in ("p50_ms", "p99_ms")}
+    result["ratio"] = {f"{k}_{q}": result[k][f"{q}_ms"] / result["in_process"][f"{q}_ms"]
+                       for k in ("round_trip", "server_infer") for q in ("p50", "p99")}
+    if caller_pool is not None:
+        result["caller_pool"] = {"round_trip": percentiles(caller_pool[0]),
+                                 "server_infer": percentiles([t["infer_ms"] for t in caller_pool[1]])}
     cmd = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
 
-    print(f"policy: {result['policy']}   cameras: {result['cameras']}   timed requests: {args.requests}")
-    print(f"{'path':<26}{'p50 ms':>10}{'p99 ms':>10}")
-    for name, key in [("in-process predict", "in_process"), ("websocket round trip", "round_trip"),
-                      ("  server infer_ms", "server_infer"), ("  server queue_ms", "server_queue")]:
-        print(f"{name:<26}{result[key]['p50_ms']:>10.3f}{result[key]['p99_ms']:>10.3f}")
-    print(f"{'protocol overhead':<26}{result['overhead']['p50_ms']:>10.3f}{result['overhead']['p99_ms']:>10.3f}")
+    print(f"policy: {result['policy']}   cameras: {result['cameras']}   timed requests: {args.requests}   "
+          f"torch threads: {result['torch_threads']}")
+    print(f"{'path':<34}{'p50 ms':>10}{'p99 ms':>10}")
+    rows = [("in-process predict", result["in_process"]), ("  again, after serving", result["in_process_after"]),
+            ("websocket round trip", result["round_trip"]),
+            ("  server infer_ms", result["server_infer"]), ("  server queue_ms", result["server_queue"]),
+            ("protocol overhead", {f"{q}_ms": result["overhead"][f"{q}_ms"] for q in ("p50", "p99")})]
+    if "caller_pool" in result:
+        rows += [("caller's OpenMP pool alive (#25):", None),
+                 ("  websocket round trip", result["caller_pool"]["round_trip"]),
+                 ("  server infer_ms", result["caller_pool"]["server_infer"])]
+    for name, r in rows:
+        print(name if r is None else f"{name:<34}{r['p50_ms']:>10.3f}{r['p99_ms']:>10.3f}")
+    ratio = result["ratio"]
+    print(f"served / in-process: round trip {ratio['round_trip_p50']:.2f}x p50, {ratio['round_trip_p99']:.2f}x p99; "
+          f"server infer {ratio['server_infer_p50']:.2f}x p50, {ratio['server_infer_p99']:.2f}x p99")
+    if "caller_pool" in result:
+        print(f"  with the caller's OpenMP pool alive: server infer "
+              f"{result['caller_pool']['server_infer']['p50_ms'] / result['in_process']['p50_ms']:.2f}x p50")
     print(f"reproduce: {cmd}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))

@@ -21,7 +21,10 @@ def test_serve_latency_fake(tmp_path, capsys):
         assert result[key]["p50_ms"] > 0 and result[key]["p99_ms"] >= result[key]["p50_ms"]
     overhead = result["round_trip"]["p50_ms"] - result["in_process"]["p50_ms"]
     assert result["overhead"]["p50_ms"] == pytest.approx(overhead)
+    ratio = result["round_trip"]["p50_ms"] / result["in_process"]["p50_ms"]
+    assert result["ratio"]["round_trip_p50"] == pytest.approx(ratio)
+    assert "caller_pool" not in result  # a numpy policy has no OpenMP pool to keep
     text = capsys.readouterr().out
-    assert "protocol overhead" in text and "reproduce: python" in text and "--fake" in text
+    assert "protocol overhead" in text and "served / in-process" in text and "reproduce: python" in text and "--fake" in text
     with pytest.raises(SystemExit):
         mod.main([])  # neither RUN_DIR nor --fake
