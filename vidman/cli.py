@@ -438,6 +438,15 @@ def _cmd_serve(a) -> None:
           out_of_range=a.out_of_range)
 
 
+def _cmd_export_lerobot(a) -> None:
+    try:
+        from lerobot_policy_vidman.modeling_vidman import export_lerobot
+    except ImportError as e:
+        raise MissingInput(f"export-lerobot needs lerobot and vidman's LeRobot plugin ({e}); in a Python >= 3.12 "
+                           "environment: pip install -e lerobot_plugin (or: bash scripts/setup_env.sh lerobot)") from None
+    print(export_lerobot(a.run_dir, a.out))
+
+
 def _cmd_quickstart(a) -> None:
     from vidman.pipelines.quickstart import quickstart
 
@@ -672,6 +681,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="states beyond this multiple of the training statistics are out of range (0: no check)")
     p.add_argument("--out-of-range", default="warn", choices=["warn", "error"],
                    help="an out-of-range state: 'warnings' in the reply, or a failed request")
+
+    p = command(sub, "export-lerobot", _cmd_export_lerobot,
+                "a stage-2 or BC run as a LeRobot policy directory (lerobot-eval --policy.path=DIR)")
+    p.add_argument("run_dir", help="stage-2 or BC run directory (or its model/ directory)")
+    p.add_argument("--out", required=True, help="the LeRobot policy directory to write")
     return ap
 
 

@@ -13,7 +13,14 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
-VIDMAN_SUBDIR = "vidman"  # the vidman model directory inside a LeRobot policy directory
+from vidman.models.policy import LEROBOT_SUBDIR as VIDMAN_SUBDIR  # the vidman model directory inside a LeRobot policy directory
+IMAGE_PREFIX = "observation.images."  # a camera <name> is the feature observation.images.<name> (or a key itself)
+
+
+def camera_feature(camera: str) -> str:
+    """A camera's LeRobot feature: observation.images.<camera>, or the camera name itself where it is
+    a feature key already (a dataset's observation.image: vidman's camera names are free)."""
+    return camera if camera.startswith("observation.") else IMAGE_PREFIX + camera
 
 
 def stage1_meta(path: str) -> dict:
@@ -60,9 +67,13 @@ class _VidmanBase(PreTrainedConfig):
     def reward_delta_indices(self) -> None:
         return None
 
+    def image_key(self, camera: str) -> str:
+        """The input feature of a camera: observation.images.<camera>, or the key itself (observation.image)."""
+        return camera_feature(camera)
+
     def camera_roles(self, stage1_cameras: tuple[str, ...] = (), stage1_wrist: tuple[str, ...] = ()) -> tuple[list[str], list[str]]:
         """(video cameras, wrist cameras) by name, each checked against the input features."""
-        names = [k.removeprefix("observation.images.") for k in self.image_features]
+        names = [k.removeprefix(IMAGE_PREFIX) for k in self.image_features]
         cams = list(self.cameras) or list(stage1_cameras) or [n for n in names if not _wrist_like(n)] or names[:1]
         wrist = list(self.wrist_cameras) or list(stage1_wrist) or [n for n in names if _wrist_like(n) and n not in cams]
         missing = [c for c in (*cams, *wrist) if c not in names]

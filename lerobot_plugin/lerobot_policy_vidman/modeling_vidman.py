@@ -27,9 +27,8 @@ from vidman.data.frames import resize_frames
 from vidman.data.normalize import Normalizer
 from vidman.models.policy import Policy, load_policy
 
-from .configuration_vidman import VIDMAN_SUBDIR, VidManBCConfig, VidManConfig, _VidmanBase, stage1_meta
+from .configuration_vidman import VIDMAN_SUBDIR, camera_feature, VidManBCConfig, VidManConfig, _VidmanBase, stage1_meta
 
-IMAGE_PREFIX = "observation.images."
 STATE_KEY, ACTION_KEY = "observation.state", "action"
 
 
@@ -108,10 +107,10 @@ class _VidmanPolicy(PreTrainedPolicy):
         """vidman observations (vidman's observation format, docs/DESIGN.md) of a LeRobot batch."""
         images = {}
         for cam in self.inner.cameras:
-            key = IMAGE_PREFIX + cam
+            key = self.config.image_key(cam)
             if key not in batch:
                 raise KeyError(f"the batch lacks {key!r} (the policy reads cameras {list(self.inner.cameras)}); "
-                               f"it has {sorted(k for k in batch if k.startswith(IMAGE_PREFIX))}")
+                               f"it has {sorted(k for k in batch if 'image' in k)}")
             x = batch[key]
             images[cam] = frames_uint8(x if x.ndim == 4 else x[None])
         n = next(iter(images.values())).shape[0]
@@ -203,7 +202,7 @@ class VidManPolicy(_VidmanPolicy):
         stats = {k: _stats_numpy(dataset_stats, k) for k in modes}
         inner = Stage2Policy(net, tokenizer, Normalizer(stats, modes), text_cache, text_cfg, seed=config.seed,
                              fps=getattr(meta, "fps", None))
-        frame = config.image_features[IMAGE_PREFIX + cams[0]].shape  # (3, H, W)
+        frame = config.image_features[config.image_key(cams[0])].shape  # (3, H, W)
         inner.input_image_size = int(frame[1]) if frame[1] == frame[2] else [int(frame[1]), int(frame[2])]
         # what the policy was built with, so that config.json describes it without the stage-1 run
         config.history, config.interval, config.chunk = wcfg.window.history, wcfg.window.interval, wcfg.window.chunk
@@ -224,7 +223,7 @@ class VidManPolicy(_VidmanPolicy):
         w = cfg.world.window
         frames = {}
         for cam in (*w.cameras, *w.wrist_cameras):
-            x = batch[IMAGE_PREFIX + cam]
+            x = batch[self.config.image_key(cam)]
             frames[cam] = self._latents(x if x.ndim == 5 else x[:, None])  # (B, m, C, h, w)
         video = []
         for cam in w.cameras:
@@ -270,7 +269,7 @@ def export_lerobot(run: str | Path, out: str | Path, device: str = "cpu") -> Pat
     md = inner.metadata
     size = md["image_size"]
     shape = lambda cam: (3, *(size[cam] if isinstance(size, dict) else size if isinstance(size, list) else (size, size)))  # noqa: E731
-    features = {IMAGE_PREFIX + c: PolicyFeature(type=FeatureType.VISUAL, shape=tuple(int(v) for v in shape(c)))
+    features = {camera_feature(c): PolicyFeature(type=FeatureType.VISUAL, shape=tuple(int(v) for v in shape(c)))
                 for c in inner.cameras}
     if md["state_dim"]:
         features[STATE_KEY] = PolicyFeature(type=FeatureType.STATE, shape=(int(md["state_dim"]),))
