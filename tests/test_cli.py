@@ -12,28 +12,31 @@ from vidman import cli
 from vidman.cli import build_parser, config_of
 from vidman.errors import InvalidInput
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs" / "guide").glob("*.md"))]  # what a user copies commands from
 
 
 def readme_commands() -> list[str]:
-    """The `vidman ...` lines of the README's ```bash blocks, comments dropped."""
-    blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), re.S)
-    return [line.split("  #")[0].strip() for b in blocks for line in b.splitlines() if line.startswith("vidman ")]
+    """The `vidman ...` lines of the README's and the guides' ```bash blocks (comments and anything after
+    `&&` dropped), each once, in order."""
+    blocks = [b for f in DOCS for b in re.findall(r"```bash\n(.*?)```", f.read_text(), re.S)]
+    lines = [line.split("  #")[0].split(" && ")[0].strip() for b in blocks for line in b.splitlines()
+             if line.startswith("vidman ")]
+    return list(dict.fromkeys(lines))
 
 
-# What each README example means: its handler and the settings it resolves to (the rest are defaults).
+# What each example means: its handler and the settings it resolves to (the rest are defaults).
 README_EXPECTED = {
-    "vidman train-vae --data Q/data/target --out vae4k --steps 4000":
-        ("_cmd_train_vae", {"steps": 4000, "batch_size": 16, "lr": 2e-3, "image_size": 64}),
-    "vidman pretrain --data Q/data/target Q/data/pretrain --vae vae4k --preset tiny --steps 1000 --out s1":
-        ("_cmd_pretrain", {"preset": "tiny", "steps": 1000, "batch_size": 32, "lr": 3e-4, "prediction_type": "v_prediction",
-                           "residual": True, "window": {"history": 2, "future": 2, "interval": 3, "cameras": ("corner",)}}),
-    "vidman predict-video s1 --data Q/data/target --samples 24 --steps 1 --out s1/video_pred_mean":
-        ("_cmd_predict_video", {"samples": 24, "steps": 1, "out": "s1/video_pred_mean"}),
-    "vidman predict-video s1 --data Q/data/target --samples 24 --steps 50":
-        ("_cmd_predict_video", {"samples": 24, "steps": 50, "out": None}),
     "vidman dataset info DS": ("_cmd_dataset_info", {"root": "DS"}),
     "vidman train-vae --data DS": ("_cmd_train_vae", {"steps": 2000, "cameras": None, "out": None}),
+    "vidman pretrain --data DS --out s1 --cameras image":
+        ("_cmd_pretrain", {"steps": 1500, "window": {"history": 2, "interval": 3, "cameras": ("image",), "chunk": 10}}),
+    "vidman finetune --data DS --out s2 --init s1 --wrist-cameras wrist":
+        ("_cmd_finetune", {"steps": 1500, "lr": 3e-4, "schedule": "constant", "gate_init": 6.0, "chunk": None,
+                           "wrist_cameras": ("wrist",), "history": None, "interval": None, "cameras": None, "init": "s1"}),
+    "vidman train-bc --data DS --out bc --steps 10000 --shift-views 8":
+        ("_cmd_train_bc", {"steps": 10000, "shift_views": 8, "out": "bc"}),
+    "vidman export-lerobot RUN --out DIR": ("_cmd_export_lerobot", {"run_dir": "RUN", "out": "DIR"}),
     "vidman pretrain --data DS --out s1 --cameras image --interval 2":
         ("_cmd_pretrain", {"steps": 1500, "window": {"history": 2, "interval": 2, "cameras": ("image",), "chunk": 10}}),
     "vidman finetune --data DS --out s2 --init s1 --wrist-cameras wrist --chunk 4":
@@ -41,6 +44,12 @@ README_EXPECTED = {
                            "wrist_cameras": ("wrist",), "history": None, "interval": None, "cameras": None, "init": "s1"}),
     "vidman eval offline s2": ("_cmd_eval_offline", {"run_dir": "s2", "seed": 0}),
     "vidman serve s2": ("_cmd_serve", {"run_dir": "s2", "host": "127.0.0.1", "port": 8000}),
+    "vidman pretrain --data DS --out s1 --cameras front":
+        ("_cmd_pretrain", {"steps": 1500, "window": {"cameras": ("front",)}}),
+    "vidman serve vidman_quickstart/stage2 --host 127.0.0.1 --port 8000":
+        ("_cmd_serve", {"run_dir": "vidman_quickstart/stage2", "host": "127.0.0.1", "port": 8000}),
+    "vidman eval metaworld vidman_quickstart/stage2 --server ws://127.0.0.1:8000":
+        ("_cmd_eval_metaworld", {"run_dir": "vidman_quickstart/stage2", "server": "ws://127.0.0.1:8000"}),
 }
 
 
@@ -77,7 +86,7 @@ SUBCOMMANDS = [path for path, _ in _subparsers(build_parser())]
 def test_every_subcommand_is_listed_and_dispatches():
     assert {" ".join(p) for p in SUBCOMMANDS} == {
         "quickstart", "ablate", "dataset info", "collect metaworld", "train-vae", "pretrain", "finetune", "predict-video",
-        "eval metaworld", "eval offline", "curves", "report", "serve", "train-bc"}
+        "eval metaworld", "eval offline", "curves", "report", "serve", "train-bc", "export-lerobot"}
     for path, p in _subparsers(build_parser()):
         assert callable(p.get_default("func")), path
 

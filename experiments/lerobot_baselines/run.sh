@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# LeRobot's own ACT and diffusion policy, trained by lerobot-train on the quickstart's target demos and
+# scored by vidman's evaluator on the same held-out configurations as vidman's runs (issue #25, item 4).
+#   bash experiments/lerobot_baselines/run.sh Q OUT POLICY SEED STEPS [EPISODES]
+# Q: a `vidman quickstart --budget quick` output (its data/target collection); OUT: any directory;
+# POLICY: act | diffusion; STEPS: optimizer steps at batch 8; EPISODES: held-out configurations per
+# task (default 10). Resumable: a finished training or evaluation is not redone.
+# LeRobot's environment: LEROBOT_VENV (default: this clone's .venv-lerobot, `bash scripts/setup_env.sh lerobot`).
+# The only changes to LeRobot's defaults are what this offline machine forces: no pretrained ResNet
+# weights (--policy.pretrained_backbone_weights=null), and so GroupNorm for diffusion
+# (--policy.use_group_norm=true), as LeRobot requires without them. DIFFUSION_INFER_STEPS (default 10)
+# sets diffusion's denoising steps for the evaluation only (its default, 100 DDPM steps, takes about
+# 40 s a chunk here: 10 minutes an episode).
+set -euo pipefail
+Q=$(realpath "$1"); OUT=$(realpath -m "$2"); POLICY=$3; SEED=$4; STEPS=$5; EPISODES=${6:-10}
+source "$(dirname "$0")/../env.sh"
+LV=${LEROBOT_VENV:-$REPO/.venv-lerobot}
+RUN="$OUT/$POLICY/seed$SEED"
+CKPT="$RUN/train/checkpoints/$(printf '%06d' "$STEPS")/pretrained_model"
+mkdir -p "$RUN"
+case "$POLICY" in
+  act) extra=(--policy.pretrained_backbone_weights=null) ;;
+  diffusion) extra=(--policy.pretrained_backbone_weights=null --policy.use_group_norm=true) ;;
+  *) echo "POLICY must be act or diffusion, got $POLICY" >&2; exit 2 ;;
+esac
+if [ ! -f "$CKPT/model.safetensors" ]; then
+  rm -rf "$RUN/train"
+  start=$(date +%s)
+  "$LV/bin/lerobot-train" --policy.type="$POLICY" "${extra[@]}" --policy.device=cpu --policy.push_to_hub=false \
+    --dataset.repo_id=local/quickstart_target --dataset.root="$Q/data/target" --seed="$SEED" \
+    --steps="$STEPS" --batch_size=8 --num_workers=0 --save_freq="$STEPS" --log_freq=50 \
+    --output_dir="$RUN/train" --trackio.enable=false > "$RUN/train.log" 2>&1
+  echo "{\"policy\": \"$POLICY\", \"seed\": $SEED, \"steps\": $STEPS, \"batch_size\": 8, \"train_seconds\": $(( $(date +%s) - start ))}" > "$RUN/train.json"
+fi
+if [ "$POLICY" = diffusion ]; then  # evaluation-time denoising steps (see above)
+  "$PY" - "$CKPT/config.json" "${DIFFUSION_INFER_STEPS:-10}" <<'PY'
+import json, sys
+p, n = sys.argv[1], int(sys.argv[2])
+c = json.load(open(p)); c["num_inference_steps"] = n; json.dump(c, open(p, "w"), indent=4)
+PY
+fi
+if [ ! -f "$RUN/eval/eval.json" ]; then
+  PYTHONPATH=$SRC "$LV/bin/python" -m lerobot_policy_vidman.vidman_eval --policy "$CKPT" --data "$Q/data/target" \
+    --out "$RUN/eval" --seed "$SEED" --episodes-per-task "$EPISODES" --videos-per-task 1 > "$RUN/eval.log" 2>&1
+fi
+tail -1 "$RUN/eval.log"
