@@ -5,6 +5,7 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
+pytest.importorskip("openpi_client")  # test-only, installed by scripts/setup.sh (not in scripts/setup_env.sh's environments)
 from openpi_client import msgpack_numpy as openpi_msgpack
 
 from tests.helpers.serving_fakes import FakePolicy, make_obs

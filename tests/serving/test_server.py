@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 import websockets
+pytest.importorskip("openpi_client")  # test-only, installed by scripts/setup.sh (not in scripts/setup_env.sh's environments)
 from openpi_client import msgpack_numpy as openpi_msgpack
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.sync.client import connect

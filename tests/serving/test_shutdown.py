@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+pytest.importorskip("openpi_client")  # test-only, installed by scripts/setup.sh (not in scripts/setup_env.sh's environments)
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from tests.helpers.serving_fakes import expected_chunk, make_obs
