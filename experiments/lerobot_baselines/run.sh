@@ -23,11 +23,27 @@ case "$POLICY" in
   diffusion) extra=(--policy.pretrained_backbone_weights=null --policy.use_group_norm=true) ;;
   *) echo "POLICY must be act or diffusion, got $POLICY" >&2; exit 2 ;;
 esac
+# the episodes vidman trains on: split_episodes holds out every 5th episode of each task (val_every 5)
+TRAIN_EPS=$("$PY" - "$Q/data/target" <<'PY'
+import json, sys
+import pyarrow.parquet as pq
+from pathlib import Path
+meta = Path(sys.argv[1]) / "meta" / "episodes"
+rows = sorted((r["episode_index"], r["tasks"][0]) for f in sorted(meta.rglob("*.parquet"))
+              for r in pq.read_table(f, columns=["episode_index", "tasks"]).to_pylist())
+count, keep = {}, []
+for ep, task in rows:
+    count[task] = count.get(task, 0) + 1
+    if count[task] % 5:
+        keep.append(ep)
+print(json.dumps(keep).replace(" ", ""))
+PY
+)
 if [ ! -f "$CKPT/model.safetensors" ]; then
   rm -rf "$RUN/train"
   start=$(date +%s)
   "$LV/bin/lerobot-train" --policy.type="$POLICY" "${extra[@]}" --policy.device=cpu --policy.push_to_hub=false \
-    --dataset.repo_id=local/quickstart_target --dataset.root="$Q/data/target" --seed="$SEED" \
+    --dataset.repo_id=local/quickstart_target --dataset.root="$Q/data/target" --dataset.episodes="$TRAIN_EPS" --seed="$SEED" \
     --steps="$STEPS" --batch_size=8 --num_workers=0 --save_freq="$STEPS" --log_freq=50 \
     --output_dir="$RUN/train" --trackio.enable=false > "$RUN/train.log" 2>&1
   echo "{\"policy\": \"$POLICY\", \"seed\": $SEED, \"steps\": $STEPS, \"batch_size\": 8, \"train_seconds\": $(( $(date +%s) - start ))}" > "$RUN/train.json"
