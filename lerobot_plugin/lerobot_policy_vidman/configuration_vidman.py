@@ -2,8 +2,9 @@
 ``vidman_bc`` (vidman's image-BC baseline, exported from a vidman run; inference only).
 
 A LeRobot policy directory of either type holds LeRobot's files (config.json, model.safetensors,
-policy_preprocessor*/policy_postprocessor*) and, in ``vidman/``, the same policy as a vidman model
-directory, so ``vidman eval`` and ``vidman serve`` read it too (docs/guide/lerobot.md).
+policy_preprocessor*/policy_postprocessor*) and vidman's run.json and model/ (the same policy as a vidman model
+directory), so it is a vidman run directory too: ``vidman eval`` and ``vidman serve`` read it
+(docs/guide/lerobot.md).
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
-from vidman.models.policy import LEROBOT_SUBDIR as VIDMAN_SUBDIR  # the vidman model directory inside a LeRobot policy directory
+# A LeRobot policy directory of vidman's is also a vidman run directory: run.json and model/ beside LeRobot's files
+VIDMAN_SUBDIR = "model"
 IMAGE_PREFIX = "observation.images."  # a camera <name> is the feature observation.images.<name> (or a key itself)
 
 

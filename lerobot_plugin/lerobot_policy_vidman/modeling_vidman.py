@@ -5,8 +5,8 @@ VidMan, its VAE) as submodules, so LeRobot's optimizer, ``.to(device)``, ``state
 model.safetensors see them. Inference runs vidman's own code, per environment of a batch: its
 ``History`` of frames (VidMan: their latents, encoded once) and its receding-horizon ``ActionQueue``.
 LeRobot's processors normalise the state and un-normalise the actions (``processor_vidman``), so
-the wrapped policy runs with an identity normaliser; the vidman model directory saved beside
-LeRobot's files (``vidman/``) keeps vidman's own normaliser with the same statistics.
+the wrapped policy runs with an identity normaliser; the vidman run saved beside LeRobot's files
+(``run.json`` and ``model/``) keeps vidman's own normaliser with the same statistics.
 
 Training (``VidManPolicy.forward``, under lerobot-train) encodes the batch's frames with the frozen
 VAE on every step: LeRobot's dataset hands over pixels, where vidman's own trainer reads a latent
@@ -16,6 +16,7 @@ cache (docs/DESIGN.md, "The LeRobot plugin").
 from __future__ import annotations
 
 import copy
+import datetime
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,9 @@ from vidman.models.policy import Policy, load_policy
 from .configuration_vidman import VIDMAN_SUBDIR, camera_feature, VidManBCConfig, VidManConfig, _VidmanBase, stage1_meta
 
 STATE_KEY, ACTION_KEY = "observation.state", "action"
+# the task lerobot-policy-server warms a deployment with (lerobot/remote_inference/deployment.py): a policy
+# that knows only its training instructions runs the warmup on one of them (its actions are discarded)
+WARMUP_TASK = "warmup"
 
 
 def identity_view(policy: Policy) -> Policy:
@@ -53,6 +57,13 @@ def _stats_numpy(stats: dict | None, key: str) -> dict[str, np.ndarray]:
     return {k: np.asarray(v.cpu() if isinstance(v, Tensor) else v, dtype=np.float32) for k, v in stats[key].items()}
 
 
+def _read_record(directory: Path) -> dict:
+    """directory/run.json (vidman's run record), or {} where there is none."""
+    from vidman.io import read_json
+
+    return read_json(directory / "run.json") if (directory / "run.json").is_file() else {}
+
+
 class _VidmanPolicy(PreTrainedPolicy):
     """The shared wrapper: a vidman ``Policy`` (``self.inner``) behind LeRobot's interface."""
 
@@ -62,10 +73,12 @@ class _VidmanPolicy(PreTrainedPolicy):
     def __init__(self, config: _VidmanBase, dataset_stats: dict | None = None, inner: Policy | None = None, **kwargs):
         super().__init__(config)
         config.validate_features()
+        self.run_record: dict = {}  # vidman's run.json of this policy (written beside LeRobot's files)
         if inner is None:
             saved = Path(config.pretrained_path) / VIDMAN_SUBDIR if config.pretrained_path else None
             if saved is not None and (saved / "config.json").is_file():
                 inner = load_policy(saved, seed=getattr(config, "seed", 0))
+                self.run_record = _read_record(saved.parent)
             elif config.pretrained_path and not Path(config.pretrained_path).is_dir():
                 raise FileNotFoundError(f"{config.pretrained_path}: not a local directory (the vidman plugin loads "
                                         "policies from local directories only)")
@@ -92,6 +105,42 @@ class _VidmanPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._envs = []
+
+    def drop_queued_actions(self) -> None:
+        """Discard each environment's queued actions (a new task takes effect at once); its frames stay."""
+        for e in self._envs:
+            e.action_queue.actions.clear()
+            e.action_queue.ensemble = []
+
+    def count_queued_actions(self) -> int:
+        return sum(len(e.action_queue.actions) for e in self._envs)
+
+    def chunk_inference_spec(self):
+        """LeRobot's chunk-serving contract (lerobot-policy-server's PolicyRunner, 0.7): the runner passes
+        the current observation only, and the policy keeps the history of frames itself, per session
+        (``History``, cleared by ``reset``): each ``predict_action_chunk`` call is taken to come
+        ``n_action_steps`` environment steps after the previous one, as in vidman's receding horizon. A
+        chunk holds h = chunk actions; the runner returns its first ``n_action_steps``."""
+        from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
+
+        return ChunkPolicySpec(prediction_steps=int(self.inner.window.chunk), execution_steps=int(self.inner.executed_steps),
+                               modes=(ExecutionMode.CHUNK,), current_observation_only=True, retains_session_state=True)
+
+    def validate_chunk_input_features(self, features) -> None:
+        """The serving contract's features: exactly the policy's inputs; frames of any size (vidman resizes
+        every frame with ``resize_frames``, the one frame policy of training and serving), other inputs
+        of the policy's shape."""
+        expected = self.config.input_features or {}
+        supplied = {f.name: f for f in features}
+        if supplied.keys() != expected.keys():
+            raise ValueError(f"the served features {sorted(supplied)} must be the policy's inputs {sorted(expected)}")
+        for name, feature in expected.items():
+            got = supplied[name]
+            if name in self.config.image_features:
+                if got.kind != "rgb" or len(got.shape) != 3 or got.shape[-1] != 3:
+                    raise ValueError(f"{name}: an RGB (H, W, 3) feature, got {got.kind} {got.shape}")
+            elif got.kind != "tensor" or tuple(got.shape) != tuple(feature.shape):
+                raise ValueError(f"{name}: a tensor of shape {tuple(feature.shape)}, got {got.kind} {got.shape}")
 
     def _env_policies(self, n: int) -> list[Policy]:
         """One view per environment of the batch (its own History and ActionQueue; the network shared)."""
@@ -128,7 +177,11 @@ class _VidmanPolicy(PreTrainedPolicy):
                 raise KeyError(f"the batch has no 'task' (the instruction) and the policy knows {len(known)} "
                                f"instructions; pass the task (lerobot-eval and lerobot-record do)")
             task = known[0]
-        return [task] * n if isinstance(task, str) else list(task)
+        tasks = [task] * n if isinstance(task, str) else list(task)
+        if WARMUP_TASK in tasks and self.inner.text_cache and not self.inner.knows_instruction(WARMUP_TASK):
+            first = sorted(self.inner.text_cache)[0]
+            tasks = [first if t == WARMUP_TASK else t for t in tasks]
+        return tasks
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -155,7 +208,10 @@ class _VidmanPolicy(PreTrainedPolicy):
         from lerobot.distributed import is_main_process
 
         if is_main_process():
+            from vidman.io import save_json
+
             self.inner.save_pretrained(Path(save_directory) / VIDMAN_SUBDIR)
+            save_json(Path(save_directory) / "run.json", {**self.run_record, "lerobot_type": self.config.type})
 
 
 class VidManPolicy(_VidmanPolicy):
@@ -170,7 +226,8 @@ class VidManPolicy(_VidmanPolicy):
         from vidman.models.vidman import VidManPolicy as Stage2Policy
         from vidman.training.configs import Stage2Config
         from vidman.training.presets import run_preset
-        from vidman.training.stages import NORMALIZATION, stage2_parts, stage2_policy_config
+        from vidman.config import to_dict
+        from vidman.training.stages import NORMALIZATION, code_version, stage2_parts, stage2_policy_config
 
         if not (config.world_model or config.vae):
             raise ValueError("--policy.type=vidman needs --policy.world_model=STAGE1_RUN (a `vidman pretrain` run), "
@@ -207,6 +264,14 @@ class VidManPolicy(_VidmanPolicy):
         # what the policy was built with, so that config.json describes it without the stage-1 run
         config.history, config.interval, config.chunk = wcfg.window.history, wcfg.window.interval, wcfg.window.chunk
         config.cameras, config.wrist_cameras, config.instructions = list(cams), list(wrist), tasks
+        self.run_record = {
+            "stage": "stage2", "config": {"policy": to_dict(pcfg), "preset": cfg2.preset, "text": to_dict(text_cfg),
+                                          "trainer": "lerobot-train"},
+            "data": [str(Path(meta.root).resolve())] if meta is not None and getattr(meta, "root", None) else [],
+            "init": str(Path(config.world_model).resolve()) if config.world_model else None,
+            "code_version": code_version(), "created": datetime.datetime.now().isoformat(timespec="seconds"),
+            "val_episodes": [],  # lerobot-train trains on every episode it is given (--dataset.episodes)
+        }
         return inner
 
     def _latents(self, x: Tensor) -> Tensor:
@@ -261,11 +326,14 @@ class VidManBCPolicy(_VidmanPolicy):
 
 def export_lerobot(run: str | Path, out: str | Path, device: str = "cpu") -> Path:
     """A vidman stage-2 or BC run (or model directory) as a LeRobot policy directory: config.json,
-    model.safetensors, the processors' files and ``vidman/`` (the model directory itself)."""
+    model.safetensors, the processors' files, and the run's run.json and model/ (a vidman run too)."""
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.factory import make_pre_post_processors
 
+    from vidman.models.policy import model_dir
+
     inner = load_policy(run, device=device)
+    record = _read_record(model_dir(run).parent)
     md = inner.metadata
     size = md["image_size"]
     shape = lambda cam: (3, *(size[cam] if isinstance(size, dict) else size if isinstance(size, list) else (size, size)))  # noqa: E731
@@ -285,6 +353,7 @@ def export_lerobot(run: str | Path, out: str | Path, device: str = "cpu") -> Pat
     else:
         cfg = VidManBCConfig(**common, cameras=list(w.cameras))
         policy = VidManBCPolicy(cfg, inner=inner)
+    policy.run_record = record
     stats = {k: {s: torch.as_tensor(v) for s, v in inner.normalizer.stats[k].items()} for k in inner.normalizer.stats}
     pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
     out = Path(out)

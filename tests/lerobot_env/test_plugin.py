@@ -73,7 +73,7 @@ def test_exported_policy_gives_vidmans_actions(tmp_path, kind):
     policy = tiny_policy() if kind == "vidman" else tiny_bc_policy()
     run = policy.save_pretrained(tmp_path / "run" / "model").parent
     out = export_lerobot(run, tmp_path / "lerobot")
-    assert (out / "config.json").is_file() and (out / "vidman" / "config.json").is_file()
+    assert (out / "config.json").is_file() and (out / "model" / "config.json").is_file() and (out / "run.json").is_file()
     cls = VidManPolicy if kind == "vidman" else VidManBCPolicy
     lr_policy = cls.from_pretrained(out)
     pre, post = make_pre_post_processors(lr_policy.config, pretrained_path=str(out))
@@ -103,13 +103,18 @@ def test_lerobot_train_on_official_fixture_then_vidman_loads_it(tmp_path):
         losses = [float(part.split(":")[1]) for part in log.split() if part.startswith("loss:")]
         assert len(losses) == 6 and all(np.isfinite(losses)), log[-2000:]
         saved = out / "checkpoints" / "000006" / "pretrained_model"
-        pol = load_policy(saved)  # vidman reads the LeRobot checkpoint (its vidman/ directory)
+        pol = load_policy(saved)  # vidman reads the LeRobot checkpoint (a vidman run directory too)
+        run = json.loads((saved / "run.json").read_text())
+        assert run["stage"] == "stage2" and run["data"] == [str(data.resolve())] and run["lerobot_type"] == "vidman"
         assert pol.policy_type == "vidman" and pol.metadata["cameras"][0] == "front"
         cfg = json.loads((saved / "config.json").read_text())
         assert cfg["type"] == "vidman" and cfg["history"] == 2 and cfg["instructions"]
         obs = {"images": {c: np.full((32, 32, 3), 100, np.uint8) for c in pol.cameras},
                "state": np.zeros(4, np.float32), "instruction": cfg["instructions"][0]}
         assert np.isfinite(pol.predict_action_chunk(obs)).all()
+    # vidman's own evaluation takes the checkpoint as a run (run.json names the dataset)
+    _run([str(BIN / "vidman"), "eval", "offline", str(saved), "--episodes", "3"], tmp_path)
+    assert json.loads((saved / "offline.json").read_text())
     if name == "stage1":  # the stage-1 backbone was loaded: its weights are what stage 2 started from
         from vidman.models.world_model import load_world_model
 

@@ -108,7 +108,7 @@ def test_images_are_upright(env):
     depth.enable_depth_rendering()
     rows = np.broadcast_to(np.arange(48)[:, None], (48, 48))
     try:
-        for cam in ("corner", "corner2", "corner3", "corner4", "behindGripper"):
+        for cam in [c for c in ("corner", "corner2", "corner3", "corner4", "behindGripper") if c in CAMERAS]:
             z, near = _world_height(model, data, depth, cam, 48)
             z_up, near_up = upright(cam, z), upright(cam, near)
             corr = np.corrcoef(rows[near_up], z_up[near_up])[0, 1]

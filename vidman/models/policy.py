@@ -334,16 +334,9 @@ def policy_class(model_dir: str | Path) -> type[Policy]:
     return getattr(importlib.import_module(module), name)
 
 
-LEROBOT_SUBDIR = "vidman"  # the vidman model directory inside a LeRobot policy directory (lerobot_plugin)
-
-
 def model_dir(path: str | Path) -> Path:
-    """``path/model`` of a run directory, ``path/vidman`` of a LeRobot policy directory (what
-    lerobot-train or ``vidman export-lerobot`` wrote), or ``path`` itself if it is the model directory."""
+    """``path/model`` of a run directory, or ``path`` itself if it is the model directory."""
     path = Path(path)
-    for sub in ("model", LEROBOT_SUBDIR):
-        if (path / sub / "config.json").is_file():
-            return path / sub
     found = path / "model" if (path / "model").is_dir() else path
     if not found.is_dir():
         raise MissingInput(f"no model directory at {path}/model (nor is {path} one)")

@@ -24,7 +24,19 @@ import numpy as np
 
 from vidman.errors import InvalidInput
 
-CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
+def _metaworld_cameras() -> tuple[str, ...]:
+    """The cameras of the installed Meta-World: 3.1 added corner4 (3.0.0 is what lerobot[metaworld] pins)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major_minor = tuple(int(v) for v in version("metaworld").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        major_minor = (3, 1)
+    corners = ("corner", "corner2", "corner3", "corner4") if major_minor >= (3, 1) else ("corner", "corner2", "corner3")
+    return (*corners, "topview", "behindGripper", "gripperPOV")
+
+
+CAMERAS = _metaworld_cameras()
 # MuJoCo renders these with the world upside down; img[::-1, ::-1] makes the table sit at the bottom.
 ROTATED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
 CONFIGS_PER_SEED = 50  # metaworld's _N_GOALS: configurations generated per MT1 seed
