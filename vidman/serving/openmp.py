@@ -4,15 +4,21 @@ torch runs its CPU ops' intra-op parallel regions with OpenMP (libgomp in the Li
 Every thread that starts a parallel region becomes the master of a pool of its own worker threads,
 which it keeps for its whole life. libgomp counts the workers of every pool, and once the process
 has more of them than CPUs it stops letting idle workers spin between regions (its spin count drops
-from about 300000 to 100): every one of the ~1000 parallel regions of a predict call then puts its
-worker to sleep and wakes it through the kernel. A policy built (or run) on the main thread leaves
-the main thread such a pool, so inference in the server's worker thread ran 1.5x to 3.3x slower than
-the same call on the main thread (perf: ~1750 context switches per call against ~0; issue 25).
+from about 300000 to 100): each parallel region of a predict call then puts its workers to sleep and
+wakes them through the kernel. A policy built (or run) on the main thread leaves the main thread such
+a pool, so inference in the server's worker thread ran 1.5x to 3.3x slower than the same call on the
+main thread (tiny preset, 2 CPUs: ~1750 context switches per call against ~0 in perf; issue 25).
 
 ``release_thread_pool()`` frees the calling thread's pool (OpenMP 5.0 ``omp_pause_resource_all``,
 soft: the thread's next parallel region starts new workers). The server calls it on each thread that
 hands work over and does no torch work itself; a thread that goes on running torch beside the
 server gets a new pool, and the two then slow each other down again.
+
+Spin-waiting pays while the CPUs are free. Where other processes keep them busy, a spinning worker
+holds a CPU its partner needs, and the call gets slower than with the throttled pools (tiny preset on
+2 shared CPUs at load 3 to 6: p50 110 to 290 ms spinning, in-process and served alike, against 57 to
+94 ms throttled; 62 ms with one torch thread). There, OMP_NUM_THREADS=1 in the server's environment
+is the setting to try; this module only makes served inference match the in-process call.
 """
 
 from __future__ import annotations
