@@ -203,11 +203,9 @@ class _VidmanPolicy(PreTrainedPolicy):
         raise NotImplementedError(f"{type(self).__name__} is inference only")
 
     # -- persistence -------------------------------------------------------------------------------
-    def _save_pretrained(self, save_directory: Path) -> None:
-        super()._save_pretrained(save_directory)
-        from lerobot.distributed import is_main_process
-
-        if is_main_process():
+    def _save_pretrained(self, save_directory: Path, *args, **kwargs) -> None:
+        super()._save_pretrained(save_directory, *args, **kwargs)  # lerobot 0.6 also passes state_dict
+        if not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0:  # the main process writes
             from vidman.io import save_json
 
             self.inner.save_pretrained(Path(save_directory) / VIDMAN_SUBDIR)

@@ -48,7 +48,7 @@ def _png(img: np.ndarray) -> bytes:
 def _encode_av1(path: Path, frames: np.ndarray) -> None:
     with av.open(str(path), "w") as c:
         s = c.add_stream("libsvtav1", rate=FPS, options={"g": "2", "crf": "30", "preset": "12"})
-        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.width, s.codec_context.height, s.codec_context.pix_fmt = W, H, "yuv420p"
         s.codec_context.time_base = Fraction(1, FPS)
         for i, img in enumerate(frames):
             f = av.VideoFrame.from_ndarray(img, format="rgb24")

@@ -35,6 +35,16 @@ def _run(cmd: list[str], cwd: Path, timeout: int = 900) -> str:
     return r.stdout + r.stderr
 
 
+def _lerobot_version() -> tuple[int, int]:
+    from importlib.metadata import version
+
+    return tuple(int(v) for v in version("lerobot").split(".")[:2])
+
+
+# lerobot-train's logger switch: trackio since 0.7, wandb before
+NO_LOGGER = "--trackio.enable=false" if _lerobot_version() >= (0, 7) else "--wandb.enable=false"
+
+
 def _tiny_vae(path: Path) -> Path:
     from vidman.models.vae import FrameTokenizer, VAEConfig
 
@@ -99,7 +109,7 @@ def test_lerobot_train_on_official_fixture_then_vidman_loads_it(tmp_path):
         log = _run([str(BIN / "lerobot-train"), "--policy.type=vidman", source, "--policy.device=cpu",
                     "--policy.push_to_hub=false", "--dataset.repo_id=local/v30_multifile", f"--dataset.root={data}",
                     "--steps=6", "--batch_size=4", "--num_workers=0", "--save_freq=6", "--log_freq=1",
-                    f"--output_dir={out}", "--trackio.enable=false"], tmp_path)
+                    f"--output_dir={out}", NO_LOGGER], tmp_path)
         losses = [float(part.split(":")[1]) for part in log.split() if part.startswith("loss:")]
         assert len(losses) == 6 and all(np.isfinite(losses)), log[-2000:]
         saved = out / "checkpoints" / "000006" / "pretrained_model"
@@ -140,8 +150,8 @@ def test_lerobot_eval_runs_a_vidman_policy_in_lerobots_metaworld(tmp_path):
     run = policy.save_pretrained(tmp_path / "run" / "model").parent
     out = export_lerobot(run, tmp_path / "lerobot")
     _run([str(BIN / "lerobot-eval"), f"--policy.path={out}", "--policy.device=cpu", "--env.type=metaworld",
-          "--env.task=push-v3", "--eval.n_episodes=2", "--eval.batch_size=1", "--eval.max_episode_steps=15",
-          f"--output_dir={tmp_path / 'eval'}"], tmp_path)
+          "--env.task=push-v3", "--eval.n_episodes=2", "--eval.batch_size=1", f"--output_dir={tmp_path / 'eval'}",
+          *(["--eval.max_episode_steps=15"] if _lerobot_version() >= (0, 7) else [])], tmp_path)  # 0.6: 500 steps
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info, "lerobot-eval wrote an empty eval_info.json"
     text = json.dumps(info)

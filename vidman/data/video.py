@@ -53,8 +53,9 @@ def encode_frames(path: str | Path, frames: np.ndarray, fps: int, codec: str = "
         opts |= {"preset": "12", "crf": str(30 if crf is None else crf)}
     with av.open(str(path), "w", format="mp4") as container:
         stream = container.add_stream(enc, rate=fps, options=opts)
-        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-        stream.codec_context.gop_size = gop
+        cc = stream.codec_context  # PyAV 19 deprecates the stream's own width/height/pix_fmt/thread_* setters
+        cc.width, cc.height, cc.pix_fmt = w, h, "yuv420p"
+        cc.gop_size = gop
         stream.codec_context.time_base = Fraction(1, fps)
         for i, img in enumerate(frames):
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
@@ -99,11 +100,12 @@ def probe(path: str | Path) -> dict:
     """lerobot's per-feature ``info`` dict for a video file (video.height, video.codec, ...)."""
     with _open(path) as c:
         s = c.streams.video[0]
+        cc = s.codec_context
         return {
-            "video.height": s.height,
-            "video.width": s.width,
-            "video.codec": s.codec_context.codec.canonical_name,
-            "video.pix_fmt": s.pix_fmt,
+            "video.height": cc.height,
+            "video.width": cc.width,
+            "video.codec": cc.codec.canonical_name,
+            "video.pix_fmt": cc.pix_fmt,
             "video.is_depth_map": False,
             "video.fps": int(round(float(s.average_rate or s.base_rate))),
             "video.channels": 3,
@@ -131,8 +133,8 @@ def iter_decode(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, t
     The same frames, in the same order, as ``decode_all``; only one frame is held at a time."""
     with _open(path) as c:
         s = c.streams.video[0]
-        s.thread_type = "AUTO"
-        s.thread_count = threads
+        s.codec_context.thread_type = "AUTO"
+        s.codec_context.thread_count = threads
         eps = 0.25 / float(s.average_rate or 30)
         if start_s > 0:
             c.seek(int(start_s / s.time_base), stream=s, backward=True, any_frame=False)
