@@ -231,3 +231,11 @@ def test_ablate_cpu_reproduces_the_recorded_runs_profile_and_stage1_parametrisat
     assert cfg.prediction_type == recorded["profile"]["stage1_prediction_type"]
     assert cfg.residual is recorded["profile"]["stage1_residual"]
     assert ab.stage1_config(ab.VARIANTS["vidman"], ab.ablate_profile("ablate"), 0).prediction_type == "v_prediction"  # tiny's
+
+
+def test_results_record_no_machine_path(tmp_path):
+    from vidman.pipelines.ablate import _portable_argv
+
+    out = tmp_path / "study"
+    argv = ["/some/venv/bin/vidman", "ablate", "--out", str(out), "--budget", "ablate-smoke"]
+    assert _portable_argv(argv, out) == ["vidman", "ablate", "--out", ".", "--budget", "ablate-smoke"]

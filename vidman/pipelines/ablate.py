@@ -169,20 +169,27 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
             records.setdefault(name, {})[seed] = run_variant(VARIANTS[name], prof, seed, out, phases, console, video_data,
                                                              str(tgt), targets, workers)
     summary = summarize(records)
-    command = (f"vidman ablate --out {out} --budget {budget} --seeds {seeds} --workers {workers}"
+    # the record names no machine path: the output directory is "." (where results.json lies), the program "vidman"
+    command = (f"vidman ablate --out . --budget {budget} --seeds {seeds} --workers {workers}"
                + (f" --first-seed {first_seed}" if first_seed else "")
                + (f" --variants {','.join(variants)}" if variants else "")
                + (f" --shift-views {shift_views} --shift-pad {shift_pad}" if shift_views else ""))
     results = {"budget": budget, "profile": asdict(prof), "tasks": targets, "pretrain_tasks": extra,
                "seeds": seed_list, "variants": summary, "runs": records,
                **({"augmented": AUGMENTED} if prof.shift_views else {}),
-               "command": command, "argv": sys.argv, "machine": machine_info(),
+               "command": command, "argv": _portable_argv(sys.argv, out), "machine": machine_info(),
                "seconds": time.time() - t_start,
                # a resumed run's own wall time says little: the sum of every phase's recorded time does
                "phase_seconds": float(sum(v["seconds"] for v in phases.done.values())), "paper": paper_axes()}
     write_results(out, results)
     console.print(render_markdown(results))
     return results
+
+
+def _portable_argv(argv: list[str], out: Path) -> list[str]:
+    """The command line as run, with the program as "vidman" and the output directory as "."."""
+    outs = {str(out), str(out.resolve())}
+    return ["vidman", *("." if a in outs else a for a in argv[1:])]
 
 
 def machine_info() -> dict:
