@@ -12,8 +12,8 @@ def tiny_world(cameras=("corner",), loss_frames="future", prediction_type="epsil
                             residual=residual, residual_scale=3.0 if residual else 1.0)
 
 
-def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV",), seed=0, **policy_kw):
-    """An untrained but complete VidManPolicy (VAE, Normalizer, text cache) over 16 px frames."""
+def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV",), seed=0, chunk=4, **policy_kw):
+    """An untrained but complete VidManPolicy (VAE, Normalizer, text cache) over 16 px frames; chunk: h."""
     import numpy as np
     import torch
 
@@ -26,8 +26,9 @@ def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV"
     torch.manual_seed(seed)
     world = tiny_world()
     world.window.wrist_cameras = tuple(wrist)
+    world.window.chunk = chunk
     cfg = PolicyConfig(world=world, state_dim=4, action_dim=4, image_size=16,
-                       head=ActionHeadConfig(action_dim=4, chunk=4, cond_dim=32, hidden=32, depth=1, heads=2, inference_steps=3),
+                       head=ActionHeadConfig(action_dim=4, chunk=chunk, cond_dim=32, hidden=32, depth=1, heads=2, inference_steps=3),
                        adapter=AdapterConfig(hidden_size=32, num_heads=2, gate_init=6.0), **policy_kw)
     tok = FrameTokenizer.from_config(VAEConfig(image_size=16, block_out_channels=(8, 8, 8), norm_num_groups=4))
     stats = {"action": {"min": -np.ones(4), "max": np.ones(4)},
