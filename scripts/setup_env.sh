@@ -2,7 +2,7 @@
 # Build (once; safe to re-run) one of the environments that test vidman's declared version ranges
 # beside the default .venv (Python 3.11, scripts/setup.sh). Each is a plain pip install of vidman and
 # the LeRobot plugin (no --no-deps), checked with `pip check`:
-#   lerobot        .venv-lerobot        Python 3.12, lerobot[dataset,diffusion,metaworld]==0.7.1 (torch 2.14, diffusers 0.39, PyAV 15.1, metaworld 3.0.0)
+#   lerobot        .venv-lerobot        Python 3.12, lerobot[dataset,diffusion,metaworld,remote]==0.7.1 (torch 2.14, diffusers 0.39, PyAV 15.1, metaworld 3.0.0)
 #   lerobot-0.6.1  .venv-lerobot-0.6.1  Python 3.12, lerobot[dataset,diffusion,metaworld]==0.6.1 with vidman's lower bounds:
 #                                       torch 2.7.1, diffusers 0.38.0, transformers 5.22.0, accelerate 1.14.0, PyAV 15.0.0
 #   py3.13         .venv-py3.13         Python 3.13, torch 2.15.0 and the newest release of everything else
@@ -17,7 +17,7 @@ pyenv_python() {  # the newest installed CPython X.Y (pyenv's, else one on PATH)
   if [ -n "$v" ]; then echo "$v/bin/python"; else command -v "python$1"; fi
 }
 case "$name" in
-  lerobot)       py=3.12; first=("lerobot[dataset,diffusion,metaworld]==0.7.1") ;;
+  lerobot)       py=3.12; first=("lerobot[dataset,diffusion,metaworld,remote]==0.7.1") ;;  # remote: lerobot-policy-server's transport (zenoh)
   lerobot-0.6.1) py=3.12; first=("lerobot[dataset,diffusion,metaworld]==0.6.1" "torch==2.7.1" "torchvision==0.22.1"
                                  "diffusers==0.38.0" "transformers==5.22.0" "accelerate==1.14.0" "av==15.0.0") ;;
   py3.13)        py=3.13; first=("torch==2.15.0") ;;
