@@ -94,6 +94,18 @@ class _VidmanPolicy(PreTrainedPolicy):
         self._view = identity_view(inner)
         self._envs: list[Policy] = []
 
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
+        """LeRobot's loader, with ``config.pretrained_path`` naming the directory (lerobot 0.6 leaves it
+        unset when it reads the config itself, and the vidman run inside it is found from there)."""
+        from lerobot.configs import PreTrainedConfig
+
+        if config is None:
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path)
+        if config.pretrained_path is None and Path(pretrained_name_or_path).is_dir():
+            config.pretrained_path = Path(pretrained_name_or_path)
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
     # -- building ----------------------------------------------------------------------------------
     def build(self, config, dataset_stats) -> Policy:
         raise ValueError(f"{type(self).__name__} loads a policy exported by `vidman export-lerobot` "
