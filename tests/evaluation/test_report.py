@@ -19,7 +19,7 @@ def _write_mp4(path, frames, fps=10):
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as c:
         s = c.add_stream("libx264", rate=fps)
-        s.width, s.height, s.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
+        s.codec_context.width, s.codec_context.height, s.codec_context.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
         for f in frames:
             for pkt in s.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
                 c.mux(pkt)
