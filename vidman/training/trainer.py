@@ -84,15 +84,6 @@ class TrainConfig:
         self.betas = tuple(self.betas)
 
 
-def positive_or(value: int | None, default: int, name: str) -> int:
-    """``value``, or ``default`` when it is None (unset); zero or a negative is an error, never "the default"."""
-    if value is None:
-        return default
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise InvalidInput(f"{name} must be a positive integer (or unset for the preset's), got {value!r}")
-    return int(value)
-
-
 def lr_at(step: int, cfg: TrainConfig) -> float:
     """Learning rate at a (0-based) optimizer step: linear warm-up, then the schedule."""
     if cfg.warmup_steps and step < cfg.warmup_steps:
