@@ -9,8 +9,8 @@
 # The only changes to LeRobot's defaults are what this offline machine forces: no pretrained ResNet
 # weights (--policy.pretrained_backbone_weights=null), and so GroupNorm for diffusion
 # (--policy.use_group_norm=true), as LeRobot requires without them. DIFFUSION_INFER_STEPS (default 10)
-# sets diffusion's denoising steps for the evaluation only (its default, 100 DDPM steps, takes about
-# 40 s a chunk here: 10 minutes an episode).
+# sets diffusion's denoising steps for the evaluation only (its default, 100 DDPM steps, took 39 s a chunk
+# here by issue #25's measurement: about 10 minutes an episode).
 set -euo pipefail
 Q=$(realpath "$1"); OUT=$(realpath -m "$2"); POLICY=$3; SEED=$4; STEPS=$5; EPISODES=${6:-10}
 source "$(dirname "$0")/../env.sh"
