@@ -27,14 +27,13 @@ def camera_feature(camera: str) -> str:
 
 def stage1_meta(path: str) -> dict:
     """config.json of a vidman stage-1 run (or its model/ directory), read with vidman's checks."""
-    from pathlib import Path
+    from vidman.errors import InvalidInput, MissingInput
+    from vidman.models.world_model import world_model_meta
 
-    from vidman.io import read_model_config
-    from vidman.models.world_model import WORLD_FORMAT
-
-    p = Path(path)
-    p = p / "model" if (p / "model" / "config.json").exists() else p
-    return read_model_config(p, WORLD_FORMAT, f"vidman stage-1 model (--policy.world_model={path})")
+    try:
+        return world_model_meta(path)[1]
+    except (InvalidInput, MissingInput) as e:
+        raise type(e)(f"--policy.world_model={path}: {e}") from None
 
 
 def _wrist_like(name: str) -> bool:
@@ -68,10 +67,6 @@ class _VidmanBase(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
-
-    def image_key(self, camera: str) -> str:
-        """The input feature of a camera: observation.images.<camera>, or the key itself (observation.image)."""
-        return camera_feature(camera)
 
     def camera_roles(self, stage1_cameras: tuple[str, ...] = (), stage1_wrist: tuple[str, ...] = ()) -> tuple[list[str], list[str]]:
         """(video cameras, wrist cameras) by name, each checked against the input features."""

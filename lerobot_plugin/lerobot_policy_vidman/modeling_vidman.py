@@ -16,7 +16,6 @@ cache (docs/DESIGN.md, "The LeRobot plugin").
 from __future__ import annotations
 
 import copy
-import datetime
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,7 @@ from vidman.data.frames import resize_frames
 from vidman.data.normalize import Normalizer
 from vidman.models.policy import Policy, load_policy
 
-from .configuration_vidman import VIDMAN_SUBDIR, camera_feature, VidManBCConfig, VidManConfig, _VidmanBase, stage1_meta
+from .configuration_vidman import VIDMAN_SUBDIR, VidManBCConfig, VidManConfig, _VidmanBase, camera_feature, stage1_meta
 
 STATE_KEY, ACTION_KEY = "observation.state", "action"
 # the task lerobot-policy-server warms a deployment with (lerobot/remote_inference/deployment.py): a policy
@@ -168,7 +167,7 @@ class _VidmanPolicy(PreTrainedPolicy):
         """vidman observations (vidman's observation format, docs/DESIGN.md) of a LeRobot batch."""
         images = {}
         for cam in self.inner.cameras:
-            key = self.config.image_key(cam)
+            key = camera_feature(cam)
             if key not in batch:
                 raise KeyError(f"the batch lacks {key!r} (the policy reads cameras {list(self.inner.cameras)}); "
                                f"it has {sorted(k for k in batch if 'image' in k)}")
@@ -237,7 +236,7 @@ class VidManPolicy(_VidmanPolicy):
         from vidman.training.configs import Stage2Config
         from vidman.training.presets import run_preset
         from vidman.config import to_dict
-        from vidman.training.stages import NORMALIZATION, code_version, stage2_parts, stage2_policy_config
+        from vidman.training.stages import NORMALIZATION, run_record, stage2_parts, stage2_policy_config
 
         if not (config.world_model or config.vae):
             raise ValueError("--policy.type=vidman needs --policy.world_model=STAGE1_RUN (a `vidman pretrain` run), "
@@ -269,19 +268,15 @@ class VidManPolicy(_VidmanPolicy):
         stats = {k: _stats_numpy(dataset_stats, k) for k in modes}
         inner = Stage2Policy(net, tokenizer, Normalizer(stats, modes), text_cache, text_cfg, seed=config.seed,
                              fps=getattr(meta, "fps", None))
-        frame = config.image_features[config.image_key(cams[0])].shape  # (3, H, W)
+        frame = config.image_features[camera_feature(cams[0])].shape  # (3, H, W)
         inner.input_image_size = int(frame[1]) if frame[1] == frame[2] else [int(frame[1]), int(frame[2])]
         # what the policy was built with, so that config.json describes it without the stage-1 run
         config.history, config.interval, config.chunk = wcfg.window.history, wcfg.window.interval, wcfg.window.chunk
         config.cameras, config.wrist_cameras, config.instructions = list(cams), list(wrist), tasks
-        self.run_record = {
-            "stage": "stage2", "config": {"policy": to_dict(pcfg), "preset": cfg2.preset, "text": to_dict(text_cfg),
-                                          "trainer": "lerobot-train"},
-            "data": [str(Path(meta.root).resolve())] if meta is not None and getattr(meta, "root", None) else [],
-            "init": str(Path(config.world_model).resolve()) if config.world_model else None,
-            "code_version": code_version(), "created": datetime.datetime.now().isoformat(timespec="seconds"),
-            "val_episodes": [],  # lerobot-train trains on every episode it is given (--dataset.episodes)
-        }
+        self.run_record = run_record(
+            "stage2", {"policy": to_dict(pcfg), "preset": cfg2.preset, "text": to_dict(text_cfg), "trainer": "lerobot-train"},
+            [meta.root] if meta is not None and getattr(meta, "root", None) else [], init=config.world_model,
+            val_episodes=[])  # lerobot-train trains on every episode it is given (--dataset.episodes)
         return inner
 
     def _latents(self, x: Tensor) -> Tensor:
@@ -298,7 +293,7 @@ class VidManPolicy(_VidmanPolicy):
         w = cfg.world.window
         frames = {}
         for cam in (*w.cameras, *w.wrist_cameras):
-            x = batch[self.config.image_key(cam)]
+            x = batch[camera_feature(cam)]
             frames[cam] = self._latents(x if x.ndim == 5 else x[:, None])  # (B, m, C, h, w)
         video = []
         for cam in w.cameras:

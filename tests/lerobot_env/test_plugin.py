@@ -116,20 +116,21 @@ def test_lerobot_train_on_official_fixture_then_vidman_loads_it(tmp_path):
         pol = load_policy(saved)  # vidman reads the LeRobot checkpoint (a vidman run directory too)
         run = json.loads((saved / "run.json").read_text())
         assert run["stage"] == "stage2" and run["data"] == [str(data.resolve())] and run["lerobot_type"] == "vidman"
+        assert run["init"] == (str((tmp_path / "s1").resolve()) if name == "stage1" else None)
         assert pol.policy_type == "vidman" and pol.metadata["cameras"][0] == "front"
         cfg = json.loads((saved / "config.json").read_text())
         assert cfg["type"] == "vidman" and cfg["history"] == 2 and cfg["instructions"]
         obs = {"images": {c: np.full((32, 32, 3), 100, np.uint8) for c in pol.cameras},
                "state": np.zeros(4, np.float32), "instruction": cfg["instructions"][0]}
         assert np.isfinite(pol.predict_action_chunk(obs)).all()
-    # vidman's own evaluation takes the checkpoint as a run (run.json names the dataset)
-    _run([str(BIN / "vidman"), "eval", "offline", str(saved), "--episodes", "3"], tmp_path)
-    assert json.loads((saved / "offline.json").read_text())
     if name == "stage1":  # the stage-1 backbone was loaded: its weights are what stage 2 started from
         from vidman.models.world_model import load_world_model
 
         world = load_world_model(tmp_path / "s1")[0]
         assert world.cfg.window.cameras == ("front",)
+    # vidman's own evaluation takes the checkpoint as a run (run.json names the dataset)
+    _run([str(BIN / "vidman"), "eval", "offline", str(saved), "--episodes", "3"], tmp_path)
+    assert json.loads((saved / "offline.json").read_text())
 
 
 def test_lerobot_eval_runs_a_vidman_policy_in_lerobots_metaworld(tmp_path):

@@ -5,8 +5,9 @@ time ``t`` (seconds from the episode start) lives at ``from_timestamp[e] + t`` i
 Frame conversion to RGB runs single-threaded: PyAV >= 16 gives swscale an automatic thread pool
 (``to_ndarray(threads=0)``) that survives in a cached context, and a DataLoader worker forked after
 the parent converted a frame deadlocks on it, so ``threads=1`` is passed there. PyAV 15 (what
-lerobot[dataset] installs) has no ``threads`` argument and converts on the calling thread already. Decoding a range seeks to the keyframe at or before its start and decodes forward
-(``iter_decode``), so a short GOP (the writer's default is 10) keeps episode reads cheap.
+lerobot[dataset] installs) has no ``threads`` argument and converts on the calling thread already.
+Decoding a range seeks to the keyframe at or before its start and decodes forward (``iter_decode``),
+so a short GOP (the writer's default is 10) keeps episode reads cheap.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def encode_frames(path: str | Path, frames: np.ndarray, fps: int, codec: str = "
         cc = stream.codec_context  # PyAV 19 deprecates the stream's own width/height/pix_fmt/thread_* setters
         cc.width, cc.height, cc.pix_fmt = w, h, "yuv420p"
         cc.gop_size = gop
-        stream.codec_context.time_base = Fraction(1, fps)
+        cc.time_base = Fraction(1, fps)
         for i, img in enumerate(frames):
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
             frame.pts = i

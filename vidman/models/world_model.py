@@ -203,14 +203,19 @@ def save_world_model(model: VideoWorldModel, path: Path, tokenizer, text_cfg, im
                                                      "text": to_dict(text_cfg), "image_size": image_size}, indent=2))
 
 
+def world_model_meta(run_or_model_dir: str | Path) -> tuple[Path, dict]:
+    """(the model directory, its config.json) of a stage-1 run or model directory, format checked."""
+    path = Path(run_or_model_dir)
+    path = path / "model" if (path / "model" / "config.json").exists() else path
+    return path, read_model_config(path, WORLD_FORMAT, "vidman stage-1 model (did `vidman pretrain` finish?)")
+
+
 def load_world_model(run_or_model_dir: str | Path):
     """(VideoWorldModel with EMA weights, FrameTokenizer, TextConfig, image_size) from a stage-1 run."""
     from vidman.models.text import TextConfig
     from vidman.models.vae import FrameTokenizer
 
-    path = Path(run_or_model_dir)
-    path = path / "model" if (path / "model" / "config.json").exists() else path
-    meta = read_model_config(path, WORLD_FORMAT, "vidman stage-1 model (did `vidman pretrain` finish?)")
+    path, meta = world_model_meta(run_or_model_dir)
     model = VideoWorldModel(from_dict(WorldModelConfig, meta["world"]))
     model.load_state_dict(load_safetensors(path / "model.safetensors"))
     return model.eval(), FrameTokenizer.from_pretrained(path / "vae"), from_dict(TextConfig, meta["text"]), meta["image_size"]

@@ -40,11 +40,16 @@ def code_version() -> str:
         return "unknown"
 
 
+def run_record(stage: str, config: dict, data, init=None, **extra) -> dict:
+    """The content of RUN_DIR/run.json (docs/DESIGN.md, "Run directory layout")."""
+    return {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
+            "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
+            "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra}
+
+
 def write_run_json(out: Path, stage: str, config: dict, data, init=None, **extra) -> None:
     """RUN_DIR/run.json; refused (naming each differing field) over a run made with other settings."""
-    record = {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
-              "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
-              "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra}
+    record = run_record(stage, config, data, init, **extra)
     refuse_other_settings(out, record)  # every process refuses alike; only the main one writes
     if is_main_process():
         out.mkdir(parents=True, exist_ok=True)
