@@ -4,7 +4,9 @@
 #   bash experiments/lerobot_baselines/run.sh Q OUT POLICY SEED STEPS [EPISODES]
 # Q: a `vidman quickstart --budget quick` output (its data/target collection); OUT: any directory;
 # POLICY: act | diffusion; STEPS: optimizer steps at batch 8; EPISODES: held-out configurations per
-# task (default 10). Resumable: a finished training or evaluation is not redone.
+# task (default 10). Resumable: a finished training or evaluation is not redone, and an interrupted
+# training resumes from its last checkpoint (SAVE_FREQ, default STEPS, sets how often one is written;
+# a longer STEPS than a finished run's continues it). EVAL=0 trains without evaluating.
 # LeRobot's environment: LEROBOT_VENV (default: this clone's .venv-lerobot, `bash scripts/setup_env.sh lerobot`).
 # The only changes to LeRobot's defaults are what this offline machine forces: no pretrained ResNet
 # weights (--policy.pretrained_backbone_weights=null), and so GroupNorm for diffusion
@@ -40,14 +42,36 @@ print(json.dumps(keep).replace(" ", ""))
 PY
 )
 if [ ! -f "$CKPT/model.safetensors" ]; then
-  rm -rf "$RUN/train"
+  LAST="$RUN/train/checkpoints/last/pretrained_model/train_config.json"
+  common=(--steps="$STEPS" --save_freq="${SAVE_FREQ:-$STEPS}" --log_freq=50 --trackio.enable=false)
   start=$(date +%s)
-  "$LV/bin/lerobot-train" --policy.type="$POLICY" "${extra[@]}" --policy.device=cpu --policy.push_to_hub=false \
-    --dataset.repo_id=local/quickstart_target --dataset.root="$Q/data/target" --dataset.episodes="$TRAIN_EPS" --seed="$SEED" \
-    --steps="$STEPS" --batch_size=8 --num_workers=0 --save_freq="$STEPS" --log_freq=50 \
-    --output_dir="$RUN/train" --trackio.enable=false > "$RUN/train.log" 2>&1
-  echo "{\"policy\": \"$POLICY\", \"seed\": $SEED, \"steps\": $STEPS, \"batch_size\": 8, \"train_seconds\": $(( $(date +%s) - start ))}" > "$RUN/train.json"
+  if [ -f "$LAST" ]; then  # continue the run from its last checkpoint
+    "$LV/bin/lerobot-train" --resume=true --config_path="$LAST" "${common[@]}" >> "$RUN/train.log" 2>&1
+  else
+    rm -rf "$RUN/train"
+    "$LV/bin/lerobot-train" --policy.type="$POLICY" "${extra[@]}" --policy.device=cpu --policy.push_to_hub=false \
+      --dataset.repo_id=local/quickstart_target --dataset.root="$Q/data/target" --dataset.episodes="$TRAIN_EPS" --seed="$SEED" \
+      --batch_size=8 --num_workers=0 --output_dir="$RUN/train" "${common[@]}" > "$RUN/train.log" 2>&1
+  fi
+  echo "$(( $(date +%s) - start ))" >> "$RUN/train_segments.txt"  # seconds of each training segment
+  "$PY" - "$RUN" "$POLICY" "$SEED" "$STEPS" <<'PY'
+import json, re, sys
+from pathlib import Path
+run, policy, seed, steps = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+losses = {}  # step: [step, loss, l1_loss or null] from lerobot-train's log lines, one every 50 steps
+for line in (run / "train.log").read_text().splitlines():
+    head, _, tail = line.partition(" step:")
+    if tail and (loss := re.search(r" loss:([0-9.]+)", tail)):
+        step = int(re.findall(r"(\d+)/\d+ \[", head)[-1])  # the progress bar's count (the log rounds to "1K")
+        l1 = re.search(r" l1_loss:([0-9.]+)", tail)
+        losses[step] = [step, float(loss[1]), float(l1[1]) if l1 else None]  # a resumed segment's repeats win
+losses = sorted(losses.values())
+seconds = sum(int(x) for x in (run / "train_segments.txt").read_text().split())
+json.dump({"policy": policy, "seed": seed, "steps": steps, "batch_size": 8, "train_seconds": seconds,
+           "loss": losses}, open(run / "train.json", "w"))
+PY
 fi
+[ "${EVAL:-1}" = 1 ] || exit 0  # EVAL=0: train only
 if [ "$POLICY" = diffusion ]; then  # evaluation-time denoising steps (see above)
   "$PY" - "$CKPT/config.json" "${DIFFUSION_INFER_STEPS:-10}" <<'PY'
 import json, sys
