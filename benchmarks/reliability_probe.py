@@ -105,7 +105,7 @@ def _same(a: dict, b: dict) -> bool:
 def training_faults(sig: int, n: int, root: Path, ref: dict, ref_ema: dict, seconds: float, rng) -> dict:
     from safetensors.torch import load_file
 
-    from vidman.training.trainer import checkpoints, latest_checkpoint, load_checkpoint
+    from vidman.runs import checkpoints, latest_checkpoint, load_checkpoint
 
     out = {"trials": n, "during_training": 0, "unloadable_checkpoints": 0, "bit_identical": 0, "steps_lost": []}
     for i in range(n):
@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     from safetensors.torch import load_file
 
-    from vidman.training.trainer import latest_checkpoint
+    from vidman.runs import latest_checkpoint
 
     torch.set_num_threads(1)
     root = Path(a.out)

@@ -76,7 +76,7 @@ class _Recorder:
         monkeypatch.setattr(bc, "split_episodes", lambda enc, every: (np.arange(2), np.arange(2, 3)))
         monkeypatch.setattr(bc, "action_stats", lambda *a, **k: {})
         monkeypatch.setattr(bc, "Normalizer", lambda *a, **k: None)
-        monkeypatch.setattr(bc, "BCSource", lambda *a, **k: types.SimpleNamespace(text=torch.zeros(1, 32)))
+        monkeypatch.setattr(bc, "PixelSource", lambda *a, **k: types.SimpleNamespace(text=torch.zeros(1, 32)))
         monkeypatch.setattr(bc, "train", self._probe)
         monkeypatch.setattr(bc, "train_bc", self._stop_at_run_json(bc.train_bc))
         self._encoded = None

@@ -387,7 +387,8 @@ def _cmd_predict_video(a) -> None:
 
 
 def _cmd_eval_metaworld(a) -> None:
-    from vidman.evaluation.runs import checkpoint_run, eval_metaworld
+    from vidman.evaluation.runs import eval_metaworld
+    from vidman.runs import checkpoint_run
 
     if a.checkpoint is not None:
         a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
@@ -397,7 +398,8 @@ def _cmd_eval_metaworld(a) -> None:
 
 
 def _cmd_eval_offline(a) -> None:
-    from vidman.evaluation.runs import checkpoint_run, eval_offline
+    from vidman.evaluation.runs import eval_offline
+    from vidman.runs import checkpoint_run
 
     if a.data is not None:
         _resolve_data(a)

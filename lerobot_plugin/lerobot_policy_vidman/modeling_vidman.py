@@ -236,7 +236,8 @@ class VidManPolicy(_VidmanPolicy):
         from vidman.training.configs import Stage2Config
         from vidman.training.presets import run_preset
         from vidman.config import to_dict
-        from vidman.training.stages import NORMALIZATION, run_record, stage2_parts, stage2_policy_config
+        from vidman.runs import run_record
+        from vidman.training.stages import NORMALIZATION, stage2_parts, stage2_policy_config
 
         if not (config.world_model or config.vae):
             raise ValueError("--policy.type=vidman needs --policy.world_model=STAGE1_RUN (a `vidman pretrain` run), "

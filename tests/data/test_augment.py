@@ -9,6 +9,7 @@ from vidman.data.frames import resize_frames, shift_frames, shift_offsets
 from vidman.data.latents import EncodedData, cache_root, encode_datasets
 from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import Normalizer
+from vidman.data.pixels import PixelSource, pixel_window
 from vidman.data.windows import WindowSource
 from vidman.errors import InvalidInput
 from vidman.models.vae import FrameTokenizer, VAEConfig
@@ -122,10 +123,10 @@ def test_bc_takes_the_same_shifts_on_its_pixels():
     data = EncodedData(latents={"corner": pix, "gripperPOV": 255 - pix}, state=torch.zeros(n, 2),
                        action=torch.randn(n, 3), task=torch.as_tensor(ep), episode=ep, ep_from=lo, ep_to=hi,
                        tasks=["a", "b"], text=torch.zeros(2, 1, 4), text_mask=torch.ones(2, 1, dtype=torch.bool), fps=10.0)
-    w = bcmod.bc_window(WindowConfig(history=2, interval=3, chunk=4, wrist_cameras=("gripperPOV",)))
+    w = pixel_window(WindowConfig(history=2, interval=3, chunk=4, wrist_cameras=("gripperPOV",)))
     norm = Normalizer(action_stats(data, np.arange(n)), bcmod.NORMALIZATION)
     shifts = shift_offsets(2, 3)
-    src, plain = bcmod.BCSource(data, w, norm, shifts=shifts), bcmod.BCSource(data, w, norm)
+    src, plain = PixelSource(data, w, norm, shifts=shifts), PixelSource(data, w, norm)
     assert len(src) == 3 * n
     pos = np.array([3, 3 + n, 3 + 2 * n, 10 + 2 * n])
     b, ref = src.batch(pos), plain.batch(pos % n)

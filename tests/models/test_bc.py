@@ -47,7 +47,7 @@ def test_shapes_and_predict():
     cfg = tiny_cfg()
     net = BCPolicyNet(cfg).eval()
     batch = make_batch(cfg)
-    loss, metrics = net.loss(batch)
+    loss, metrics = net(batch)
     assert loss.ndim == 0 and loss.requires_grad
     assert metrics["valid_steps"] == B * cfg.chunk
     obs = {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
@@ -76,7 +76,7 @@ def test_bad_input_names_the_key():
     with pytest.raises(ValueError, match=r"batch\['text'\] must be \(B, 12\)"):
         net(dict(batch, text=batch["text"][:, :5]))
     with pytest.raises(ValueError, match="action_is_pad"):
-        net.loss({k: v for k, v in batch.items() if k != "action_is_pad"})
+        net({k: v for k, v in batch.items() if k != "action_is_pad"})
 
 
 def test_overfits_one_batch():
@@ -87,7 +87,7 @@ def test_overfits_one_batch():
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.0)
     losses = []
     for _ in range(150):
-        loss, _ = net.loss(batch)
+        loss, _ = net(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -107,17 +107,17 @@ def test_padded_steps_are_excluded_from_loss():
     pad[0, 3:] = True
     pad[2, 1:] = True
     batch["action_is_pad"] = pad
-    loss1, m1 = net.loss(batch)
+    loss1, m1 = net(batch)
     changed = batch["action"].clone()
     changed[pad] = float("nan")  # padding content must not matter at all, not even NaN
-    loss2, _ = net.loss(dict(batch, action=changed))
+    loss2, _ = net(dict(batch, action=changed))
     torch.testing.assert_close(loss1, loss2)
     loss2.backward()
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
     assert m1["valid_steps"] == int((~pad).sum())
     changed = batch["action"].clone()
     changed[1, 0] += 1.0
-    assert not torch.allclose(net.loss(dict(batch, action=changed))[0], loss1)
+    assert not torch.allclose(net(dict(batch, action=changed))[0], loss1)
 
 
 def test_small_preset_builds_at_64px():

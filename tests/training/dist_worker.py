@@ -101,9 +101,44 @@ def stages(data: str, vae: str, out: str, report: str, grad_accum: str = "1", fs
     Path(report, f"{Path(out).name}-rank{rank}.json").write_text(json.dumps({"digest": digests, "writes": writes}))
 
 
+def bc(data: str, out: str, report: str, budget: str) -> None:
+    """The image BC baseline under torchrun; ``budget``: "steps:N" or "seconds:S" (a probe's timing on
+    rank 0 sets every rank's step count)."""
+    import dataclasses
+
+    import vidman.training.bc as bc_mod
+    from vidman.training.configs import BCTrainConfig
+
+    rank = int(os.environ["RANK"])
+    writes = audit_writes([Path(out)])
+    steps = []
+    real_train = bc_mod.train
+
+    def train_and_count(model, source, cfg, run_dir, **kw):
+        result = real_train(model, source, dataclasses.replace(cfg, log_every=1), run_dir, **kw)
+        steps.append(cfg.steps)
+        return result
+
+    bc_mod.train = train_and_count
+    kind, value = budget.split(":")
+    cfg = BCTrainConfig.resolve(model="tiny", batch_size=4, val_every=0, seed=1,
+                                **({"steps": int(value)} if kind == "steps" else {"seconds": float(value)}))
+    net = {}
+    real_policy = bc_mod.BCPolicy
+
+    def policy_and_digest(model, *a, **kw):  # the exported network each process holds
+        net["digest"] = digest(model)
+        return real_policy(model, *a, **kw)
+
+    bc_mod.BCPolicy = policy_and_digest
+    bc_mod.train_bc([data], Path(out), cfg, progress=False)
+    Path(report, f"{Path(out).name}-rank{rank}.json").write_text(json.dumps({"digest": net["digest"], "steps": steps,
+                                                                             "writes": writes}))
+
+
 if __name__ == "__main__":
     torch.set_num_threads(1)
-    {"toy": toy, "stages": stages}[sys.argv[1]](*sys.argv[2:])
+    {"toy": toy, "stages": stages, "bc": bc}[sys.argv[1]](*sys.argv[2:])
     # an orderly shutdown, not the process group left to interpreter exit: 2 of ~60 FSDP launches on
     # the loaded 2-core machine aborted with "terminate called without an active exception" (cause not found)
     if torch.distributed.is_initialized():

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import vidman.training.bc as bcmod
+from vidman.data.pixels import PixelSource, pixel_window
 from vidman.config import WindowConfig
 from vidman.data.latents import EncodedData
 from vidman.data.normalize import Normalizer, action_stats
@@ -33,9 +34,9 @@ def _pixel_data(lengths=(7, 5), size=16, cams=("corner", "gripperPOV")) -> Encod
 
 
 def _source(data, history=2, interval=3, chunk=4):
-    w = bcmod.bc_window(WindowConfig(history=history, interval=interval, chunk=chunk, wrist_cameras=("gripperPOV",)))
+    w = pixel_window(WindowConfig(history=history, interval=interval, chunk=chunk, wrist_cameras=("gripperPOV",)))
     norm = Normalizer(action_stats(data, np.arange(len(data))), bcmod.NORMALIZATION)
-    return bcmod.BCSource(data, w, norm), w, norm
+    return PixelSource(data, w, norm), w, norm
 
 
 def test_bc_source_gathers_history_frames_and_pads_chunks():
@@ -58,12 +59,12 @@ def test_bc_trains_with_shared_trainer_and_policy_round_trips(tmp_path):
     cfg = bcmod.dataclasses.replace(BC_PRESETS["tiny"], image_size=16, cameras=2, history=2, state_dim=4, text_dim=8,
                                     action_dim=4, chunk=4, channels=(4, 8))
     torch.manual_seed(0)
-    obj = bcmod.BCObjective(BCPolicyNet(cfg))
+    obj = BCPolicyNet(cfg)
     first = obj(src.batch(np.arange(len(src))))[0].item()
     res = train(obj, src, TrainConfig(steps=60, batch_size=12, lr=3e-3, ema_decay=0, progress=False, log_every=20), tmp_path / "run")
     assert res["loss"] < first / 3
     text = {t: src.text[i] for i, t in enumerate(data.tasks)}
-    pol = BCPolicy(obj.net, norm, text, w, seed=0, fps=20.0)
+    pol = BCPolicy(obj, norm, text, w, seed=0, fps=20.0)
     pol.save_pretrained(tmp_path / "model")
     back = load_policy(str(tmp_path / "model"))
     assert isinstance(back, BCPolicy)
@@ -130,7 +131,7 @@ def test_train_bc_flags_resolve_to_vidmans_window_with_what_is_given():
     cfg = parse("--seconds", "60", "--cameras", "top", "--wrist-cameras", "", "--history", "3", "--model", "tiny")
     assert (cfg.window.cameras, cfg.window.wrist_cameras, cfg.window.history, cfg.model, cfg.steps, cfg.seconds) == (
         ("top",), (), 3, "tiny", None, 60.0)
-    assert bcmod.bc_window(cfg.window).cameras == ("top",)
+    assert pixel_window(cfg.window).cameras == ("top",)
 
 
 def test_train_bc_takes_a_config_file_and_needs_one_budget(tmp_path):

@@ -14,7 +14,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from vidman.training.trainer import TrainConfig, latest_checkpoint, lr_at, shard_of, step_indices, train
+from vidman.runs import latest_checkpoint
+from vidman.training.trainer import TrainConfig, lr_at, shard_of, step_indices, train
 
 from tests.helpers.toy import N, RecordingSource, Toy, toy_config
 
@@ -126,6 +127,24 @@ def test_stage1_and_stage2_train_in_two_gloo_processes(stage_runs):
         assert (run / "model" / "config.json").exists() and (run / "run.json").exists()
         assert [r["step"] for r in rows(run)] == [1, 2]
         assert any(f"{stage}/model" in w for w in r0["writes"]) and any(f"{stage}/run.json" in w for w in r0["writes"])
+
+
+@pytest.mark.slow
+def test_bc_trains_in_two_gloo_processes_by_steps_and_by_seconds(stage_runs):
+    """The image BC baseline under torchrun: the same weights on both ranks, every file written by rank 0
+    alone, and with a wall-clock budget both ranks take rank 0's step count (budget.json)."""
+    root, _, tmp, rep = stage_runs
+    for name, budget in (("bc_steps", "steps:3"), ("bc_seconds", "seconds:2")):
+        torchrun("bc", root, tmp / name, rep, budget)
+        r0, r1 = reports(rep, name)
+        assert r0["digest"] == r1["digest"] and r0["steps"] == r1["steps"], (r0["steps"], r1["steps"])
+        assert r1["writes"] == [] and any(f"{name}/model" in w for w in r0["writes"])
+        run = tmp / name
+        assert (run / "model" / "config.json").exists() and (run / "run.json").exists()
+        if budget.startswith("seconds"):
+            assert r0["steps"][-1] == json.loads((run / "budget.json").read_text())["steps"]
+        else:
+            assert r0["steps"] == [3] and [r["step"] for r in rows(run)] == [1, 2, 3]
 
 
 def same_format(a: Path, b: Path) -> None:

@@ -10,7 +10,8 @@ import torch
 from tests.helpers.tiny import tiny_world
 from tests.helpers.toy import RecordingSource, Toy
 from vidman.models.world_model import VideoWorldModel
-from vidman.training.trainer import EMA, TrainConfig, latest_checkpoint, train
+from vidman.runs import latest_checkpoint
+from vidman.training.trainer import EMA, TrainConfig, train
 
 
 def _world_batch(cfg, b=2, seed=0):
@@ -30,7 +31,7 @@ def test_bf16_autocast_keeps_fp32_master_weights_optimizer_and_ema(tmp_path):
     assert seen and set(seen) == {torch.bfloat16}
     assert all(p.dtype == torch.float32 for p in model.parameters())
     ckpt = latest_checkpoint(tmp_path)
-    from vidman.training.trainer import load_checkpoint
+    from vidman.runs import load_checkpoint
 
     loaded = load_checkpoint(ckpt)
     assert all(v.dtype == torch.float32 for v in loaded["model"].values())

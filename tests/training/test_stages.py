@@ -186,7 +186,7 @@ def test_a_run_directory_refuses_other_settings(data, tmp_path):
 
 def test_a_kept_checkpoint_evaluates_as_a_run(data, tmp_path):
     """Learning curves: `--checkpoint STEP` gives a run directory whose policy has that step's EMA weights."""
-    from vidman.evaluation.runs import checkpoint_run
+    from vidman.runs import checkpoint_run
 
     root, vae = data
     s2 = finetune([str(root)], tmp_path / "s2", Stage2Config.resolve(steps=4, batch_size=4, ckpt_every=2, keep_checkpoints=10),

@@ -3,7 +3,8 @@ import json
 import pytest
 import torch
 
-from vidman.training.trainer import TrainConfig, latest_checkpoint, lr_at, train
+from vidman.runs import latest_checkpoint
+from vidman.training.trainer import TrainConfig, lr_at, train
 
 from tests.helpers.toy import RecordingSource as ToySource, Toy
 
@@ -179,7 +180,8 @@ def test_sigint_at_random_moments_resumes_bit_identically(tmp_path):
 
 
 def test_resuming_with_other_settings_is_refused_naming_each_field(tmp_path):
-    from vidman.training.trainer import refuse_other_settings, schedule_conflicts
+    from vidman.runs import refuse_other_settings
+    from vidman.training.trainer import schedule_conflicts, train_conflicts
 
     train(Toy(), ToySource(), _cfg(10), tmp_path)
     with pytest.raises(ValueError, match=r"train.lr=0.01 there, 0.02 now; train.seed=0 there, 1 now"):
@@ -198,7 +200,7 @@ def test_resuming_with_other_settings_is_refused_naming_each_field(tmp_path):
     rec = {"stage": "stage1", "config": {"preset": "tiny", "train": json.loads(json.dumps(_cfg(12).__dict__))},
            "data": ["/d/a"], "created": "today"}
     (tmp_path / "run.json").write_text(json.dumps(rec))
-    refuse_other_settings(tmp_path, {**rec, "created": "tomorrow"})
+    refuse_other_settings(tmp_path, {**rec, "created": "tomorrow"}, train_conflicts=train_conflicts)
     other = {**rec, "config": {**rec["config"], "preset": "small"}, "data": ["/d/b"]}
     with pytest.raises(ValueError, match=r"config.preset='tiny' there, 'small' now; data=\['/d/a'\] there, \['/d/b'\] now"):
-        refuse_other_settings(tmp_path, other)
+        refuse_other_settings(tmp_path, other, train_conflicts=train_conflicts)

@@ -4,8 +4,8 @@ Each function reads RUN_DIR (run.json, model/), writes its results beside them (
 eval/eval.json, video_pred/) and returns them. ``eval_offline`` and ``eval_metaworld`` take either
 policy type (``vidman.models.load_policy`` picks the class the model directory records); the only
 per-type step is how the held-out windows are read (``HELD_OUT_WINDOWS``: VAE latents for VidMan,
-pixels for BC). ``predict_video`` scores a stage-1 world model. ``checkpoint_run`` makes a kept
-checkpoint a run directory of its own (RUN/curve/step-N), so every evaluation here reads it unchanged.
+pixels for BC). ``predict_video`` scores a stage-1 world model. The run directory itself (run.json,
+checkpoints, a kept checkpoint as a run of its own) is ``vidman.runs``'.
 """
 
 from __future__ import annotations
@@ -21,21 +21,14 @@ from vidman.data.latents import encode_datasets
 from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import normalize_by_dataset
 from vidman.data.windows import WindowSource
-from vidman.errors import InvalidInput, MissingInput
+from vidman.errors import InvalidInput
 from vidman.evaluation.closed_loop import evaluate_metaworld
 from vidman.evaluation.offline import (GRIPPER_THRESHOLD_METAWORLD, MSE_NORMALIZATION, minmax_normalizer,
                                        offline_metrics, save_offline)
-from vidman.io import read_json, save_json
+from vidman.io import save_json
 from vidman.models.policy import load_policy, policy_cameras
+from vidman.runs import read_run
 from vidman.sim.collect import read_collection
-
-
-def read_run(run_dir: str | Path) -> dict:
-    """RUN_DIR/run.json; a directory without one is not a run."""
-    path = Path(run_dir) / "run.json"
-    if not path.exists():
-        raise MissingInput(f"{path}: not a vidman run directory (no run.json)")
-    return read_json(path)
 
 
 class _CachedText:
@@ -47,48 +40,6 @@ class _CachedText:
     def encode(self, texts):
         embs = [self.policy.instruction_tokens(t) for t in texts]
         return torch.stack([e for e, _ in embs]).cpu(), torch.stack([m for _, m in embs]).cpu()
-
-
-def checkpoint_run(run_dir: str | Path, step: int) -> Path:
-    """A run directory whose policy is the run's checkpoint at ``step`` (its EMA weights, as the final
-    export uses): RUN/curve/step-XXXXXXX with run.json and model/ (the final export's VAE,
-    normaliser and text cache, the checkpoint's weights). Every evaluation of a run then works on it
-    unchanged; learning curves evaluate one per kept checkpoint."""
-    from safetensors.torch import save_file
-
-    from vidman.io import atomic_dir, load_safetensors
-    from vidman.training.trainer import checkpoints
-
-    run_dir = Path(run_dir)
-    ckpt = run_dir / "checkpoints" / f"step-{int(step):07d}"
-    if not (ckpt / "state.json").exists():
-        kept = [int(c.name.split("-")[1]) for c in checkpoints(run_dir)]
-        raise MissingInput(f"{ckpt}: no such checkpoint; kept steps: {kept or 'none'} "
-                                "(train with --keep-checkpoints N to keep more)")
-    out = run_dir / "curve" / ckpt.name
-    if (out / "model" / "model.safetensors").exists():
-        return out
-    export = load_safetensors(run_dir / "model" / "model.safetensors")
-    weights = load_safetensors(ckpt / "model.safetensors")
-    if (ckpt / "ema.safetensors").exists():
-        weights.update(load_safetensors(ckpt / "ema.safetensors"))
-    # the trainer saw the network itself (VidMan) or a wrapper around it (BC's objective: "net." keys)
-    prefix = next((p for p in ("", "net.") if all(p + k in weights for k in export)), None)
-    if prefix is None:
-        missing = sorted(k for k in export if k not in weights and "net." + k not in weights)[:5]
-        raise InvalidInput(f"{ckpt}: its weights do not match the export in {run_dir / 'model'} (missing {missing})")
-    out.mkdir(parents=True, exist_ok=True)
-    with atomic_dir(out / "model") as tmp:
-        for f in (run_dir / "model").iterdir():
-            if f.name != "model.safetensors":
-                (tmp / f.name).symlink_to(f.resolve())
-        save_file({k: weights[prefix + k].contiguous() for k in export}, tmp / "model.safetensors")
-    info = read_run(run_dir)
-    save_json(out / "run.json", {**info, "checkpoint": int(step), "of_run": str(run_dir.resolve())})
-    for f in ("train_result.json", "metrics.jsonl"):
-        if (run_dir / f).exists() and not (out / f).exists():
-            (out / f).symlink_to((run_dir / f).resolve())
-    return out
 
 
 def _camera_maps(run: dict, roots: list[str]) -> list[dict] | None:
@@ -244,10 +195,10 @@ def _vidman_windows(policy, run: dict, roots: list[str], episodes: np.ndarray):
 
 def _bc_windows(policy, run: dict, roots: list[str], episodes: np.ndarray):
     """A BC policy's windows of ``episodes``: the frames as uint8 pixels at its image size."""
-    from vidman.training.bc import BCSource, load_frame_data
+    from vidman.data.pixels import PixelSource, load_frame_data
 
     encoded = load_frame_data(roots, policy.window.cameras, policy.cfg.image_size, _CachedText(policy))
-    return encoded, BCSource(encoded, policy.window, policy.normalizer, encoded.frames_of(episodes))
+    return encoded, PixelSource(encoded, policy.window, policy.normalizer, encoded.frames_of(episodes))
 
 
 # policy_type -> (policy, run.json, dataset roots, episodes) -> (EncodedData, the source of those episodes' model

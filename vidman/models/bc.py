@@ -29,7 +29,7 @@ from einops import rearrange
 from torch import nn
 
 from vidman.config import WindowConfig, from_dict, to_dict
-from vidman.data.frames import resize_frames
+from vidman.data.pixels import pool_text, to_uint8
 from vidman.data.normalize import Normalizer
 from vidman.errors import InvalidInput
 from vidman.models.init import init_linears_
@@ -71,17 +71,6 @@ class BCConfig:
     def feature_size(self) -> int:
         """Spatial side of the last CNN feature map."""
         return self.image_size // 2 ** len(self.channels)
-
-
-def pool_text(emb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Masked mean over tokens (sentence-transformers' pooling): (B, L, D), (B, L) -> (B, D)."""
-    w = mask.to(emb.dtype)[..., None]  # (B, L, 1)
-    return (emb * w).sum(1) / w.sum(1).clamp_min(1.0)
-
-
-def to_uint8(frames: torch.Tensor, size: int) -> torch.Tensor:
-    """uint8 (N, H, W, 3) -> uint8 (N, 3, size, size): the one resize both training and the policy use."""
-    return (resize_frames(frames, size) * 255).round().to(torch.uint8)
 
 
 BC_PRESETS = {
@@ -137,8 +126,8 @@ class BCPolicyNet(nn.Module):
             if batch[key].ndim != 2 or batch[key].shape[1] != dim:
                 raise ValueError(f"batch[{key!r}] must be (B, {dim}), got {tuple(batch[key].shape)}")
 
-    def forward(self, batch: dict) -> torch.Tensor:
-        """Predicted normalised action chunk (B, h, A)."""
+    def chunk(self, batch: dict) -> torch.Tensor:
+        """Predicted normalised action chunk (B, h, A), with gradients (``predict`` is its inference form)."""
         self._check(batch)
         cams = sorted(batch["frames"])
         x = torch.stack([batch["frames"][c] for c in cams], dim=1)  # (B, K, m, 3, H, W) uint8
@@ -150,9 +139,10 @@ class BCPolicyNet(nn.Module):
         out = self.mlp(z)  # (B, h*A)
         return rearrange(out, "b (h a) -> b h a", h=self.cfg.chunk)  # (B, h, A)
 
-    def loss(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
-        """MSE on normalised actions over the steps inside the episode."""
-        pred = self(batch)  # (B, h, A)
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+        """The training contract of every policy network (``VidManNet.forward`` too): (loss, metrics).
+        MSE on normalised actions over the steps inside the episode."""
+        pred = self.chunk(batch)  # (B, h, A)
         target = batch["action"]
         if target.shape != pred.shape:
             raise ValueError(f"batch['action'] must be {tuple(pred.shape)}, got {tuple(target.shape)}")
@@ -170,7 +160,7 @@ class BCPolicyNet(nn.Module):
     @torch.no_grad()
     def predict(self, batch: dict) -> torch.Tensor:
         """Normalised action chunk (B, h, A) from a batch without actions; call ``eval()`` first."""
-        return self(batch)
+        return self.chunk(batch)
 
 
 class BCPolicy(Policy):

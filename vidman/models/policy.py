@@ -9,7 +9,7 @@ its network and config and implements only the model code: ``observation_batch``
 -> a model batch) and ``sample_chunk`` (a model batch -> a normalised chunk). The names follow
 LeRobot's ``PreTrainedPolicy`` (``select_action``, ``predict_action_chunk``, ``reset``,
 ``from_pretrained``, ``save_pretrained``); LeRobot's ``forward(batch) -> (loss, metrics)`` is the
-training objective the trainer sees (``VidManNet.forward``; ``BCObjective`` over ``BCPolicyNet.loss``).
+training objective the trainer sees (``VidManNet.forward``, ``BCPolicyNet.forward``: (loss, metrics)).
 
 The interface, as docs/DESIGN.md states it::
 

@@ -1,7 +1,7 @@
 """``vidman curves``: learning curves of trained runs, from their kept checkpoints.
 
 Each run's checkpoints (``--keep-checkpoints``) are turned into runs of their own
-(``evaluation.runs.checkpoint_run``) and scored like a final model: Octo's offline metrics on the held-out
+(``vidman.runs.checkpoint_run``) and scored like a final model: Octo's offline metrics on the held-out
 demos and, optionally, closed-loop success on held-out configurations. Runs that share a label
 (``VidMan=A/seed0 VidMan=A/seed1``) are averaged point by point (the i-th scored checkpoint of each). The x axes are optimizer steps and
 training wall-clock; a two-stage run's clock starts with its stage-1 training time, and BC's
@@ -16,13 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from vidman.errors import MissingInput
-from vidman.evaluation.runs import checkpoint_run, eval_metaworld, eval_offline, read_run
+from vidman.evaluation.runs import eval_metaworld, eval_offline
+from vidman.runs import checkpoint_run, read_run
 from vidman.io import read_json, save_json
 from vidman.sim.collect import read_collection
 
 
 def kept_steps(run_dir: str | Path) -> list[int]:
-    from vidman.training.trainer import checkpoints  # complete ones, not the .tmp/.old of a write in progress
+    from vidman.runs import checkpoints  # complete ones, not the .tmp/.old of a write in progress
 
     return [int(c.name.split("-")[1]) for c in checkpoints(run_dir)]
 

@@ -63,7 +63,7 @@ def augment_record(cfg) -> dict:
 def refuse_other_augment(run_dir, cfg) -> None:
     """Refuse a run directory made with other augmentation before any shifted view is encoded
     (``write_run_json`` would refuse it too, but only after that work)."""
-    from vidman.training.trainer import refuse_other_settings
+    from vidman.runs import refuse_other_settings
 
     refuse_other_settings(run_dir, {"config": {"augment": augment_record(cfg).get("augment")}}, only=("config.augment",))
 

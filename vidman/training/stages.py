@@ -7,8 +7,6 @@ preset, run the shared trainer, and export the EMA weights as a self-describing 
 from __future__ import annotations
 
 import dataclasses
-import datetime as _dt
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -19,41 +17,22 @@ from vidman.data.latents import encode_datasets, split_episodes
 from vidman.data.normalize import Normalizer, action_stats, per_dataset_stats
 from vidman.data.windows import WindowSource
 from vidman.errors import InvalidInput
-from vidman.io import load_safetensors, save_json
+from vidman.io import save_json
 from vidman.models.stdit import stdit_config
 from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor, load_world_model, save_world_model
 from vidman.training.configs import Stage1Config, Stage2Config, augment_record, refuse_other_augment
 from vidman.training.presets import run_preset
-from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first,
-                                     refuse_other_settings, train, wait_for_everyone)
+from vidman.runs import final_weights, run_record, write_run
+from vidman.training.trainer import (TrainConfig, is_main_process, main_process_first, train, train_conflicts,
+                                     wait_for_everyone)
 
 NORMALIZATION = {"action": "min_max", "observation.state": "mean_std"}  # head diffuses in [-1, 1]
 
 
-def code_version() -> str:
-    try:
-        root = Path(__file__).resolve().parents[2]
-        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5)
-        return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "") if sha.returncode == 0 else "unknown"
-    except Exception:
-        return "unknown"
-
-
-def run_record(stage: str, config: dict, data, init=None, **extra) -> dict:
-    """The content of RUN_DIR/run.json (docs/DESIGN.md, "Run directory layout")."""
-    return {"stage": stage, "config": config, "data": [str(Path(d).resolve()) for d in data],
-            "init": str(Path(init).resolve()) if init else None, "code_version": code_version(),
-            "created": _dt.datetime.now().isoformat(timespec="seconds"), **extra}
-
-
 def write_run_json(out: Path, stage: str, config: dict, data, init=None, **extra) -> None:
-    """RUN_DIR/run.json; refused (naming each differing field) over a run made with other settings."""
-    record = run_record(stage, config, data, init, **extra)
-    refuse_other_settings(out, record)  # every process refuses alike; only the main one writes
-    if is_main_process():
-        out.mkdir(parents=True, exist_ok=True)
-        save_json(out / "run.json", record)
+    """RUN_DIR/run.json (``vidman.runs.run_record``); refused, naming each differing field, over a run made
+    with other settings (a longer ``--steps`` that keeps the past continues it)."""
+    write_run(out, run_record(stage, config, data, init, **extra), main=is_main_process(), train_conflicts=train_conflicts)
 
 
 def _text_encoder(name: str, path: str | None):
@@ -113,13 +92,10 @@ def world_config_for(window: WindowConfig, preset, latent: tuple[int, int, int],
 
 
 def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
-    ckpt = latest_checkpoint(run_dir)
-    ema = ckpt / "ema.safetensors"
-    if ema.exists():
-        own = dict(model.named_parameters())
-        with torch.no_grad():
-            for k, v in load_safetensors(ema).items():
-                own[k].copy_(v)
+    """The run's final weights (its newest checkpoint's EMA) into ``model``, which is what was trained."""
+    unexpected = model.load_state_dict(final_weights(run_dir), strict=False).unexpected_keys
+    if unexpected:
+        raise ValueError(f"{run_dir}: its checkpoint holds weights this model does not have: {unexpected[:5]}")
 
 
 # -- stage 1 -------------------------------------------------------------------------------------

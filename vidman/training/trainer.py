@@ -30,8 +30,6 @@ import copy
 import json
 import math
 import random
-import re
-import shutil
 import signal
 import sys
 import threading
@@ -42,11 +40,11 @@ from typing import Protocol
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 from torch import nn
 
 from vidman.errors import InvalidInput
-from vidman.io import atomic_dir, atomic_write_text, load_safetensors, read_json
+from vidman.io import atomic_write_text
+from vidman.runs import resume_checkpoint, save_checkpoint
 
 
 @dataclass
@@ -223,58 +221,6 @@ def _state():
     return PartialState(cpu=not torch.cuda.is_available())
 
 
-_CKPT_NAME = re.compile(r"step-\d+")  # step-XXXXXXX; not the .tmp / .old siblings of a write in progress
-
-
-def checkpoints(run_dir: Path) -> list[Path]:
-    """Complete checkpoint directories of a run, oldest first."""
-    root = Path(run_dir) / "checkpoints"
-    found = [c for c in root.glob("step-*") if _CKPT_NAME.fullmatch(c.name)] if root.is_dir() else []
-    return sorted(c for c in found if (c / "state.json").exists())
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    ckpts = checkpoints(run_dir)
-    return ckpts[-1] if ckpts else None
-
-
-# -- pickle-free state: tensors in safetensors, the structure around them in JSON ------------------
-
-def _split(obj, tensors: dict, key: str):
-    """``obj`` as JSON, with each tensor / array moved to ``tensors[key...]`` and left as a reference."""
-    if torch.is_tensor(obj):
-        tensors[key] = obj.detach().cpu().contiguous()
-        return {"__tensor__": key}
-    if isinstance(obj, np.ndarray):
-        tensors[key] = torch.from_numpy(np.ascontiguousarray(obj))
-        return {"__ndarray__": key}
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, dict):  # keys kept with their types (optimizer state is keyed by int)
-        return {"__dict__": [[k, _split(v, tensors, f"{key}/{k}")] for k, v in obj.items()]}
-    if isinstance(obj, (list, tuple)):
-        items = [_split(v, tensors, f"{key}/{i}") for i, v in enumerate(obj)]
-        return {"__tuple__": items} if isinstance(obj, tuple) else items
-    if obj is None or isinstance(obj, (bool, int, float, str)):
-        return obj
-    raise TypeError(f"checkpoint state at {key!r}: cannot store a {type(obj).__name__} without pickling it")
-
-
-def _join(obj, tensors: dict):
-    """Inverse of ``_split``."""
-    if isinstance(obj, list):
-        return [_join(v, tensors) for v in obj]
-    if not isinstance(obj, dict):
-        return obj
-    if "__tensor__" in obj:
-        return tensors[obj["__tensor__"]]
-    if "__ndarray__" in obj:
-        return tensors[obj["__ndarray__"]].numpy()
-    if "__tuple__" in obj:
-        return tuple(_join(v, tensors) for v in obj["__tuple__"])
-    return {k: _join(v, tensors) for k, v in obj["__dict__"]}
-
-
 def _rng_states() -> dict:
     return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
@@ -290,23 +236,9 @@ def _set_rng_states(rng: dict) -> None:
 
 def _save_checkpoint(run_dir: Path, step: int, state: dict, scheduler, cfg: TrainConfig, extra: dict) -> Path:
     """Write ``state`` ({"model", "ema" (or None), "optimizer"}: whole-tensor state dicts, ``_full_state``)."""
-    root = Path(run_dir) / "checkpoints"
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / f"step-{step:07d}"
-    with atomic_dir(final) as tmp:  # written as step-XXXXXXX.tmp, renamed when complete
-        save_file({k: v.detach().contiguous().cpu() for k, v in state["model"].items()}, tmp / "model.safetensors")
-        if state["ema"] is not None:
-            save_file({k: v.contiguous().cpu() for k, v in state["ema"].items()}, tmp / "ema.safetensors")
-        tensors: dict[str, torch.Tensor] = {}
-        structure = _split({"optimizer": state["optimizer"], "scheduler": scheduler.state_dict(),
-                            "rng": _rng_states()}, tensors, "state")
-        save_file(tensors, tmp / "optimizer.safetensors")
-        (tmp / "optimizer.json").write_text(json.dumps(structure))
-        (tmp / "state.json").write_text(json.dumps({"step": step, "config": _jsonable(cfg.__dict__), **extra}, indent=2))
-    for old in checkpoints(run_dir)[: -cfg.keep_checkpoints]:
-        if old != final:
-            shutil.rmtree(old, ignore_errors=True)
-    return final
+    trainer_state = {"optimizer": state["optimizer"], "scheduler": scheduler.state_dict(), "rng": _rng_states()}
+    return save_checkpoint(run_dir, step, state["model"], state["ema"], trainer_state,
+                           {"config": _jsonable(cfg.__dict__), **extra}, cfg.keep_checkpoints)
 
 
 # -- FSDP: sharded training, checkpoints in the 1-process format -------------------------------------
@@ -402,52 +334,6 @@ def _unshard_into(plain: nn.Module, sharded: nn.Module) -> None:
     plain.load_state_dict(get_model_state_dict(sharded, options=StateDictOptions(full_state_dict=True)))
 
 
-def load_checkpoint(ckpt: Path) -> dict:
-    """Everything a checkpoint holds, read without unpickling anything.
-
-    Returns {"state" (state.json), "model", "ema" (or None), "optimizer", "scheduler", "rng"};
-    raises ValueError naming the file at fault."""
-    ckpt = Path(ckpt)
-    state = read_json(ckpt / "state.json")
-    if not isinstance(state.get("step"), int):
-        raise InvalidInput(f"{ckpt / 'state.json'}: no integer 'step'")
-    if not (ckpt / "optimizer.safetensors").exists():
-        why = (" (it has an optimizer.pt pickle from an older vidman, which is never loaded: unpickling a file can "
-               "run code)") if (ckpt / "optimizer.pt").exists() else ""
-        raise InvalidInput(f"{ckpt}: no optimizer.safetensors{why}")
-    structure = read_json(ckpt / "optimizer.json")
-    try:
-        trainer_state = _join(structure, load_safetensors(ckpt / "optimizer.safetensors"))
-        trainer_state["optimizer"], trainer_state["scheduler"], trainer_state["rng"]
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise InvalidInput(f"{ckpt / 'optimizer.json'} does not match {ckpt / 'optimizer.safetensors'} "
-                         f"({type(e).__name__}: {e})") from None
-    ema = load_safetensors(ckpt / "ema.safetensors") if (ckpt / "ema.safetensors").exists() else None
-    return {"state": state, "model": load_safetensors(ckpt / "model.safetensors"), "ema": ema, **trainer_state}
-
-
-def resume_checkpoint(run_dir: Path) -> tuple[Path | None, dict | None]:
-    """The newest checkpoint of ``run_dir`` that loads, and its contents; (None, None) if it has none.
-
-    Checkpoints that do not load are reported on stderr and skipped; if there are some and none loads,
-    ValueError lists why (starting over silently would discard the run)."""
-    failures = []
-    for ckpt in reversed(checkpoints(run_dir)):
-        try:
-            loaded = load_checkpoint(ckpt)
-        except (ValueError, OSError) as e:
-            failures.append(str(e))
-            print(f"warning: checkpoint {ckpt} does not load: {e}", file=sys.stderr)
-            continue
-        if failures:
-            print(f"resuming from {ckpt}, the newest checkpoint that loads", file=sys.stderr)
-        return ckpt, loaded
-    if failures:
-        raise InvalidInput(f"no checkpoint under {Path(run_dir) / 'checkpoints'} loads: " + "; ".join(failures)
-                         + ". Delete them to start this run over, or use a new --out directory")
-    return None, None
-
-
 # TrainConfig fields that do not change what is trained (steps is checked apart: it may grow; fsdp
 # changes only where the state lives, and a resume across it warns, as across a process count)
 _BOOKKEEPING = ("steps", "log_every", "ckpt_every", "keep_checkpoints", "wandb", "progress", "fsdp")
@@ -481,35 +367,14 @@ def schedule_conflicts(before: dict, cfg: TrainConfig, taken: int) -> list[str]:
     return []
 
 
-def refuse_other_settings(run_dir: Path, record: dict, ignore: tuple[str, ...] = ("created", "code_version"),
-                          only: tuple[str, ...] | None = None) -> None:
-    """Refuse to write ``record`` as RUN_DIR/run.json over one made with other settings.
-
-    Raises ValueError naming each differing field (dotted keys). ``record["config"]["train"]`` is
-    compared with ``schedule_conflicts``, so a longer ``--steps`` that keeps the past is allowed.
-    ``only``: compare just the fields under these dotted keys (an early check of part of a record)."""
-    path = Path(run_dir) / "run.json"
-    if not path.exists():
-        return
-    before, now = read_json(path), _jsonable(record)
-    lines = [ln for ln in _differing(before, now, "") if not ln.startswith(tuple(ignore) + ("config.train",))
-             and (only is None or ln.startswith(only))]
-    train_before = (before.get("config") or {}).get("train")
-    train_now = (now.get("config") or {}).get("train")
-    if isinstance(train_before, dict) and isinstance(train_now, dict):
-        ckpt = latest_checkpoint(run_dir)
-        taken = read_json(ckpt / "state.json").get("step", 0) if ckpt else 0
-        lines += schedule_conflicts(train_before, TrainConfig(**train_now), taken)
-    if lines:
-        raise InvalidInput(f"{run_dir} holds a run with other settings ({path}): " + "; ".join(lines)
-                         + "; use a new --out directory (or delete that one)")
-
-
-def _differing(before, now, key: str) -> list[str]:
-    if isinstance(before, dict) and isinstance(now, dict):
-        return [ln for k in sorted(set(before) | set(now), key=str)
-                for ln in _differing(before.get(k), now.get(k), f"{key}.{k}" if key else str(k))]
-    return [] if before == now else [f"{key}={before!r} there, {now!r} now"]
+def train_conflicts(before: dict, now: dict, taken: int) -> list[str]:
+    """``schedule_conflicts`` of two run.json ``config.train`` records: the rule by which
+    ``vidman.runs.refuse_other_settings`` lets a run continue."""
+    try:
+        cfg = TrainConfig(**now)
+    except (TypeError, ValueError) as e:
+        return [f"train: the new settings are not a TrainConfig ({e})"]
+    return schedule_conflicts(before, cfg, taken)
 
 
 def _jsonable(d: dict) -> dict:
