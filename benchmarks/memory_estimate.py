@@ -93,7 +93,7 @@ def fsdp_static_bytes(model: torch.nn.Module, static: float, processes: int) -> 
     fp32 weights and gradients (8 B per parameter) of what is gathered whole at once: the root unit
     (embedders, final layer, action head: FSDP keeps the root gathered through the step) and two
     block/adapter units (the one running and the one prefetched)."""
-    from vidman.training.trainer import fsdp_units
+    from vidman.training.fsdp import fsdp_units
 
     units = [sum(q.numel() for q in u.parameters()) for u in fsdp_units(model)]
     root = sum(q.numel() for q in model.parameters()) - sum(units)

@@ -95,7 +95,7 @@ def refuse_other_settings(run_dir: str | Path, record: dict, ignore: tuple[str, 
     path = Path(run_dir) / RUN_FILE
     if not path.exists():
         return
-    before, now = read_json(path), _jsonable(record)
+    before, now = read_json(path), jsonable(record)
     lines = [ln for ln in _differing(before, now, "") if not ln.startswith(tuple(ignore) + ("config.train",))
              and (only is None or ln.startswith(only))]
     train_before = (before.get("config") or {}).get("train")
@@ -119,7 +119,8 @@ def _differing(before, now, key: str) -> list[str]:
     return [] if before == now else [f"{key}={before!r} there, {now!r} now"]
 
 
-def _jsonable(d):
+def jsonable(d):
+    """``d`` as plain JSON values (tuples as lists, other objects as their str), as run.json stores it."""
     return json.loads(json.dumps(d, default=str))
 
 
@@ -169,7 +170,7 @@ def save_checkpoint(run_dir: str | Path, step: int, model: dict, ema: dict | Non
         structure = _split(trainer_state, tensors, "state")
         save_file(tensors, tmp / "optimizer.safetensors")
         (tmp / "optimizer.json").write_text(json.dumps(structure))
-        (tmp / "state.json").write_text(json.dumps({"step": step, **_jsonable(state)}, indent=2))
+        (tmp / "state.json").write_text(json.dumps({"step": step, **jsonable(state)}, indent=2))
     for old in checkpoints(run_dir)[:-keep]:
         if old != final:
             shutil.rmtree(old, ignore_errors=True)

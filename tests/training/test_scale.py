@@ -11,7 +11,8 @@ from tests.helpers.tiny import tiny_world
 from tests.helpers.toy import RecordingSource, Toy
 from vidman.models.world_model import VideoWorldModel
 from vidman.runs import latest_checkpoint
-from vidman.training.trainer import EMA, TrainConfig, train
+from vidman.training.ema import EMA
+from vidman.training.trainer import TrainConfig, train
 
 
 def _world_batch(cfg, b=2, seed=0):
@@ -112,7 +113,7 @@ def test_fsdp_shards_every_stdit_block_and_adapter_as_a_unit():
     from tests.helpers.tiny import tiny_policy
     from vidman.models.adapter import GatedSelfAttentionAdapter
     from vidman.models.stdit import STDiTBlock
-    from vidman.training.trainer import fsdp_units
+    from vidman.training.fsdp import fsdp_units
 
     net = tiny_policy().net
     units = fsdp_units(net)

@@ -5,12 +5,10 @@ The model is any ``nn.Module`` whose ``forward(batch) -> (loss, metrics)``; the 
 step's sample indices and torch RNG are derived from ``(seed, step, rank)``, so a resumed run draws
 exactly the batches and noise the uninterrupted run would have drawn: resume is bit-identical.
 
-Checkpoints are directories ``checkpoints/step-XXXXXXX`` holding ``model.safetensors``,
-``ema.safetensors``, ``optimizer.safetensors`` + ``optimizer.json`` (optimizer, LR scheduler and RNG
-states: tensors, and the JSON structure around them) and ``state.json``. Nothing is ever unpickled,
-so a checkpoint from someone else cannot run code. Checkpoints are written to a temporary directory
-and renamed, so a kill never leaves a half checkpoint; a checkpoint that does not load (truncated,
-corrupt, or an old pickle) is skipped for the newest one that does, saying so. Ctrl-C (and SIGTERM,
+Checkpoints (``vidman.runs``: ``checkpoints/step-XXXXXXX``, pickle-free, written atomically) hold
+the model, its EMA (``training.ema``), the optimizer, LR scheduler and RNG states; a checkpoint that
+does not load (truncated, corrupt, or an old pickle) is skipped for the newest one that does, saying
+so. Metrics go to metrics.jsonl, TensorBoard and wandb (``training.monitor``). Ctrl-C (and SIGTERM,
 as torchrun and SLURM send it) is deferred to the end of the step in progress, which is
 checkpointed, so an interrupted run resumes bit-identically. Resuming with other training settings
 is refused, except a longer ``steps`` that keeps the learning rate of the steps already taken.
@@ -19,15 +17,13 @@ Multi-GPU / multi-node runs go through ``accelerate launch`` or ``torchrun`` unc
 ``batch_size`` is the global batch, each process trains on its own shard of it (``step_indices``),
 and only the main process logs and saves (docs/DESIGN.md, "Multi-process training").
 ``TrainConfig.fsdp`` shards the weights, gradients, optimizer state and EMA over the processes
-instead of copying them (PyTorch's FSDP2 ``fully_shard``, one unit per STDiT block and adapter);
-checkpoints gather them, so they are the same files a 1-process run writes.
+instead of copying them (``training.fsdp``: PyTorch's FSDP2 ``fully_shard``, one unit per STDiT block
+and adapter); checkpoints gather them, so they are the same files a 1-process run writes.
 """
 
 from __future__ import annotations
 
 import contextlib
-import copy
-import json
 import math
 import random
 import signal
@@ -43,8 +39,10 @@ import torch
 from torch import nn
 
 from vidman.errors import InvalidInput
-from vidman.io import atomic_write_text
-from vidman.runs import resume_checkpoint, save_checkpoint
+from vidman.training.ema import EMA
+from vidman.training.fsdp import full_state, load_optimizer_state, shard_model, unshard_into
+from vidman.training.monitor import MetricsLog, progress_bar
+from vidman.runs import jsonable, resume_checkpoint, save_checkpoint
 
 
 @dataclass
@@ -135,51 +133,6 @@ def _step_seed(seed: int, step: int, shard: int) -> int:
     return int(np.random.default_rng([seed, step, shard, 0, 7]).integers(0, 2**62))
 
 
-class EMA:
-    """Exponential moving average of trainable parameters (float32 shadow copies)."""
-
-    def __init__(self, named_params: dict[str, torch.Tensor], decay: float):
-        self.decay = decay
-        self.shadow = {k: p.detach().float().clone() for k, p in named_params.items()}
-
-    @torch.no_grad()
-    def update(self, named_params: dict[str, torch.Tensor], step: int) -> None:
-        d = min(self.decay, (1 + step) / (10 + step))  # warm-up of the decay, as in DiT/Open-Sora
-        keys = list(named_params)
-        # one fused call instead of one lerp per tensor (the per-tensor loop was ~2% of a tiny step)
-        torch._foreach_lerp_([self.shadow[k] for k in keys], [named_params[k].detach().float() for k in keys], 1 - d)
-
-    def full_state(self, keep: bool = True) -> dict[str, torch.Tensor]:
-        """The shadow as whole CPU tensors ({} unless ``keep``). A sharded (FSDP) shadow is gathered
-        one tensor at a time, a collective: every process must call it."""
-        from torch.distributed.tensor import DTensor
-
-        out = {}
-        for k, v in self.shadow.items():
-            whole = v.full_tensor() if isinstance(v, DTensor) else v
-            if keep:
-                out[k] = whole.cpu()
-        return out
-
-    def load_full_state(self, full: dict[str, torch.Tensor]) -> None:
-        """Inverse of ``full_state``: each whole tensor cut into this process's shard where the shadow is sharded."""
-        from torch.distributed.tensor import DTensor, distribute_tensor
-
-        def like(k: str, v: torch.Tensor) -> torch.Tensor:
-            own = self.shadow.get(k)
-            if isinstance(own, DTensor):  # every process holds the whole tensor: each keeps its shard
-                return distribute_tensor(v.to(own.device, own.dtype), own.device_mesh, own.placements, src_data_rank=None)
-            return v if own is None else v.to(own.device)
-
-        self.shadow = {k: like(k, v) for k, v in full.items()}
-
-    def copy_to(self, model: nn.Module) -> None:
-        own = dict(model.named_parameters())
-        with torch.no_grad():
-            for k, v in self.shadow.items():
-                own[k].copy_(v.to(own[k].dtype))
-
-
 def resolve_mixed_precision(mode: str) -> str:
     """"auto": bf16 autocast on CUDA, and on CPUs whose AMX tiles run bf16 matmuls (~3.5x an fp32
     matmul of a tiny-preset layer on one core: benchmarks/stage2_step.py); fp32 elsewhere, where
@@ -235,103 +188,10 @@ def _set_rng_states(rng: dict) -> None:
 
 
 def _save_checkpoint(run_dir: Path, step: int, state: dict, scheduler, cfg: TrainConfig, extra: dict) -> Path:
-    """Write ``state`` ({"model", "ema" (or None), "optimizer"}: whole-tensor state dicts, ``_full_state``)."""
+    """Write ``state`` ({"model", "ema" (or None), "optimizer"}: whole-tensor state dicts, ``full_state``)."""
     trainer_state = {"optimizer": state["optimizer"], "scheduler": scheduler.state_dict(), "rng": _rng_states()}
     return save_checkpoint(run_dir, step, state["model"], state["ema"], trainer_state,
-                           {"config": _jsonable(cfg.__dict__), **extra}, cfg.keep_checkpoints)
-
-
-# -- FSDP: sharded training, checkpoints in the 1-process format -------------------------------------
-
-def fsdp_units(model: nn.Module) -> list[nn.Module]:
-    """The modules FSDP shards as units of their own (wrap policy): every STDiT block and every
-    stage-2 adapter, each all-gathered just before it runs and freed after; the rest of the model
-    (embedders, final layer, action head) is the root unit."""
-    from vidman.models.adapter import GatedSelfAttentionAdapter
-    from vidman.models.stdit import STDiTBlock
-
-    return [m for m in model.modules() if isinstance(m, (STDiTBlock, GatedSelfAttentionAdapter))]
-
-
-def _shard(model: nn.Module, named: list[tuple[str, nn.Parameter]], device: torch.device):
-    """A copy of ``model`` sharded over the processes with FSDP2 (``fully_shard`` per ``fsdp_units``
-    and the root), and ``named``'s parameters in it. The caller's model stays whole (``_unshard_into``
-    gives it the trained weights): sharding replaces a module's parameters, so an optimizer, EMA or
-    export holding the originals would see stale ones."""
-    from torch.distributed.device_mesh import init_device_mesh
-    from torch.distributed.fsdp import fully_shard
-
-    sharded = copy.deepcopy(model)
-    mesh = init_device_mesh(device.type, (torch.distributed.get_world_size(),))  # gloo on CPUs, NCCL on GPUs
-    for unit in fsdp_units(sharded):
-        fully_shard(unit, mesh=mesh)
-    fully_shard(sharded, mesh=mesh)
-    live = dict(sharded.named_parameters())
-    missing = [n for n, _ in named if n not in live]
-    if missing:
-        raise ValueError(f"train(fsdp): params {missing[:5]} are not names of the model's parameters "
-                         "(pass (name, parameter) pairs from model.named_parameters())")
-    return sharded, [(n, live[n]) for n, _ in named]
-
-
-def _full_state(model: nn.Module, ema: EMA | None, optimizer, fsdp: bool, main: bool) -> dict | None:
-    """{"model", "ema", "optimizer"} state dicts as one process holds them (whole tensors; the
-    optimizer's state keyed by parameter index, ``Optimizer.state_dict``'s format), on the main
-    process; None on the others. Under FSDP the shards are gathered, so every process must call it."""
-    if not fsdp:
-        return {"model": model.state_dict(), "ema": None if ema is None else ema.shadow,
-                "optimizer": optimizer.state_dict()} if main else None
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict, get_optimizer_state_dict
-
-    whole = StateDictOptions(full_state_dict=True, cpu_offload=True)  # gathered onto rank 0's CPU; {} elsewhere
-    out = {"model": get_model_state_dict(model, options=whole),
-           "optimizer": _optimizer_by_index(get_optimizer_state_dict(model, optimizer, options=whole)),
-           "ema": None if ema is None else ema.full_state(keep=main)}
-    return out if main else None
-
-
-def _optimizer_by_index(named_state: dict) -> dict:
-    """torch.distributed.checkpoint's optimizer state (keyed by parameter name) keyed as
-    ``Optimizer.state_dict()`` keys it: parameters numbered through the param groups in order."""
-    if not named_state:  # not the main process
-        return {}
-    index: dict[str, int] = {}
-    groups = [{**{k: v for k, v in g.items() if k != "params"}, "params": [index.setdefault(n, len(index)) for n in g["params"]]}
-              for g in named_state["param_groups"]]
-    state = {index[n]: v for n, v in named_state["state"].items()}
-    return {"state": dict(sorted(state.items())), "param_groups": groups}
-
-
-def _load_optimizer_state(model: nn.Module, optimizer, state: dict, fsdp: bool) -> None:
-    """``optimizer.load_state_dict(state)``; under FSDP the whole tensors (every process holds them)
-    are cut into each process's shards."""
-    if not fsdp:
-        optimizer.load_state_dict(state)
-        return
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
-
-    name_of = {id(p): n for n, p in model.named_parameters()}
-    names = [name_of[id(p)] for g in optimizer.param_groups for p in g["params"]]
-    if len(names) != sum(len(g["params"]) for g in state["param_groups"]):
-        raise ValueError(f"the checkpoint's optimizer has {sum(len(g['params']) for g in state['param_groups'])} "
-                         f"parameters, this model trains {len(names)}")
-    named_state = {"state": {names[i]: v for i, v in state["state"].items()},
-                   "param_groups": [{**g, "params": [names[i] for i in g["params"]]} for g in state["param_groups"]]}
-    # strict=False: a parameter that never had a gradient (STDiT's cross-attention q_linear with a
-    # one-token caption) has no AdamW state, as Optimizer.load_state_dict allows; the count is checked above
-    set_optimizer_state_dict(model, optimizer, named_state, options=StateDictOptions(full_state_dict=True, strict=False))
-    # set_optimizer_state_dict first makes every parameter's state (a step at lr 0): drop the ones the
-    # checkpoint has none for, so that AdamW starts their step count where an unsharded resume would
-    params = {name_of[id(p)]: p for g in optimizer.param_groups for p in g["params"]}
-    for name in set(names) - set(named_state["state"]):
-        optimizer.state.pop(params[name], None)
-
-
-def _unshard_into(plain: nn.Module, sharded: nn.Module) -> None:
-    """The sharded model's trained weights gathered into the caller's whole ``plain`` model, on every process."""
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
-
-    plain.load_state_dict(get_model_state_dict(sharded, options=StateDictOptions(full_state_dict=True)))
+                           {"config": jsonable(cfg.__dict__), **extra}, cfg.keep_checkpoints)
 
 
 # TrainConfig fields that do not change what is trained (steps is checked apart: it may grow; fsdp
@@ -347,7 +207,7 @@ def schedule_conflicts(before: dict, cfg: TrainConfig, taken: int) -> list[str]:
     derived from it), which may differ when the learning rate of each step already taken is unchanged
     and ``steps >= taken``."""
     # a field recorded before it existed (e.g. ``compile``) ran as its default
-    before, now = {**_jsonable(TrainConfig().__dict__), **_jsonable(before)}, _jsonable(cfg.__dict__)
+    before, now = {**jsonable(TrainConfig().__dict__), **jsonable(before)}, jsonable(cfg.__dict__)
     out = [f"train.{k}={before.get(k)!r} there, {now.get(k)!r} now" for k in sorted(set(before) | set(now))
            if k not in (*_BOOKKEEPING, "warmup_steps") and before.get(k) != now.get(k)]
     if out:
@@ -375,10 +235,6 @@ def train_conflicts(before: dict, now: dict, taken: int) -> list[str]:
     except (TypeError, ValueError) as e:
         return [f"train: the new settings are not a TrainConfig ({e})"]
     return schedule_conflicts(before, cfg, taken)
-
-
-def _jsonable(d: dict) -> dict:
-    return json.loads(json.dumps(d, default=str))
 
 
 def train(
@@ -439,7 +295,7 @@ def train(
         model.load_state_dict(loaded["model"])
     plain = model
     if fsdp:  # sharded after the resumed weights are in: fully_shard cuts the current values
-        model, named = _shard(model, named, acc.device)
+        model, named = shard_model(model, named, acc.device)
     decay = [p for n, p in named if p.ndim >= 2 and "embedding" not in n and "gate" not in n]
     no_decay = [p for n, p in named if not (p.ndim >= 2 and "embedding" not in n and "gate" not in n)]
     optimizer = torch.optim.AdamW(
@@ -450,7 +306,7 @@ def train(
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(s, cfg) / cfg.lr)
     if ckpt is not None:
-        _load_optimizer_state(model, optimizer, loaded["optimizer"], fsdp)
+        load_optimizer_state(model, optimizer, loaded["optimizer"], fsdp)
         scheduler.load_state_dict(loaded["scheduler"])
         _set_rng_states(loaded["rng"])
     ema = None
@@ -468,8 +324,8 @@ def train(
             ema.shadow = {k: v.to(named_live[k].device) for k, v in ema.shadow.items()}
     forward = torch.compile(model) if cfg.compile else model
 
-    log = _Logger(run_dir, cfg, acc.is_main_process, start)
-    bar = _progress(cfg, start, desc, acc.is_main_process)
+    log = MetricsLog(run_dir, cfg, acc.is_main_process, start)
+    bar = progress_bar(cfg, start, desc, acc.is_main_process)
     t0, window, step = time.time(), [], start
     with _DeferredInterrupt() as interrupt:
         try:
@@ -523,7 +379,7 @@ def train(
                 bar.close()
             log.close()
     if fsdp:  # the caller's model holds the trained weights, as after a DDP run
-        _unshard_into(plain, model)
+        unshard_into(plain, model)
     tail = window[-max(cfg.log_every, 1):]
     return {"step": cfg.steps, "loss": float(np.mean(tail)) if tail else float("nan"), "seconds": time.time() - t0}
 
@@ -548,7 +404,7 @@ def _not_bit_identical(state: dict, processes: int, mp: str, asked_mp: str, fsdp
 def _checkpoint(acc, run_dir: Path, step: int, model, ema, optimizer, scheduler, cfg: TrainConfig, extra: dict,
                 fsdp: bool) -> None:
     """The main process writes a checkpoint; under FSDP every process first takes part in gathering it."""
-    state = _full_state(model if fsdp else acc.unwrap_model(model), ema, optimizer, fsdp, acc.is_main_process)
+    state = full_state(model if fsdp else acc.unwrap_model(model), ema, optimizer, fsdp, acc.is_main_process)
     if state is not None:
         _save_checkpoint(run_dir, step, state, scheduler, cfg, extra)
 
@@ -624,58 +480,3 @@ def _to_device(batch, device):
     return batch
 
 
-def _progress(cfg: TrainConfig, start: int, desc: str, main: bool):
-    if not (cfg.progress and main):
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=cfg.steps, initial=start, desc=desc, dynamic_ncols=True,
-                mininterval=0.5 if sys.stderr.isatty() else 10.0)
-
-
-class _Logger:
-    """metrics.jsonl (truncated to the resumed step), TensorBoard, and wandb when asked."""
-
-    def __init__(self, run_dir: Path, cfg: TrainConfig, main: bool, start: int):
-        self.main = main
-        self.tb = self.wandb = None
-        if not main:
-            return
-        self.path = run_dir / "metrics.jsonl"
-        if self.path.exists():  # drop rows logged after the checkpoint we resume from
-            rows = [ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start]
-            atomic_write_text(self.path, "".join(r + "\n" for r in rows))  # a kill here keeps the old log
-        self.file = self.path.open("a")
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(run_dir / "tb"))
-        except Exception:  # tensorboard missing: jsonl is the record
-            self.tb = None
-        if cfg.wandb:
-            try:
-                import wandb
-
-                self.wandb = wandb.init(project="vidman", dir=str(run_dir), config=_jsonable(cfg.__dict__), resume="allow")
-            except ImportError:
-                print("wandb is not installed; logging to TensorBoard and metrics.jsonl only", file=sys.stderr)
-
-    def write(self, step: int, row: dict) -> None:
-        if not self.main:
-            return
-        self.file.write(json.dumps({"step": step, **row}) + "\n")
-        self.file.flush()
-        if self.tb is not None:
-            for k, v in row.items():
-                self.tb.add_scalar(f"train/{k}", v, step)
-        if self.wandb is not None:
-            self.wandb.log(row, step=step)
-
-    def close(self) -> None:
-        if not self.main:
-            return
-        self.file.close()
-        if self.tb is not None:
-            self.tb.close()
-        if self.wandb is not None:
-            self.wandb.finish()
