@@ -3,17 +3,22 @@ from vidman.models.stdit import stdit_config
 from vidman.models.world_model import WorldModelConfig
 
 
-def tiny_world(cameras=("corner",), loss_frames="future", prediction_type="epsilon", residual=False, **kw):
-    """A 2-block, 32-wide world model over 4x4 latents: fast enough for unit tests."""
+def tiny_world(cameras=("corner",), loss_frames="future", prediction_type="epsilon", residual=False, gpt=False, **kw):
+    """A 2-block, 32-wide world model over 4x4 latents: fast enough for unit tests. ``gpt``: the VidMan-GPT
+    backbone of the same shape (models/gpt.py)."""
+    from vidman.models.gpt import gpt_config_for
+
     w = WindowConfig(cameras=cameras, chunk=4)
     s = stdit_config("tiny", input_size=(len(cameras) * 4, 4, 4), hidden_size=32, depth=2, num_heads=2,
                      caption_channels=8, model_max_length=1, dropout=0.0, **kw)
     return WorldModelConfig(stdit=s, window=w, loss_frames=loss_frames, prediction_type=prediction_type,
-                            residual=residual, residual_scale=3.0 if residual else 1.0)
+                            residual=residual, residual_scale=3.0 if residual else 1.0,
+                            gpt=gpt_config_for(s) if gpt else None)
 
 
-def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV",), seed=0, chunk=4, **policy_kw):
-    """An untrained but complete VidManPolicy (VAE, Normalizer, text cache) over 16 px frames; chunk: h."""
+def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV",), seed=0, chunk=4, gpt=False, **policy_kw):
+    """An untrained but complete VidManPolicy (VAE, Normalizer, text cache) over 16 px frames; chunk: h;
+    ``gpt``: on a VidMan-GPT backbone."""
     import numpy as np
     import torch
 
@@ -24,7 +29,7 @@ def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV"
     from vidman.models.vidman import PolicyConfig, VidManNet, VidManPolicy
 
     torch.manual_seed(seed)
-    world = tiny_world()
+    world = tiny_world(gpt=gpt)
     world.window.wrist_cameras = tuple(wrist)
     world.window.chunk = chunk
     cfg = PolicyConfig(world=world, state_dim=4, action_dim=4, image_size=16,

@@ -11,6 +11,9 @@ Switches for the paper's ablations (all config fields):
   * ``variant``: "adapter" (paper), "no_adapter" (action tokens concatenated to the observation
     tokens before the blocks and carried through them), "cotrain" (adds the stage-1 video loss).
   * ``freeze_backbone``: train only adapters, embedders and head.
+  * ``world.gpt`` set: the backbone is VidMan-GPT (models/gpt.py), the paper's next-frame baseline; it
+    runs once on the history frames alone (no future stand-in, no diffusion step), read by the same
+    adapters, action tokens and head.
 
 Closed loop: ``VidManPolicy`` is a ``Policy`` (models/policy.py), whose ``select_action`` runs a
 receding-horizon queue over ``predict_action_chunk``; the VAE encodes only the current frame, and
@@ -34,7 +37,7 @@ from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
 from vidman.models.policy import History, Policy
 from vidman.models.stdit import STDiTBlock, modulate, spatial_pos_embed
-from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_condition
+from vidman.models.world_model import WorldModelConfig, build_world_model, history_condition
 
 FORMAT = "vidman-policy/1"
 FUTURE_INPUTS = ("noise", "zeros", "clean")
@@ -81,6 +84,10 @@ class PolicyConfig:
                 f"ActionHeadConfig (action_dim, chunk, cond_dim)={(self.head.action_dim, self.head.chunk, self.head.cond_dim)} "
                 f"must equal {(self.action_dim, w.chunk, s.hidden_size)} from the policy/window/backbone"
             )
+        if self.world.gpt is not None and (self.variant == "no_adapter" or self.future_input != "noise"):
+            raise InvalidInput(f"PolicyConfig: a VidMan-GPT backbone (models/gpt.py) reads the history frames alone, with "
+                               f"adapters: variant={self.variant!r} and future_input={self.future_input!r} are STDiT's; "
+                               "use variant 'adapter' or 'cotrain' and future_input 'noise'")
         if self.n_action_steps < 0 or self.n_action_steps > w.chunk:
             raise InvalidInput(f"PolicyConfig.n_action_steps must be in [0, chunk={w.chunk}], got {self.n_action_steps}")
 
@@ -125,7 +132,7 @@ class VidManNet(nn.Module):
         self.cfg = cfg
         s = cfg.world.stdit
         c = s.hidden_size
-        self.world = VideoWorldModel(cfg.world)
+        self.world = build_world_model(cfg.world)  # VideoWorldModel, or GPTWorldModel for VidMan-GPT
         self.action_queries = nn.Parameter(torch.randn(cfg.world.window.chunk, c) * 0.02)  # Q_action (h, C)
         # no proprio token at all when the data has no observation.state (state_dim 0)
         self.proprio_embed = nn.Sequential(nn.Linear(cfg.state_dim, c), nn.SiLU(), nn.Linear(c, c)) if cfg.state_dim else None
@@ -171,14 +178,24 @@ class VidManNet(nn.Module):
             return batch["video"].new_zeros(batch["video"].shape[0], 0, self.action_queries.shape[1])
         return torch.cat(toks, dim=1)
 
-    def action_tokens(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One backbone pass at k = K -> V_action (B, h, C)."""
+    def backbone_state(self, batch: dict, generator: torch.Generator | None = None):
+        """The embedded input of the one backbone pass: the STDiT's at k = K over [future stand-in ; history]
+        (an STDiTState), or VidMan-GPT's over the history frames alone (a GPTState: a frame-causal
+        backbone's history tokens do not depend on what follows them, so no future stand-in is fed)."""
         video = batch["video"]  # (B, C, T, H, W)
+        if self.cfg.world.gpt is not None:
+            return self.world.history_state(video, batch["text"], batch.get("text_mask"))
         b = video.shape[0]
-        net = self.world.net
         k = torch.full((b,), self.cfg.k, device=video.device, dtype=torch.long)
         no_drop = torch.zeros(b, dtype=torch.bool, device=video.device)
-        state = net.prepare(self.backbone_input(video, generator), k, batch["text"], batch.get("text_mask"), drop_caption=no_drop)
+        return self.world.net.prepare(self.backbone_input(video, generator), k, batch["text"], batch.get("text_mask"),
+                                      drop_caption=no_drop)
+
+    def action_tokens(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One backbone pass (the STDiT's at k = K) -> V_action (B, h, C)."""
+        b = batch["video"].shape[0]
+        net = self.world.net
+        state = self.backbone_state(batch, generator)
         tokens = state.tokens  # (B, T*S, C)
         ctx = self.context_tokens(batch)  # (B, E, C)
         q = self.action_queries.expand(b, -1, -1)  # (B, h, C)

@@ -6,6 +6,8 @@ the channel axis, and the STDiT predicts the noise: ``|| eps - eps_theta([V_s^k 
 (the paper's loss; ``prediction_type`` also offers v- and x0-prediction).
 The network (``STDiT``), the noise process (diffusers' ``DDPMScheduler``) and the sampler
 (``sample``: numbered DDIM steps with classifier-free guidance) are kept apart.
+``build_world_model`` builds the paper's GPT-style baseline instead (``WorldModelConfig.gpt``,
+models/gpt.py), and ``save_world_model`` / ``load_world_model`` store either.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from torch import nn
 from vidman.config import WindowConfig, from_dict, to_dict
 from vidman.errors import InvalidInput
 from vidman.io import atomic_dir, load_safetensors, read_model_config
+from vidman.models.gpt import GPTConfig
 from vidman.models.stdit import STDiT, STDiTConfig
 
 WORLD_FORMAT = "vidman-world-model/1"
@@ -52,6 +55,10 @@ class WorldModelConfig:
     # at the copy-last-frame baseline. Off = the paper.
     residual: bool = False
     residual_scale: float = 1.0
+    # the backbone: None = the STDiT video diffusion (VidMan); a GPTConfig = VidMan-GPT, the paper's
+    # next-frame baseline (models/gpt.py), which takes ``stdit`` as its shape (token grid, width, depth,
+    # heads, caption). None rather than a name, so that runs recorded before the field resume unchanged.
+    gpt: GPTConfig | None = None
 
     def __post_init__(self) -> None:
         if self.loss_frames not in ("future", "all"):
@@ -65,6 +72,10 @@ class WorldModelConfig:
                 f"STDiT input_size[0]={self.stdit.input_size[0]} but the window gives "
                 f"{self.frames_per_sample} frames ({len(self.window.cameras)} cameras x {self.window.num_frames})"
             )
+
+    @property
+    def backbone(self) -> str:
+        return "stdit" if self.gpt is None else "gpt"
 
     @property
     def frames_per_sample(self) -> int:
@@ -187,6 +198,15 @@ class VideoWorldModel(nn.Module):
         return torch.where(hist, video, self.from_diffused(x, video))  # 3. keep the true history
 
 
+def build_world_model(cfg: WorldModelConfig) -> nn.Module:
+    """The stage-1 model of ``cfg``: ``VideoWorldModel`` (STDiT), or ``GPTWorldModel`` when ``cfg.gpt`` is set."""
+    if cfg.gpt is None:
+        return VideoWorldModel(cfg)
+    from vidman.models.gpt import GPTWorldModel
+
+    return GPTWorldModel(cfg)
+
+
 def mse_per_frame(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(B, C, T, H, W) pair -> (T,) mean squared error per frame (diagnostics)."""
     return F.mse_loss(a.float(), b.float(), reduction="none").mean(dim=(0, 1, 3, 4))
@@ -211,11 +231,11 @@ def world_model_meta(run_or_model_dir: str | Path) -> tuple[Path, dict]:
 
 
 def load_world_model(run_or_model_dir: str | Path):
-    """(VideoWorldModel with EMA weights, FrameTokenizer, TextConfig, image_size) from a stage-1 run."""
+    """(VideoWorldModel or GPTWorldModel with EMA weights, FrameTokenizer, TextConfig, image_size) from a stage-1 run."""
     from vidman.models.text import TextConfig
     from vidman.models.vae import FrameTokenizer
 
     path, meta = world_model_meta(run_or_model_dir)
-    model = VideoWorldModel(from_dict(WorldModelConfig, meta["world"]))
+    model = build_world_model(from_dict(WorldModelConfig, meta["world"]))
     model.load_state_dict(load_safetensors(path / "model.safetensors"))
     return model.eval(), FrameTokenizer.from_pretrained(path / "vae"), from_dict(TextConfig, meta["text"]), meta["image_size"]

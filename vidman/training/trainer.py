@@ -312,13 +312,14 @@ def _save_checkpoint(run_dir: Path, step: int, state: dict, scheduler, cfg: Trai
 # -- FSDP: sharded training, checkpoints in the 1-process format -------------------------------------
 
 def fsdp_units(model: nn.Module) -> list[nn.Module]:
-    """The modules FSDP shards as units of their own (wrap policy): every STDiT block and every
+    """The modules FSDP shards as units of their own (wrap policy): every STDiT (or VidMan-GPT) block and every
     stage-2 adapter, each all-gathered just before it runs and freed after; the rest of the model
     (embedders, final layer, action head) is the root unit."""
     from vidman.models.adapter import GatedSelfAttentionAdapter
+    from vidman.models.gpt import GPTBlock
     from vidman.models.stdit import STDiTBlock
 
-    return [m for m in model.modules() if isinstance(m, (STDiTBlock, GatedSelfAttentionAdapter))]
+    return [m for m in model.modules() if isinstance(m, (STDiTBlock, GPTBlock, GatedSelfAttentionAdapter))]
 
 
 def _shard(model: nn.Module, named: list[tuple[str, nn.Parameter]], device: torch.device):
