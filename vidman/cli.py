@@ -20,7 +20,8 @@ from vidman.config import WindowConfig
 from vidman.errors import InvalidInput, MissingInput, UserError
 from vidman.io import read_json
 from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES, Profile
-from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config, VAETrainConfig, _bc_default_window
+from vidman.training.configs import (BACKBONES, BCTrainConfig, Stage1Config, Stage2Config, VAETrainConfig,
+                                     _bc_default_window)
 from vidman.training.presets import PRESETS
 
 API_KEY_ENV = "VIDMAN_API_KEY"
@@ -529,6 +530,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", nargs="+", required=True, help=DATA_HELP + " (required)")
     p.add_argument("--out", required=True, help="run directory (required; re-run to resume)")
     p.add_argument("--vae", default=None, help="VAE dir (default: DATA/vae from `vidman train-vae`)")
+    p.add_argument("--backbone", default=_default(Stage1Config, "backbone"), choices=list(BACKBONES),
+                   help="stdit: video diffusion of the n future frames (VidMan); gpt: the paper's VidMan-GPT baseline, a "
+                        "frame-causal transformer predicting the next frame, of the same token grid and parameter "
+                        "count (`vidman finetune --init` reads it from the stage-1 run)")
     p.add_argument("--loss-frames", default=_default(Stage1Config, "loss_frames"), choices=["future", "all"],
                    help="frames the diffusion loss covers (the paper: all of V_s)")
     p.add_argument("--prediction-type", default=None, choices=["epsilon", "v_prediction", "sample"],

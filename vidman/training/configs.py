@@ -116,6 +116,9 @@ class VAETrainConfig(_Resolvable):
             self.cameras = tuple(self.cameras)
 
 
+BACKBONES = ("stdit", "gpt")  # stage 1's world model: STDiT video diffusion, or the VidMan-GPT baseline
+
+
 @dataclass
 class Stage1Config(ShiftedViews, _Resolvable):
     """Stage 1, video diffusion pretraining (``pretrain``)."""
@@ -145,10 +148,13 @@ class Stage1Config(ShiftedViews, _Resolvable):
     shift_pad: int = 4  # the most pixels a shifted view moves each way, at the preset's image size
     compile: bool = False  # train under torch.compile
     fsdp: bool = False  # multi-process runs: shard weights, gradients, optimizer state and EMA (TrainConfig.fsdp)
+    backbone: str = "stdit"  # "stdit": video diffusion (VidMan); "gpt": next-frame prediction (VidMan-GPT, models/gpt.py)
 
     def __post_init__(self) -> None:
         _check_positive(self, ("steps", "batch_size", "grad_accum", "ckpt_every"))
         check_shifts(self)
+        if self.backbone not in BACKBONES:
+            raise InvalidInput(f"Stage1Config.backbone must be one of {BACKBONES}, got {self.backbone!r}")
         if self.token_grid != 0:  # 0: the STDiT preset's own patch
             _check_positive(self, ("token_grid",))
         if not isinstance(self.window, WindowConfig):

@@ -21,7 +21,8 @@ from vidman.data.windows import WindowSource
 from vidman.errors import InvalidInput
 from vidman.io import load_safetensors, save_json
 from vidman.models.stdit import stdit_config
-from vidman.models.world_model import VideoWorldModel, WorldModelConfig, history_anchor, load_world_model, save_world_model
+from vidman.models.world_model import (WorldModelConfig, build_world_model, history_anchor, load_world_model,
+                                       save_world_model)
 from vidman.training.configs import Stage1Config, Stage2Config, augment_record, refuse_other_augment
 from vidman.training.presets import run_preset
 from vidman.training.trainer import (TrainConfig, is_main_process, latest_checkpoint, main_process_first,
@@ -92,24 +93,30 @@ def _mixture_fields(weights, camera_maps, latent_dtype: str = "float32") -> dict
 
 
 def _world_config(window: WindowConfig, preset, tokenizer, text, loss_frames: str,
-                  prediction_type: str = "epsilon", token_grid: int | None = None) -> WorldModelConfig:
+                  prediction_type: str = "epsilon", token_grid: int | None = None, backbone: str = "stdit") -> WorldModelConfig:
     with torch.inference_mode():
         lat = tokenizer.encode(torch.zeros(1, 3, preset.image_size, preset.image_size))  # (1, C, h, w)
     emb, _ = text.encode(["probe"])
     return world_config_for(window, preset, tuple(lat.shape[1:]), tuple(emb.shape[1:]), loss_frames, prediction_type,
-                            token_grid)
+                            token_grid, backbone)
 
 
 def world_config_for(window: WindowConfig, preset, latent: tuple[int, int, int], text: tuple[int, int],
                      loss_frames: str = "future", prediction_type: str = "epsilon",
-                     token_grid: int | None = None) -> WorldModelConfig:
+                     token_grid: int | None = None, backbone: str = "stdit") -> WorldModelConfig:
     """The world model a preset (RunPreset) builds over (C, h, w) latents and (L, D) caption embeddings,
-    with ``token_grid`` spatial tokens per side (None: the preset's)."""
+    with ``token_grid`` spatial tokens per side (None: the preset's); ``backbone`` "gpt": VidMan-GPT of the
+    same shape and parameter count (models/gpt.py)."""
     c, h, w = latent
     overrides = {"patch_size": _patch_for(preset, h, w, token_grid), "dropout": preset.dropout, **preset.stdit_overrides}
     stdit = stdit_config(preset.stdit, in_channels=c, input_size=(len(window.cameras) * window.num_frames, h, w),
                          caption_channels=text[1], model_max_length=text[0], **overrides)
-    return WorldModelConfig(stdit=stdit, window=window, loss_frames=loss_frames, prediction_type=prediction_type)
+    gpt = None
+    if backbone == "gpt":
+        from vidman.models.gpt import gpt_config_for
+
+        gpt = gpt_config_for(stdit)
+    return WorldModelConfig(stdit=stdit, window=window, loss_frames=loss_frames, prediction_type=prediction_type, gpt=gpt)
 
 
 def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
@@ -144,7 +151,7 @@ def pretrain(data: list[str], out: str | Path, cfg: Stage1Config, *, vae: str, p
         encoded = encode_datasets(data, window.cameras, tokenizer, text, p.image_size, with_actions=False,
                                   camera_maps=camera_maps, latent_dtype=cfg.latent_dtype, shifts=cfg.shifts)
     train_eps, val_eps = split_episodes(encoded, cfg.val_every)
-    wcfg = _world_config(window, p, tokenizer, text, cfg.loss_frames, cfg.prediction_type, cfg.token_grid)
+    wcfg = _world_config(window, p, tokenizer, text, cfg.loss_frames, cfg.prediction_type, cfg.token_grid, cfg.backbone)
     source = WindowSource(encoded, window, frames=encoded.frames_of(train_eps), with_actions=False, weights=weights,
                           views=1 + cfg.shift_views)  # a sample's view shifts all its frames, history and future alike
     if cfg.residual:
@@ -157,7 +164,7 @@ def pretrain(data: list[str], out: str | Path, cfg: Stage1Config, *, vae: str, p
                    vae=str(Path(vae).resolve()), val_episodes=val_eps.tolist(),
                    **_mixture_fields(weights, camera_maps, cfg.latent_dtype))
     torch.manual_seed(cfg.seed)
-    model = VideoWorldModel(wcfg)
+    model = build_world_model(wcfg)
     result = train(model, source, tcfg, out, desc="stage 1: video pretraining")
     _ema_into(model, out)
     if is_main_process():
