@@ -35,3 +35,10 @@ def test_reference_tables_are_the_method_pages():
     ours = [x for acc, mse, _ in paper.OXE_OFFLINE_REFERENCE.values() for x in (acc, mse)]
     octo = [octo for _, _, octo in paper.OXE_OFFLINE_REFERENCE.values()]
     assert _numbers(oxe) == ours + octo
+
+
+def test_the_vidman_gpt_baseline_is_the_method_pages():
+    start = METHOD.index("VidMan-GPT, the paper's own baseline")
+    paragraph = METHOD[METHOD.index("on Bridge", start):METHOD.index("##", start)]
+    assert _numbers(paragraph) == [x for triple in reversed(paper.BRIDGE_BACKBONE.values()) for x in triple]
+    assert paper.bridge("next frame (VidMan-GPT)") == "1.5 / 46.5 / 55.2"

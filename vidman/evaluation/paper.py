@@ -32,6 +32,11 @@ BRIDGE_FUTURE_INPUT: dict[str, tuple[float, float, float]] = {
     "pure noise": (4.8, 32.7, 37.6), "zeros": (12.1, 2.3, 6.5), "clean future latents": (11.2, 6.6, 0.4),
 }
 
+# Stage-1 dynamics prior on Bridge (OXE offline, the paper's Tab. 8): (MSE, xyz accuracy %, angle accuracy %)
+BRIDGE_BACKBONE: dict[str, tuple[float, float, float]] = {
+    "video diffusion (VidMan)": (0.8, 52.3, 58.4), "next frame (VidMan-GPT)": (1.5, 46.5, 55.2),
+}
+
 
 def calvin(ablation: str, setting: str) -> str:
     """A CALVIN ablation's average length as the paper prints it ('2.70')."""
@@ -39,5 +44,5 @@ def calvin(ablation: str, setting: str) -> str:
 
 
 def bridge(setting: str) -> str:
-    """A Bridge future-input ablation as 'MSE / xyz / angle' ('4.8 / 32.7 / 37.6')."""
-    return " / ".join(f"{x:.1f}" for x in BRIDGE_FUTURE_INPUT[setting])
+    """A Bridge future-input (or backbone: ``BRIDGE_BACKBONE``) setting as 'MSE / xyz / angle' ('4.8 / 32.7 / 37.6')."""
+    return " / ".join(f"{x:.1f}" for x in {**BRIDGE_FUTURE_INPUT, **BRIDGE_BACKBONE}[setting])

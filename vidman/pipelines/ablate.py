@@ -8,7 +8,7 @@ paper's CALVIN / Bridge numbers to ``OUT/results.{md,html,json}``.
 Layout:
   OUT/data/{target,pretrain}     the collected datasets (shared by every variant and seed)
   OUT/vae                        the frame VAE (shared)
-  OUT/stage1/m{m}n{n}s{s}/seed{k}  stage-1 runs, one per window, shared by the variants using it
+  OUT/stage1/m{m}n{n}s{s}[-gpt]/seed{k}  stage-1 runs, one per window (and backbone), shared by the variants using it
   OUT/runs/<variant>/seed{k}     each variant's stage-2 (or BC) run, with offline.json and eval/
   OUT/phases.json                done-record: a finished phase is skipped on re-run (``Phases``)
 
@@ -47,9 +47,14 @@ def window_of(v: Variant, prof: Profile) -> WindowConfig:
     return WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras)
 
 
-def stage1_dir(out: Path, v: Variant, seed: int) -> Path:
+def stage1_tag(v: Variant) -> str:
+    """The name of a variant's stage-1 run: its window, and its backbone unless STDiT's (``m2n2s3``, ``m2n2s3-gpt``)."""
     m, n, s = v.window
-    return Path(out) / "stage1" / f"m{m}n{n}s{s}" / f"seed{seed}"
+    return f"m{m}n{n}s{s}" + ("" if v.backbone == "stdit" else f"-{v.backbone}")
+
+
+def stage1_dir(out: Path, v: Variant, seed: int) -> Path:
+    return Path(out) / "stage1" / stage1_tag(v) / f"seed{seed}"
 
 
 def run_dir(out: Path, name: str, seed: int) -> Path:
@@ -64,7 +69,8 @@ def stage1_config(v: Variant, prof: Profile, seed: int) -> Stage1Config | None:
         return None
     return Stage1Config.resolve(prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=seed,
                                 window=window_of(v, prof), ckpt_every=250, prediction_type=prof.stage1_prediction_type,
-                                residual=prof.stage1_residual, shift_views=prof.shift_views, shift_pad=prof.shift_pad)
+                                residual=prof.stage1_residual, shift_views=prof.shift_views, shift_pad=prof.shift_pad,
+                                backbone=v.backbone)
 
 
 def stage2_config(v: Variant, prof: Profile, seed: int) -> Stage2Config | None:
@@ -117,8 +123,7 @@ def _train_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phas
     s1_cfg = stage1_config(v, prof, seed)
     if s1_cfg is not None:
         s1 = stage1_dir(out, v, seed)
-        m, n, s = v.window
-        phases.run(f"stage 1 m{m}n{n}s{s}/seed{seed}", lambda: str(pretrain(video_data, s1, s1_cfg, vae=str(vae))), console)
+        phases.run(f"stage 1 {stage1_tag(v)}/seed{seed}", lambda: str(pretrain(video_data, s1, s1_cfg, vae=str(vae))), console)
         seconds += _train_seconds(s1)
     finetune([target], run, stage2_config(v, prof, seed), **({"init": str(s1)} if s1 else {"vae": str(vae)}))
     return {"run": str(run), "seconds": seconds + _train_seconds(run)}

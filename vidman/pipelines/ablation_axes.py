@@ -4,7 +4,9 @@ table (docs/METHOD.md section 2) each row belongs to, with the paper's number fo
 Ablation axes and what each variant changes (``VARIANTS``): two-stage vs stage-2-only; action-only
 vs co-train; adapter vs no adapter vs frozen backbone; pure-noise vs zeros vs clean future latents;
 frame interval 1/2/3/4 and (m, n) in {(1,1), (2,1), (2,2)} (each a stage-1 run of its own, since
-the window sets the video model's frame count); and a plain image behaviour-cloning baseline with
+the window sets the video model's frame count); the stage-1 backbone: video diffusion vs the paper's
+VidMan-GPT (next-frame prediction, models/gpt.py; a stage-1 run of its own); and a plain image
+behaviour-cloning baseline with
 VidMan's wall-clock (stage 1 + stage 2 seconds of the same seed). ``vidman`` (two-stage, action-only,
 adapter, unfrozen, pure noise, s=3, (2,2)) is the reference row of every axis, trained once.
 """
@@ -25,10 +27,13 @@ class Variant:
     window: tuple[int, int, int] = (2, 2, 3)  # (m, n, s); a non-default window gets its own stage-1 run
     finetune: dict = field(default_factory=dict)  # Stage2Config settings it changes: variant, future_input, freeze_backbone
     closed_loop: bool = True  # False: the policy cannot act without ground-truth future frames
+    backbone: str = "stdit"  # stage 1's world model (Stage1Config.backbone); "gpt" gets a stage-1 run of its own
 
     def __post_init__(self) -> None:
         if self.kind not in ("two_stage", "stage2_only", "bc"):
             raise InvalidInput(f"Variant {self.name!r}: kind must be two_stage|stage2_only|bc, got {self.kind!r}")
+        if self.backbone not in ("stdit", "gpt"):
+            raise InvalidInput(f"Variant {self.name!r}: backbone must be stdit|gpt, got {self.backbone!r}")
         if len(self.window) != 3 or min(self.window[0], self.window[2]) < 1 or self.window[1] < 0:
             raise InvalidInput(f"Variant {self.name!r}: window must be (m>=1, n>=0, s>=1), got {self.window}")
 
@@ -46,6 +51,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
     Variant("interval4", window=(2, 2, 4)),
     Variant("mn11", window=(1, 1, 3)),
     Variant("mn21", window=(2, 1, 3)),
+    Variant("gpt", backbone="gpt"),  # VidMan-GPT: the paper's next-frame baseline, same stage 2
     Variant("bc", kind="bc"),  # last: its budget is the same seed's vidman wall-clock
 ]}
 
@@ -70,6 +76,9 @@ AXES: list[tuple[str, str, list[tuple[str, str, str]]]] = [
                                   for name, s in (("interval1", 1), ("interval2", 2), ("vidman", 3), ("interval4", 4))]),
     ("History / future frames (m, n)", CALVIN, [(name, f"({m}, {n})", calvin("(m, n)", f"({m},{n})"))
                                                 for name, m, n in (("mn11", 1, 1), ("mn21", 2, 1), ("vidman", 2, 2))]),
+    ("Stage-1 backbone", BRIDGE, [("vidman", "video diffusion (STDiT, n future frames at once)",
+                                   bridge("video diffusion (VidMan)")),
+                                  ("gpt", "VidMan-GPT (frame-causal, next frame only)", bridge("next frame (VidMan-GPT)"))]),
     ("Baseline", "-", [("bc", "image behaviour cloning (CNN + MSE chunk), same wall-clock", "-"), ("vidman", "VidMan", "-")]),
 ]
 
