@@ -62,6 +62,15 @@ def test_window_variants_get_their_own_stage1(name, window):
     assert (s2.history, s2.future, s2.interval, s2.cameras) == (None,) * 4  # stage 2 inherits its stage-1 run's window
 
 
+def test_the_gpt_variant_changes_only_stage1s_backbone_and_gets_its_own_stage1():
+    s1, s2 = _configs("gpt")
+    ref_s1, ref_s2 = _configs("vidman")
+    assert s1.backbone == "gpt" and ref_s1.backbone == "stdit"
+    assert dataclasses.replace(s1, backbone="stdit") == ref_s1 and s2 == ref_s2  # same data, budgets and stage 2
+    assert ab.stage1_dir(Path("/o"), ab.VARIANTS["gpt"], 0) == Path("/o/stage1/m2n2s3-gpt/seed0")
+    assert ab.resolve_variants("gpt") == ["gpt"]
+
+
 def test_stage2_only_and_bc():
     s1, s2 = _configs("stage2_only")
     assert s1 is None
