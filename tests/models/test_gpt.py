@@ -248,3 +248,12 @@ def test_a_temporal_patch_is_refused():
     shape = dataclasses.replace(cfg.stdit, patch_size=(2, 2, 2))
     with pytest.raises(InvalidInput, match="temporal patch of 1"):
         FrameGPT(shape, cfg.gpt, 4)
+
+
+def test_fsdp_shards_each_gpt_block_and_adapter():
+    from vidman.models.gpt import GPTBlock
+    from vidman.models.vidman import VidManNet
+    from vidman.training.trainer import fsdp_units
+
+    units = fsdp_units(VidManNet(_policy_cfg()))
+    assert sum(isinstance(u, GPTBlock) for u in units) == 2 and len(units) == 4  # 2 blocks + 2 adapters

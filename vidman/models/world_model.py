@@ -36,7 +36,7 @@ PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 
 @dataclass
 class WorldModelConfig:
-    stdit: STDiTConfig  # the denoiser; input_size[0] must equal frames_per_sample
+    stdit: STDiTConfig  # the denoiser (with ``gpt``: the GPT's shape); input_size[0] must equal frames_per_sample
     window: WindowConfig = field(default_factory=WindowConfig)  # which frames a sample holds
     loss_frames: str = "future"  # "future": loss on future frames only; "all": history frames too (paper: all of V_s)
     num_train_timesteps: int = 1000  # K (paper: 1000)
