@@ -253,7 +253,7 @@ def test_a_temporal_patch_is_refused():
 def test_fsdp_shards_each_gpt_block_and_adapter():
     from vidman.models.gpt import GPTBlock
     from vidman.models.vidman import VidManNet
-    from vidman.training.trainer import fsdp_units
+    from vidman.training.fsdp import fsdp_units
 
     units = fsdp_units(VidManNet(_policy_cfg()))
     assert sum(isinstance(u, GPTBlock) for u in units) == 2 and len(units) == 4  # 2 blocks + 2 adapters
