@@ -69,9 +69,10 @@ def run_one(kind: str, q: str, steps: int, threads: int, tmp: Path, i: int, init
             token_grid: int | None = None, wrist_token_grid: int | None = None) -> tuple[float, Path]:
     out = tmp / f"{kind}-{i}"
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-    code = (f"import importlib.util as u; s = u.spec_from_file_location('b', {str(Path(__file__).resolve())!r});"
-            f"m = u.module_from_spec(s); s.loader.exec_module(m); m.worker({kind!r}, {q!r}, {steps}, {str(out)!r}, {init!r}, {token_grid!r}, {wrist_token_grid!r})")
-    subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    job = json.dumps({"kind": kind, "q": q, "steps": steps, "out": str(out), "init": init, "token_grid": token_grid,
+                      "wrist_token_grid": wrist_token_grid})
+    subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", job], env=env, check=True, cwd=ROOT,
+                   stdout=subprocess.DEVNULL)
     return seconds_per_step(out), out
 
 
@@ -124,4 +125,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["--worker"]:  # one timed run (run_one)
+        worker(**json.loads(sys.argv[2]))
+    else:
+        main()

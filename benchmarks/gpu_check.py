@@ -25,11 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling benchmark scripts
-
-import inference  # noqa: E402
-import stage1_step  # noqa: E402
-import stage2_step  # noqa: E402
+import inference  # the sibling benchmark scripts: this folder is sys.path[0] when a script of it runs
+import stage1_step
+import stage2_step
 
 
 def stage2_samples_per_s(preset: str, steps: int, batch_size: int, device: str, mixed_precision: str) -> dict:

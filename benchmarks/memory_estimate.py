@@ -20,16 +20,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import stage1_step  # noqa: E402
-import stage2_step  # noqa: E402
+import stage1_step  # the sibling benchmark scripts: this folder is sys.path[0] when a script of it runs
+import stage2_step
 
 GB = 1e9
 CARDS = (24, 40, 80)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import random
 import shlex
 import signal
@@ -74,8 +73,7 @@ def _train(run: Path) -> MLP:
 
 
 def _tiny_policy():
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from inference import build_policy
+    from inference import build_policy  # the sibling script (this folder is sys.path[0])
 
     from vidman.models.text import TextConfig
 

@@ -114,8 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--requests must be >= 1 and --warmup >= 0, got {args.requests}, {args.warmup}")
 
     if args.tiny:  # latency does not depend on training: the tiny preset's architecture, fresh weights
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from inference import build_policy
+        from inference import build_policy  # the sibling script (this folder is sys.path[0])
 
         policy = build_policy("tiny", "cpu")
         policy.input_image_size = args.image_size  # robots send 128 px frames; the policy resizes them

@@ -140,10 +140,9 @@ def worker(steps: int, batch_size: int, out: str, compile: bool = False, gelu: s
 def run_side(src: Path, steps: int, batch_size: int, threads: int, compile: bool = False, gelu: str = "tanh") -> dict:
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-        code = (f"import sys; sys.path.insert(0, {str(src)!r}); sys.argv = ['x'];"
-                f"import importlib.util as u; s = u.spec_from_file_location('b', {str(Path(__file__).resolve())!r});"
-                f"m = u.module_from_spec(s); s.loader.exec_module(m); m.worker({steps}, {batch_size}, {f.name!r}, {compile}, {gelu!r})")
-        subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=src)
+        job = json.dumps({"steps": steps, "batch_size": batch_size, "out": f.name, "compile": compile, "gelu": gelu})
+        # this script, run by path: its folder is sys.path[0], vidman comes from PYTHONPATH (src's)
+        subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", job], env=env, check=True, cwd=src)
         return json.loads(Path(f.name).read_text())
 
 
@@ -185,4 +184,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["--worker"]:  # one timed side (run_side)
+        worker(**json.loads(sys.argv[2]))
+    else:
+        main()

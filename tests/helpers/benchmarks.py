@@ -1,13 +1,15 @@
-"""Import a script of benchmarks/ (not a package) as a module, for the tests of its pure parts."""
-import importlib.util
+"""Import a script of benchmarks/ (a folder of scripts, not a package) as a module, for the tests of its
+pure parts: the folder goes on sys.path, as it is when one of its scripts runs, and the script is imported."""
+import importlib
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def load_benchmark(name: str):
-    """benchmarks/NAME.py as a fresh module."""
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """benchmarks/NAME.py as a module (its sibling imports resolve as when it runs)."""
+    folder = str(ROOT / "benchmarks")
+    if folder not in sys.path:
+        sys.path.append(folder)
+    return importlib.import_module(name)
