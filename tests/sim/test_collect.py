@@ -120,3 +120,49 @@ def test_two_workers_write_the_same_dataset(dataset, tmp_path):
     assert a["episodes"] == b["episodes"] and a["attempts"] == b["attempts"]
     x, y = read_columns(tmp_path / "ds2", ["action"]), read_columns(dataset[0], ["action"])
     np.testing.assert_array_equal(x["action"], y["action"])
+
+
+_COLLECT_IN_A_CHILD = """
+import json, os, sys
+cpus = sorted(os.sched_getaffinity(0))
+os.sched_setaffinity(0, cpus[:1])  # one CPU: what libx264 sizes its thread pool by when left to choose
+from vidman.sim.collect import collect_metaworld
+args = json.loads(sys.argv[1])
+collect_metaworld(out=sys.argv[2], **{**args, "cameras": tuple(args["cameras"])})
+print(len(cpus))
+"""
+
+
+@pytest.mark.slow
+def test_two_collections_with_the_same_seed_are_bit_identical(tmp_path):
+    """The second collection runs in another process, on one CPU and with another hash seed: every file
+    is byte-identical (videos, parquets, stats), and the collection record differs only in its summary's
+    output path and timing. Before the encoder's thread count was fixed, every decoded frame of these
+    128 px videos differed (x264 caps its threads on smaller frames, so 32 and 64 px never showed it)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from vidman.data.lerobot import LeRobotMeta, decode_video
+
+    args = {**ARGS, "cameras": ["corner", "gripperPOV"], "size": 128}
+    a, b = tmp_path / "a", tmp_path / "b"
+    collect_metaworld(out=a, **{**args, "cameras": tuple(args["cameras"])})
+    close_cached_env()
+    repo = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "PYTHONHASHSEED": "12345", "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([repo, os.environ.get("PYTHONPATH", "")])}
+    child = subprocess.run([sys.executable, "-c", _COLLECT_IN_A_CHILD, json.dumps(args), str(b)], env=env,
+                           capture_output=True, text=True, timeout=300)
+    assert child.returncode == 0, child.stderr[-3000:]
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    record = Path(COLLECTION_FILE)
+    differ = [f for f in files if f != record and (a / f).read_bytes() != (b / f).read_bytes()]
+    assert not differ, f"files that differ between two collections: {differ}"
+    ra, rb = (json.loads((d / record).read_text()) for d in (a, b))
+    assert {k: v for k, v in ra.items() if k != "summary"} == {k: v for k, v in rb.items() if k != "summary"}
+    ma, mb = LeRobotMeta.load(a), LeRobotMeta.load(b)
+    for key in ma.video_keys:  # the decoded frames, what training sees
+        np.testing.assert_array_equal(decode_video(ma, key), decode_video(mb, key))

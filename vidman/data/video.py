@@ -8,6 +8,11 @@ the parent converted a frame deadlocks on it, so ``threads=1`` is passed there. 
 lerobot[dataset] installs) has no ``threads`` argument and converts on the calling thread already.
 Decoding a range seeks to the keyframe at or before its start and decodes forward (``iter_decode``),
 so a short GOP (the writer's default is 10) keeps episode reads cheap.
+H.264 is encoded on one thread (``ENCODE_THREADS``): libx264 left to choose picks 1.5 x the CPUs the
+process may run on (its affinity mask), and its bitstream depends on that count, so the same frames
+encoded under ``taskset -c 0`` (or a 1-CPU container or cpuset) and on 2 CPUs decoded differently in
+every frame (up to 55 of 255 levels). With a fixed count the files are byte-identical on any machine
+and under any load (docs/guide/reliability.md, "Collections are reproducible").
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ RGB_KWARGS = {"threads": 1} if int(av.__version__.split(".")[0]) >= 16 else {}
 
 # Encoder names for the codecs the writer accepts (lerobot's VALID_VIDEO_CODECS minus hevc).
 ENCODERS = {"h264": "libx264", "libx264": "libx264", "av1": "libsvtav1", "libsvtav1": "libsvtav1"}
+ENCODE_THREADS = 1  # libx264 threads: a fixed count makes its output independent of the machine (see above)
 
 
 class VideoError(ValueError):
@@ -58,6 +64,8 @@ def encode_frames(path: str | Path, frames: np.ndarray, fps: int, codec: str = "
         cc.width, cc.height, cc.pix_fmt = w, h, "yuv420p"
         cc.gop_size = gop
         cc.time_base = Fraction(1, fps)
+        if enc == "libx264":  # SVT-AV1's output was the same on 1 and 2 CPUs; x264's was not
+            cc.thread_count = ENCODE_THREADS
         for i, img in enumerate(frames):
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
             frame.pts = i

@@ -34,7 +34,7 @@ def _sample_indices(n: int) -> np.ndarray:
 
 def aggregate_stats(stats_list: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, dict[str, np.ndarray]]:
     """Merge per-episode stats: count-weighted mean, pooled variance, global min/max, weighted quantiles."""
-    keys = {k for s in stats_list for k in s}
+    keys = dict.fromkeys(k for s in stats_list for k in s)  # first-seen order: a set's would follow the hash seed
     out = {}
     for key in keys:
         parts = [s[key] for s in stats_list if key in s]
