@@ -27,6 +27,8 @@ def hub_cache() -> Path:
 def resolve_dataset(spec: str) -> Path:
     """A local dataset directory for ``spec``: the path itself, or the hub snapshot of a dataset id."""
     path = Path(spec)
+    if path.suffix == ".jsonl" and not path.exists():  # a video index (data.video_folder), never a hub id
+        raise MissingInput(f"{spec}: no such video index file")
     if path.exists() or not HUB_ID.match(spec):
         if not path.exists():
             raise MissingInput(f"{spec}: no such dataset directory (nor a hub id such as lerobot/pusht[@rev])")

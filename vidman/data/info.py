@@ -1,4 +1,5 @@
-"""Human-readable summary of a LeRobot v3.0 dataset (``vidman dataset info ROOT``): what to pass to ``--cameras``."""
+"""Human-readable summary of a LeRobot v3.0 dataset or a video index (``vidman dataset info ROOT``): what
+to pass to ``--cameras``."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from vidman.data.lerobot import LeRobotMeta, camera_name
+from vidman.data.video_folder import VideoFolder, is_video_index
 
 
 def _fmt(v: np.ndarray) -> str:
@@ -16,6 +18,8 @@ def _fmt(v: np.ndarray) -> str:
 
 def dataset_info(root: str | Path) -> str:
     """Plain-text report: episodes, frames, fps, features (dtype/shape/codec), tasks, vector stats."""
+    if is_video_index(root):
+        return _index_info(VideoFolder.load(root))
     meta = LeRobotMeta.load(root)
     lengths = np.array([ep["length"] for ep in meta.episodes])
     lines = [
@@ -53,6 +57,23 @@ def dataset_info(root: str | Path) -> str:
         for name in ("mean", "std", "min", "max"):
             if name in st:
                 lines.append(f"    {name:<4} {_fmt(st[name])}")
+    return "\n".join(lines)
+
+
+def _index_info(v: VideoFolder) -> str:
+    lengths = np.array([ep["length"] for ep in v.episodes])
+    sizes = sorted(set(v.sizes))
+    lines = [
+        f"video index {v.root}",
+        f"episodes  {v.total_episodes} videos   frames {v.total_frames}   fps {v.fps:g}   "
+        f"episode length min/mean/max {lengths.min()}/{lengths.mean():.1f}/{lengths.max()}",
+        f"frames    {', '.join(f'{h}x{w}' for h, w in sizes)} (each resized to the model's square)",
+        f"camera    {v.camera!r} (--cameras {v.camera})" if v.camera else
+        "camera    none named: the videos stand for the one camera a run trains on (--cameras NAME)",
+        "actions   none: stage 1 (vidman pretrain) and train-vae only",
+        "", f"tasks ({len(v.tasks)})",
+    ]
+    lines += [f"  {i:>4}  {t}" for i, t in enumerate(v.tasks)]
     return "\n".join(lines)
 
 

@@ -5,7 +5,9 @@ once and cached on disk under ``$VIDMAN_CACHE`` (default ``~/.cache/vidman``), k
 identity of the camera's files (``camera_fingerprint``), the VAE's identity, the image size and, for
 image augmentation, the pixel shift of a view; the cache holds one latent per frame (and view) in the
 dataset's global frame order. Cameras are named by full
-feature key or short name (``LeRobotMeta.camera_key``), stored as ``video`` or ``image`` features.
+feature key or short name (``LeRobotMeta.camera_key``), stored as ``video`` or ``image`` features. A
+dataset root is a LeRobot directory or a video index (``data.video_folder``: a ``.jsonl`` list of video
+files and their instructions, no actions), read through ``video_folder.load_source``/``source_frames``.
 Encoding goes episode by episode into an on-disk ``.npy`` and resumes after an interruption; a batch
 is one vectorised gather (``data.windows.WindowSource``) over the memory-mapped latents, so neither
 encoding nor training holds a dataset's latents or frames in memory. The tokenizer and the text
@@ -26,8 +28,9 @@ import numpy as np
 import torch
 
 from vidman.data.frames import resize_frames, shift_frames
-from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, iter_frames, read_columns
+from vidman.data.lerobot import DatasetError, LeRobotMeta, camera_files, read_columns
 from vidman.data.normalize import ACTION_KEY, STATE_KEY
+from vidman.data.video_folder import VideoFolder, load_source, source_frames
 from vidman.data.windows import episode_bounds
 from vidman.errors import InvalidInput
 from vidman.io import atomic_write_text, save_json
@@ -99,16 +102,16 @@ def _open_latents(path: Path) -> torch.Tensor:
     return torch.from_numpy(np.load(path, mmap_mode="c"))
 
 
-def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, chunk: int = 256,
+def encode_camera(meta: LeRobotMeta | VideoFolder, camera: str, tokenizer, image_size: int, chunk: int = 256,
                   dtype: str = "float32", shift: tuple[int, int] = (0, 0)) -> torch.Tensor:
     """Latents (N, C, h, w) of every frame of ``camera`` (full key or short name; video or image feature),
     cached per (frames' content identity, VAE, image size, dtype, shift) and returned memory-mapped.
     ``shift`` (dy, dx) encodes the frames translated by that many pixels after resizing
     (``frames.shift_frames``): one shifted view of the data for image augmentation.
 
-    Frames are decoded episode by episode and encoded ``chunk`` at a time in global frame order (the
-    same batches whatever the episode lengths), so memory holds at most one episode and one chunk of
-    frames. Each chunk is written straight into an on-disk ``.npy`` and its count recorded; an
+    Frames are decoded episode by episode (a video index's in blocks), resized as they come, and
+    encoded ``chunk`` at a time in global frame order (the same batches whatever the episode lengths),
+    so memory holds at most one episode and one chunk of frames. Each chunk is written straight into an on-disk ``.npy`` and its count recorded; an
     interrupted encode continues after the last recorded chunk. ``dtype`` "float16" halves the cache;
     the default float32 keeps the latents the recorded results were trained on."""
     key = meta.camera_key(camera)
@@ -116,7 +119,8 @@ def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, ch
         raise InvalidInput(f"latent dtype must be one of {sorted(LATENT_DTYPES)}, got {dtype!r}")
     dy, dx = (int(v) for v in shift)
     view = f"-shift{dy}_{dx}" if (dy, dx) != (0, 0) else ""
-    root = cache_root() / "latents" / camera_fingerprint(meta, key) / tokenizer.identity / f"{image_size}-{dtype}{view}"
+    ident = meta.identity if isinstance(meta, VideoFolder) else camera_fingerprint(meta, key)
+    root = cache_root() / "latents" / ident / tokenizer.identity / f"{image_size}-{dtype}{view}"
     final = root / "latents.npy"
     if final.exists():
         return _open_latents(final)
@@ -128,7 +132,7 @@ def encode_camera(meta: LeRobotMeta, camera: str, tokenizer, image_size: int, ch
     return _open_latents(final)
 
 
-def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk: int, dtype: str, root: Path,
+def _encode_into(meta: LeRobotMeta | VideoFolder, key: str, tokenizer, image_size: int, chunk: int, dtype: str, root: Path,
                  shift: tuple[int, int]) -> None:
     final, partial, progress = root / "latents.npy", root / "latents.partial.npy", root / "progress.json"
     lengths = np.array([ep["length"] for ep in meta.episodes])
@@ -145,7 +149,7 @@ def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk:
         except (ValueError, KeyError, OSError, json.JSONDecodeError):  # unreadable leftovers: start again
             done, out = 0, None
     first = int(np.searchsorted(starts, done, side="right") - 1)  # episode holding frame `done`
-    skip = done - int(starts[first])  # its frames already encoded
+    skip = done - int(starts[first])  # its frames already encoded: the first `skip` frames read are dropped
 
     def write(z: torch.Tensor) -> None:
         nonlocal out, done
@@ -159,15 +163,19 @@ def _encode_into(meta: LeRobotMeta, key: str, tokenizer, image_size: int, chunk:
 
     pending, held = [], 0
     with torch.inference_mode():
-        for ep, frames in iter_frames(meta, key, list(range(first, len(lengths))) if done < total else []):
-            pending.append(torch.from_numpy(frames[skip:] if ep == first else frames))  # (T, H, W, 3) uint8
+        for _, frames in source_frames(meta, key, list(range(first, len(lengths))) if done < total else []):
+            cut, skip = min(skip, len(frames)), skip - min(skip, len(frames))
+            if cut == len(frames):
+                continue
+            # resized per block (the same values as per chunk: each frame on its own), so frames of any size mix
+            pending.append(resize_frames(torch.from_numpy(frames[cut:]), image_size))  # (T, 3, S, S)
             held += len(pending[-1])
             while held >= chunk:
                 buf = torch.cat(pending)
-                write(tokenizer.encode(shift_frames(resize_frames(buf[:chunk], image_size), *shift)).float().cpu())
+                write(tokenizer.encode(shift_frames(buf[:chunk], *shift)).float().cpu())
                 pending, held = [buf[chunk:]], held - chunk
         if held:
-            write(tokenizer.encode(shift_frames(resize_frames(torch.cat(pending), image_size), *shift)).float().cpu())
+            write(tokenizer.encode(shift_frames(torch.cat(pending), *shift)).float().cpu())
     del out
     os.replace(partial, final)
     progress.unlink()
@@ -258,7 +266,8 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
                     shifts: list[tuple[int, int]] | None = None) -> EncodedData:
     """Load and pre-encode every frame of ``roots`` for ``cameras`` (full keys or short names, video or
     image features) and the instructions. With actions, ``observation.state`` is optional: a run's
-    datasets either all have it (same width) or none does (``EncodedData.has_state`` False).
+    datasets either all have it (same width) or none does (``EncodedData.has_state`` False). A root may
+    be a video index (``video_folder.VideoFolder``: one camera, no actions) where ``with_actions`` is False.
 
     All datasets of one run share one fps, since the window's interval ``s`` counts dataset frames.
     ``camera_maps`` (one per dataset, from a mixture file) name each dataset's camera for a camera
@@ -276,7 +285,7 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
     tasks: list[str] = []
     sizes: dict[str, tuple[int, int]] = {}
     # every dataset is checked (fps, cameras, widths) before any is encoded: a bad one fails at once
-    metas = [LeRobotMeta.load(root) for root in roots]
+    metas = [load_source(root) for root in roots]
     first, fps = roots[0], metas[0].fps
     names = camera_maps or [{}] * len(roots)
     dims = None
@@ -284,6 +293,10 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
         if meta.fps != fps:
             raise InvalidInput(f"{root}: fps {meta.fps} differs from {fps} of {first}; one run trains on one fps, "
                                f"because the window's interval s counts dataset frames (resample, or train them apart)")
+        if isinstance(meta, VideoFolder) and (with_actions or len(cameras) > 1):
+            raise InvalidInput(f"{root}: a video index is one camera's frames, without actions or states; it trains "
+                               f"stage 1 (vidman pretrain) on one camera" + (", not stage 2" if with_actions else
+                               f", not the {len(cameras)} cameras {list(cameras)}"))
         for c in cameras:
             meta.camera_key(nm.get(c, c))
         if with_actions:
@@ -303,7 +316,7 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
         keys = ["task_index", "episode_index"]
         if with_actions:
             keys += [ACTION_KEY] + ([STATE_KEY] if dims[0] else [])
-        cols = read_columns(meta, keys)
+        cols = meta.read_columns(keys) if isinstance(meta, VideoFolder) else read_columns(meta, keys)
         for t in meta.tasks:  # one task table across datasets, keyed by instruction text
             if t not in tasks:
                 tasks.append(t)

@@ -122,6 +122,29 @@ def probe(path: str | Path) -> dict:
         }
 
 
+def scan(path: str | Path) -> dict:
+    """Decode every frame of a video without converting it to RGB: {"frames": N, "height", "width", "fps"}.
+    A file whose frame size changes mid-stream, or that holds no frame, is a ``VideoError`` naming it."""
+    n, size = 0, None
+    with _open(path) as c:
+        s = c.streams.video[0]
+        s.codec_context.thread_type = "AUTO"
+        rate = s.average_rate or s.base_rate
+        try:
+            for frame in c.decode(s):
+                if size is None:
+                    size = (frame.height, frame.width)
+                elif (frame.height, frame.width) != size:
+                    raise VideoError(f"video {path}: frame {n} is {frame.height}x{frame.width}, the frames before "
+                                     f"it {size[0]}x{size[1]}; re-encode it at one size (ffmpeg -vf scale=W:H)")
+                n += 1
+        except av.error.FFmpegError as e:
+            raise VideoError(f"cannot decode {path} (after {n} frames): {e}") from e
+    if not n:
+        raise VideoError(f"video {path} holds no decodable frame")
+    return {"frames": n, "height": size[0], "width": size[1], "fps": float(rate) if rate else 0.0}
+
+
 def _open(path: str | Path):
     path = Path(path)
     if not path.is_file():
@@ -139,7 +162,9 @@ def _open(path: str | Path):
 def iter_decode(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, threads: int = 2):
     """Yield every frame with start_s <= t < end_s, decoded sequentially: uint8 (H, W, 3) each.
 
-    The same frames, in the same order, as ``decode_all``; only one frame is held at a time."""
+    The same frames, in the same order, as ``decode_all``; only one frame is held at a time. Without
+    bounds (the defaults) every decoded frame is yielded, whatever its timestamp (``scan`` counts them so)."""
+    bounded = start_s > 0 or end_s < np.inf
     with _open(path) as c:
         s = c.streams.video[0]
         s.codec_context.thread_type = "AUTO"
@@ -149,11 +174,12 @@ def iter_decode(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, t
             c.seek(int(start_s / s.time_base), stream=s, backward=True, any_frame=False)
         try:
             for frame in c.decode(s):
-                t = float(frame.pts * s.time_base)
-                if t < start_s - eps:
-                    continue
-                if t >= end_s - eps:
-                    break
+                if bounded:
+                    t = float(frame.pts * s.time_base)
+                    if t < start_s - eps:
+                        continue
+                    if t >= end_s - eps:
+                        break
                 yield frame.to_ndarray(format="rgb24", **RGB_KWARGS)
         except av.error.FFmpegError as e:
             raise VideoError(f"cannot decode {path}: {e}") from e

@@ -18,8 +18,8 @@ import torch
 
 from vidman.data.frames import resize_frames
 from vidman.data.latents import encode_datasets
-from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import normalize_by_dataset
+from vidman.data.video_folder import load_source, source_frames
 from vidman.data.windows import WindowSource
 from vidman.errors import InvalidInput, MissingInput
 from vidman.evaluation.closed_loop import evaluate_metaworld
@@ -144,12 +144,13 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     gen = torch.Generator().manual_seed(seed)
     pred = model.sample(batch["video"], batch["text"], batch["text_mask"], steps=steps, guidance=guidance, generator=gen)
     m, per, cam = w.history, w.num_frames, w.cameras[0]
-    meta = LeRobotMeta.load(data)
+    meta = load_source(data)  # a LeRobot dataset or a video index
     from vidman.data.windows import window_indices
 
     idx, _ = window_indices(cur, encoded.ep_from[cur], encoded.ep_to[cur], offs)  # (B, m+n)
     used = np.unique(encoded.episode[idx.reshape(-1)])  # decode only these episodes, not the dataset
-    real = torch.from_numpy(decode_frames(meta, (cams[0] if cams else {}).get(cam, cam), episodes=used.tolist()))
+    key = (cams[0] if cams else {}).get(cam, cam)
+    real = torch.from_numpy(np.concatenate([f for _, f in source_frames(meta, key, episodes=used.tolist())]))
     starts = np.cumsum(np.r_[0, [meta.episodes[e]["length"] for e in used]])[:-1]  # where each begins in `real`
     at = starts[np.searchsorted(used, encoded.episode[idx])] + idx - encoded.ep_from[idx]  # (B, m+n) rows of `real`
     truth = resize_frames(real[torch.as_tensor(at.reshape(-1))], image_size).unflatten(0, idx.shape)  # (B, T, 3, S, S)

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from vidman.data.frames import resize_frames
-from vidman.data.lerobot import LeRobotMeta, iter_frames
+from vidman.data.video_folder import load_source, source_frames
 from vidman.errors import InvalidInput
 from vidman.io import atomic_dir
 from vidman.models.vae import FrameTokenizer, VAEConfig, build_vae
@@ -135,7 +135,7 @@ def train_vae_on_dataset(data: str, out: str, cfg: VAETrainConfig | None = None,
     shape the VAE: more latent channels keep the 8x8 latent grid (so the STDiT's token count), and
     wider blocks cost more per step."""
     cfg = cfg or VAETrainConfig()
-    meta = LeRobotMeta.load(data)
+    meta = load_source(data)  # a LeRobot dataset or a video index
     keys = [meta.camera_key(c) for c in cfg.cameras] if cfg.cameras else meta.rgb_camera_keys
     if not keys:
         raise InvalidInput(f"{data}: no camera features (video or image) to train a VAE on")
@@ -145,7 +145,7 @@ def train_vae_on_dataset(data: str, out: str, cfg: VAETrainConfig | None = None,
         n = meta.total_frames
         take = np.sort(rng.choice(n, size=min(n, cfg.max_frames // len(keys)), replace=False))
         start = 0
-        for _, f in iter_frames(meta, key):  # one episode at a time; keep only the sampled frames
+        for _, f in source_frames(meta, key):  # one episode (or block) at a time; keep only the sampled frames
             sel = take[(take >= start) & (take < start + len(f))] - start
             start += len(f)
             if len(sel):
