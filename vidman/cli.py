@@ -69,10 +69,10 @@ def _ints(s: str) -> list[int]:
 
 
 def _vae_home(spec: str, root: str) -> Path:
-    """Where train-vae puts a dataset's VAE by default: DATA/vae, or for a hub id (whose snapshot
-    huggingface_hub owns) $VIDMAN_CACHE/vae/<org>--<name>."""
+    """Where train-vae puts a dataset's VAE by default: DATA/vae (for a video index, vae/ in its folder),
+    or for a hub id (whose snapshot huggingface_hub owns) $VIDMAN_CACHE/vae/<org>--<name>."""
     if Path(spec).exists():
-        return Path(root) / "vae"
+        return (Path(root).parent if Path(root).is_file() else Path(root)) / "vae"  # a video index: vae/ beside it
     from vidman.data.latents import cache_root
 
     return cache_root() / "vae" / spec.split("@")[0].replace("/", "--")
@@ -264,7 +264,8 @@ def _train_args(p: argparse.ArgumentParser, cls) -> None:
     _config_arg(p)
 
 
-DATA_HELP = ("datasets: local dirs or hub ids (org/name[@revision]), each optionally :WEIGHT, e.g. "
+DATA_HELP = ("datasets: local dirs, hub ids (org/name[@revision]) or video indexes (INDEX.jsonl: video files and "
+             "their instructions, stage 1 only), each optionally :WEIGHT, e.g. "
              "A:0.6 B:0.4 (the probability of drawing each dataset; default: frames uniformly); or one "
              'mixture file MIX.json: {"datasets": [{"data": A, "weight": 0.6, "cameras": {"primary": KEY}}]}')
 
@@ -332,7 +333,7 @@ def _cmd_collect_metaworld(a) -> None:
     from vidman.sim.metaworld import resolve_tasks
 
     _print_json(collect_metaworld(resolve_tasks(a.tasks), a.episodes_per_task, a.cameras, a.image_size, a.seed, a.out,
-                                  workers=a.workers, max_steps=a.max_steps))
+                                  workers=a.workers, max_steps=a.max_steps, video_only=a.video_only))
 
 
 def _cmd_train_vae(a) -> None:
@@ -507,6 +508,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="dataset directory to write (required)")
     _workers_arg(p)
     p.add_argument("--max-steps", type=_positive, default=500, help="episode step limit")
+    p.add_argument("--video-only", action="store_true",
+                   help="keep the camera frames alone, no actions or states: a stage-1 (vidman pretrain) dataset")
 
     p = command(sub, "train-vae", _cmd_train_vae, "train a small AutoencoderKL on a dataset's frames")
     p.add_argument("--data", required=True, help="dataset directory or hub id (required)")
