@@ -166,3 +166,41 @@ def test_two_collections_with_the_same_seed_are_bit_identical(tmp_path):
     ma, mb = LeRobotMeta.load(a), LeRobotMeta.load(b)
     for key in ma.video_keys:  # the decoded frames, what training sees
         np.testing.assert_array_equal(decode_video(ma, key), decode_video(mb, key))
+
+
+def test_a_video_only_collection_keeps_the_frames_and_no_actions(dataset, tmp_path):
+    """`collect metaworld --video-only`: a real expert episode, its frames alone; stage 1's reader takes it."""
+    import torch
+
+    from vidman.data.latents import encode_datasets
+    from vidman.data.lerobot import DatasetError, LeRobotMeta, decode_video, read_columns
+
+    out = tmp_path / "videos"
+    summary = collect_metaworld(out=out, **{**ARGS, "episodes_per_task": 1, "video_only": True})
+    close_cached_env()
+    meta, record = LeRobotMeta.load(out), json.loads((out / COLLECTION_FILE).read_text())
+    assert summary["episodes"] == 1 and record["video_only"] is True
+    assert "action" not in meta.features and "observation.state" not in meta.features
+    with pytest.raises(DatasetError, match="'action'"):
+        read_columns(meta, ["action"])
+    full = json.loads((dataset[0] / COLLECTION_FILE).read_text())
+    assert record["episodes"][0] == full["episodes"][0]  # the same configuration and length as with actions
+    # ... and the same frames, bit for bit (the encoder is deterministic)
+    np.testing.assert_array_equal(decode_video(meta, "observation.images.corner"),
+                                  decode_video(LeRobotMeta.load(dataset[0]), "observation.images.corner", episodes=[0]))
+
+    class Text:  # the latent cache takes any text encoder and tokenizer with these methods
+        def encode(self, texts):
+            return torch.ones(len(texts), 1, 8), torch.ones(len(texts), 1, dtype=torch.bool)
+
+    class Pool:
+        identity = "mean-pool-4"
+
+        def encode(self, x):  # (N, 3, 16, 16) -> (N, 3, 4, 4)
+            return torch.nn.functional.avg_pool2d(x, 4)
+
+    tok = Pool()
+    data = encode_datasets([str(out)], ("corner",), tok, Text(), 16, with_actions=False)
+    assert data.latents["corner"].shape[0] == record["episodes"][0]["length"] and data.action is None
+    with pytest.raises(ValueError, match="'action'"):
+        encode_datasets([str(out)], ("corner",), tok, Text(), 16, with_actions=True)  # not a stage-2 dataset

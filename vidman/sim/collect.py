@@ -10,6 +10,10 @@ fps: Meta-World's control step is 5 x 2.5 ms = 12.5 ms of sim time (80 Hz). We s
 (a common lerobot playback rate; mp4s stay watchable): ``frame_index`` is the env step and
 ``timestamp = frame_index / fps``; nothing in vidman reads real time out of it.
 
+``video_only=True`` (``vidman collect metaworld --video-only``) keeps the camera frames alone: the expert
+still acts, but the dataset has no ``action`` or ``observation.state`` feature, as raw footage has none.
+Such a dataset is for stage 1 (``vidman pretrain``), which reads no actions.
+
 Bookkeeping lives in ``meta/vidman_collection.json``; it is rewritten (atomically) before every
 episode is appended, with ``"complete": false`` until the end, so an interrupted run is
 recognisable and re-running the same command resumes after the last complete episode.
@@ -36,10 +40,11 @@ MAX_ATTEMPT_FACTOR = 4  # give up on a task after 4 x episodes + 20 expert attem
 
 # ------------------------------------------------------------------------- one episode (worker side)
 def expert_episode(task: str, config: tuple[int, int], cameras: tuple[str, ...], size: int,
-                   max_steps: int) -> dict:
+                   max_steps: int, video_only: bool = False) -> dict:
     """Roll the scripted expert on one configuration. Returns {"success", "length", "frames", "data"}
     with data = {"observation.images.<cam>": (T, H, W, 3) uint8, "observation.state": (T, 4),
-    "action": (T, 4) clipped}; row t is (observation before step t, action of step t)."""
+    "action": (T, 4) clipped}; row t is (observation before step t, action of step t). With
+    ``video_only`` data holds the images alone."""
     env = cached_env(task, tuple(cameras), size, max_steps)
     obs = env.reset(config)
     images: dict[str, list] = {c: [] for c in cameras}
@@ -53,21 +58,24 @@ def expert_episode(task: str, config: tuple[int, int], cameras: tuple[str, ...],
         actions.append(action)
         obs, _, success, done = env.step(action)
     data = {f"observation.images.{c}": np.stack(v) for c, v in images.items()}
-    data["observation.state"] = np.stack(states).astype(np.float32)
-    data["action"] = np.stack(actions).astype(np.float32)
+    if not video_only:
+        data["observation.state"] = np.stack(states).astype(np.float32)
+        data["action"] = np.stack(actions).astype(np.float32)
     # frames rendered: every stored observation plus the final one, per camera
     return {"success": bool(success), "length": len(actions), "frames": (len(actions) + 1) * len(cameras),
             "data": data}
 
 
 # ------------------------------------------------------------------------- bookkeeping
-def features(cameras: tuple[str, ...], size: int) -> dict:
-    """LeRobot feature spec of the collector's columns."""
+def features(cameras: tuple[str, ...], size: int, video_only: bool = False) -> dict:
+    """LeRobot feature spec of the collector's columns (the cameras alone with ``video_only``)."""
     feats = {
         f"observation.images.{c}": {"dtype": "video", "shape": [size, size, 3],
                                      "names": ["height", "width", "channels"]}
         for c in cameras
     }
+    if video_only:
+        return feats
     feats["observation.state"] = {"dtype": "float32", "shape": [4],
                                   "names": ["hand_x", "hand_y", "hand_z", "gripper_opening"]}
     feats["action"] = {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "gripper"]}
@@ -89,14 +97,15 @@ def read_collection(root: str | Path) -> dict:
         raise InvalidInput(f"{path} is not valid JSON: {e}") from None
 
 
-_SETTINGS = ("tasks", "episodes_per_task", "cameras", "size", "seed", "max_steps", "fps", "n_eval_configs")
+_SETTINGS = ("tasks", "episodes_per_task", "cameras", "size", "seed", "max_steps", "fps", "n_eval_configs", "video_only")
+_SETTING_DEFAULTS = {"video_only": False}  # what a record written before the setting existed means
 
 
 def _resume_state(out: Path, settings: dict, num_written: int) -> tuple[list, dict]:
     """Episodes and attempts of an interrupted run, cut back to the episodes the writer completed."""
     meta = read_collection(out)
     for k in _SETTINGS:
-        if meta.get(k) != settings[k]:
+        if meta.get(k, _SETTING_DEFAULTS.get(k)) != settings[k]:
             raise InvalidInput(f"cannot resume {out}: {k} was {meta.get(k)!r}, now {settings[k]!r}; "
                                "use the same arguments or a new output directory")
     episodes = meta["episodes"][:num_written]
@@ -125,9 +134,11 @@ def collect_metaworld(
     fps: int = DEFAULT_FPS,
     n_eval_configs: int = 50,
     progress: bool = True,
+    video_only: bool = False,
 ) -> dict:
     """Collect successful scripted-expert episodes; returns a summary (episodes, attempts, frames,
-    seconds, frames_per_second, out). Re-running the same call on an interrupted output resumes."""
+    seconds, frames_per_second, out). Re-running the same call on an interrupted output resumes.
+    ``video_only`` keeps the camera frames alone (no actions or states: a stage-1 dataset)."""
     from vidman.data.lerobot import LeRobotWriter
 
     tasks = resolve_tasks(tasks)
@@ -139,7 +150,7 @@ def collect_metaworld(
     MetaWorldEnv.check_settings(cameras, size, max_steps)
     out = Path(out)
     settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, cameras=list(cameras), size=size,
-                    seed=seed, max_steps=max_steps, fps=fps, n_eval_configs=n_eval_configs)
+                    seed=seed, max_steps=max_steps, fps=fps, n_eval_configs=n_eval_configs, video_only=bool(video_only))
     max_attempts = MAX_ATTEMPT_FACTOR * episodes_per_task + 20
     train, evals = split_configs(seed, max_attempts, n_eval_configs)
 
@@ -148,7 +159,7 @@ def collect_metaworld(
     if resume and read_collection(out).get("complete"):
         raise FileExistsError(f"{out} already holds a finished collection ({meta_path}); "
                               "choose a new output directory or delete it")
-    writer = LeRobotWriter(out, fps=fps, features=features(cameras, size), robot_type="sawyer",
+    writer = LeRobotWriter(out, fps=fps, features=features(cameras, size, video_only), robot_type="sawyer",
                            codec="h264", resume=resume)
     episodes, attempts = _resume_state(out, settings, writer.num_episodes) if resume else ([], {})
     meta = dict(format="vidman_collection", complete=False, **settings,
@@ -170,7 +181,7 @@ def collect_metaworld(
             while done[task] < episodes_per_task:
                 if pool is not None:
                     _submit(pool, inflight, tasks[ti:], ti, done, next_k, train, max_attempts, 2 * workers,
-                            episodes_per_task, (cameras, size, max_steps))
+                            episodes_per_task, (cameras, size, max_steps, video_only))
                 if next_k[task] >= max_attempts and not any(key[0] == ti for key in inflight):
                     raise RuntimeError(f"{task}: the scripted expert succeeded on only {done[task]} of "
                                        f"{max_attempts} training configurations (seed {seed})")
@@ -181,7 +192,7 @@ def collect_metaworld(
                 else:
                     k = next_k[task]
                     next_k[task] += 1
-                    res = expert_episode(task, train[k], cameras, size, max_steps)
+                    res = expert_episode(task, train[k], cameras, size, max_steps, video_only)
                 frames += res["frames"]
                 n_attempts += 1
                 cfg_seed, cfg_idx = train[k]
