@@ -44,6 +44,16 @@ README_EXPECTED = {
                            "wrist_cameras": ("wrist",), "history": None, "interval": None, "cameras": None, "init": "s1"}),
     "vidman eval offline s2": ("_cmd_eval_offline", {"run_dir": "s2", "seed": 0}),
     "vidman serve s2": ("_cmd_serve", {"run_dir": "s2", "host": "127.0.0.1", "port": 8000}),
+    "vidman dataset info footage/videos.jsonl": ("_cmd_dataset_info", {"root": "footage/videos.jsonl"}),
+    "vidman train-vae --data footage/videos.jsonl": ("_cmd_train_vae", {"steps": 2000, "out": None}),
+    "vidman pretrain --data footage/videos.jsonl --out s1":
+        ("_cmd_pretrain", {"data": ["footage/videos.jsonl"], "steps": 1500, "window": {"cameras": ("corner",)}}),
+    "vidman pretrain --data footage/videos.jsonl:0.3 DS:0.7 --out s1 --cameras image --vae footage/vae":
+        ("_cmd_pretrain", {"data": ["footage/videos.jsonl:0.3", "DS:0.7"], "vae": "footage/vae",
+                           "window": {"cameras": ("image",)}}),
+    "vidman collect metaworld --tasks mt50 --episodes-per-task 5 --cameras corner --video-only --out mw_videos":
+        ("_cmd_collect_metaworld", {"tasks": "mt50", "episodes_per_task": 5, "cameras": ("corner",),
+                                    "video_only": True, "out": "mw_videos"}),
     "vidman pretrain --data DS --out s1 --cameras front":
         ("_cmd_pretrain", {"steps": 1500, "window": {"cameras": ("front",)}}),
     "vidman serve vidman_quickstart/stage2 --host 127.0.0.1 --port 8000":
