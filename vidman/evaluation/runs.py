@@ -150,10 +150,11 @@ def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, step
     idx, _ = window_indices(cur, encoded.ep_from[cur], encoded.ep_to[cur], offs)  # (B, m+n)
     used = np.unique(encoded.episode[idx.reshape(-1)])  # decode only these episodes, not the dataset
     key = (cams[0] if cams else {}).get(cam, cam)
-    real = torch.from_numpy(np.concatenate([f for _, f in source_frames(meta, key, episodes=used.tolist())]))
+    # resized as read (each frame on its own: the same values), so a video index's frames of several sizes stack
+    real = torch.cat([resize_frames(torch.from_numpy(f), image_size) for _, f in source_frames(meta, key, episodes=used.tolist())])
     starts = np.cumsum(np.r_[0, [meta.episodes[e]["length"] for e in used]])[:-1]  # where each begins in `real`
     at = starts[np.searchsorted(used, encoded.episode[idx])] + idx - encoded.ep_from[idx]  # (B, m+n) rows of `real`
-    truth = resize_frames(real[torch.as_tensor(at.reshape(-1))], image_size).unflatten(0, idx.shape)  # (B, T, 3, S, S)
+    truth = real[torch.as_tensor(at.reshape(-1))].unflatten(0, idx.shape)  # (B, T, 3, S, S)
     with torch.inference_mode():
         lat = pred[:, :, :per].permute(0, 2, 1, 3, 4).flatten(0, 1)  # first camera's frames (B*T, C, h, w)
         decoded = tokenizer.decode(lat).clamp(0, 1).unflatten(0, (len(cur), per))  # (B, T, 3, S, S)
