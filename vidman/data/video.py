@@ -8,6 +8,11 @@ the parent converted a frame deadlocks on it, so ``threads=1`` is passed there. 
 lerobot[dataset] installs) has no ``threads`` argument and converts on the calling thread already.
 Decoding a range seeks to the keyframe at or before its start and decodes forward (``iter_decode``),
 so a short GOP (the writer's default is 10) keeps episode reads cheap.
+H.264 is encoded on one thread (``ENCODE_THREADS``): libx264 left to choose picks 1.5 x the CPUs the
+process may run on (its affinity mask), and its bitstream depends on that count, so the same frames
+encoded under ``taskset -c 0`` (or a 1-CPU container or cpuset) and on 2 CPUs decoded differently in
+every frame (up to 55 of 255 levels). With a fixed count the files are byte-identical on any machine
+and under any load (docs/guide/reliability.md, "Collections are reproducible").
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ RGB_KWARGS = {"threads": 1} if int(av.__version__.split(".")[0]) >= 16 else {}
 
 # Encoder names for the codecs the writer accepts (lerobot's VALID_VIDEO_CODECS minus hevc).
 ENCODERS = {"h264": "libx264", "libx264": "libx264", "av1": "libsvtav1", "libsvtav1": "libsvtav1"}
+ENCODE_THREADS = 1  # libx264 threads: a fixed count makes its output independent of the machine (see above)
 
 
 class VideoError(ValueError):
@@ -58,6 +64,8 @@ def encode_frames(path: str | Path, frames: np.ndarray, fps: int, codec: str = "
         cc.width, cc.height, cc.pix_fmt = w, h, "yuv420p"
         cc.gop_size = gop
         cc.time_base = Fraction(1, fps)
+        if enc == "libx264":  # SVT-AV1's output was the same on 1 and 2 CPUs; x264's was not
+            cc.thread_count = ENCODE_THREADS
         for i, img in enumerate(frames):
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
             frame.pts = i
@@ -114,6 +122,29 @@ def probe(path: str | Path) -> dict:
         }
 
 
+def scan(path: str | Path) -> dict:
+    """Decode every frame of a video without converting it to RGB: {"frames": N, "height", "width", "fps"}.
+    A file whose frame size changes mid-stream, or that holds no frame, is a ``VideoError`` naming it."""
+    n, size = 0, None
+    with _open(path) as c:
+        s = c.streams.video[0]
+        s.codec_context.thread_type = "AUTO"
+        rate = s.average_rate or s.base_rate
+        try:
+            for frame in c.decode(s):
+                if size is None:
+                    size = (frame.height, frame.width)
+                elif (frame.height, frame.width) != size:
+                    raise VideoError(f"video {path}: frame {n} is {frame.height}x{frame.width}, the frames before "
+                                     f"it {size[0]}x{size[1]}; re-encode it at one size (ffmpeg -vf scale=W:H)")
+                n += 1
+        except av.error.FFmpegError as e:
+            raise VideoError(f"cannot decode {path} (after {n} frames): {e}") from e
+    if not n:
+        raise VideoError(f"video {path} holds no decodable frame")
+    return {"frames": n, "height": size[0], "width": size[1], "fps": float(rate) if rate else 0.0}
+
+
 def _open(path: str | Path):
     path = Path(path)
     if not path.is_file():
@@ -131,7 +162,9 @@ def _open(path: str | Path):
 def iter_decode(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, threads: int = 2):
     """Yield every frame with start_s <= t < end_s, decoded sequentially: uint8 (H, W, 3) each.
 
-    The same frames, in the same order, as ``decode_all``; only one frame is held at a time."""
+    The same frames, in the same order, as ``decode_all``; only one frame is held at a time. Without
+    bounds (the defaults) every decoded frame is yielded, whatever its timestamp (``scan`` counts them so)."""
+    bounded = start_s > 0 or end_s < np.inf
     with _open(path) as c:
         s = c.streams.video[0]
         s.codec_context.thread_type = "AUTO"
@@ -141,11 +174,12 @@ def iter_decode(path: str | Path, start_s: float = 0.0, end_s: float = np.inf, t
             c.seek(int(start_s / s.time_base), stream=s, backward=True, any_frame=False)
         try:
             for frame in c.decode(s):
-                t = float(frame.pts * s.time_base)
-                if t < start_s - eps:
-                    continue
-                if t >= end_s - eps:
-                    break
+                if bounded:
+                    t = float(frame.pts * s.time_base)
+                    if t < start_s - eps:
+                        continue
+                    if t >= end_s - eps:
+                        break
                 yield frame.to_ndarray(format="rgb24", **RGB_KWARGS)
         except av.error.FFmpegError as e:
             raise VideoError(f"cannot decode {path}: {e}") from e
