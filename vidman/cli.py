@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from vidman.config import WindowConfig
+from vidman.data.spec import DataSpec
 from vidman.errors import InvalidInput, MissingInput, UserError
 from vidman.io import read_json
 from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES, Profile
@@ -120,47 +121,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         raise InvalidInput(f"--config {a.config}: unknown option(s) {unknown} for `vidman {a.cmd}`")
     sub.set_defaults(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
     return ap.parse_args(argv)
-
-
-def _data_specs(specs: list[str]) -> tuple[list[str], list[float] | None]:
-    """``--data`` entries as local paths plus optional weights: ``DIR``, ``org/name[@rev]`` (a hub
-    dataset, resolved through the hub cache), each optionally ``:WEIGHT``. Weights go all or none."""
-    from vidman.data.hub import resolve_dataset
-
-    roots, weights = [], []
-    for spec in specs:
-        head, sep, tail = spec.rpartition(":")
-        try:
-            w = float(tail) if sep and head else None
-        except ValueError:
-            w = None
-        roots.append(str(resolve_dataset(head if w is not None else spec)))
-        weights.append(w)
-    if all(w is None for w in weights):
-        return roots, None
-    if any(w is None for w in weights):
-        raise InvalidInput(f"--data: give a weight to every dataset or to none (DIR:0.6 DIR2:0.4), got {specs}")
-    return roots, weights
-
-
-def _mixture_file(path: str) -> tuple[list[str], list[str], list[float] | None, list[dict], list[dict | None]]:
-    """A mixture file: {"datasets": [{"data": DIR or org/name, "weight": 0.6, "cameras": {ROLE: KEY},
-    "gripper": {"index": 6, "open": 1.0, "closed": 0.0}}]}. Returns (specs, roots, weights, camera maps, grippers)."""
-    try:
-        entries = json.loads(Path(path).read_text())["datasets"]
-        specs = [str(e["data"]) for e in entries]
-        weights = [e.get("weight") for e in entries]
-        maps = [dict(e.get("cameras") or {}) for e in entries]
-        grippers = [dict(e["gripper"]) if e.get("gripper") else None for e in entries]
-    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
-        raise InvalidInput(f"{path}: a mixture file is {{\"datasets\": [{{\"data\": DIR, \"weight\": W, \"cameras\": "
-                         f"{{ROLE: KEY}}}}, ...]}} ({type(e).__name__}: {e})") from None
-    if any(w is None for w in weights) and not all(w is None for w in weights):
-        raise InvalidInput(f"{path}: give a weight to every dataset or to none")
-    roots, _ = _data_specs(specs)
-    if any(grippers) and weights[0] is None:
-        raise InvalidInput(f"{path}: gripper conventions apply to a weighted mixture (each dataset its own statistics)")
-    return specs, roots, (None if weights[0] is None else [float(w) for w in weights]), maps, grippers
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -282,23 +242,16 @@ def config_of(a: argparse.Namespace):
     return cls.resolve(a.preset, **given) if cls is not VAETrainConfig else cls.resolve(**given)
 
 
-def _resolve_data(a, mixtures: bool = False):
-    """``--data`` as local roots (``a.data``; the specs as given stay in ``a.data_specs``), with a
-    mixture's (weights, camera maps, grippers), each None for plain datasets."""
-    weights, maps, grippers = None, None, None
-    a.data_specs = a.data if isinstance(a.data, list) else [a.data]
-    if len(a.data_specs) == 1 and a.data_specs[0].endswith(".json") and Path(a.data_specs[0]).is_file():
-        if not mixtures:
-            raise InvalidInput(f"a mixture file is for pretrain and finetune; {a.cmd} takes a dataset")
-        a.data_specs, roots, weights, maps, grippers = _mixture_file(a.data_specs[0])
-    else:
-        roots, weights = _data_specs(a.data_specs)
-        if weights is not None:  # the specs as given, without their weights
-            a.data_specs = [x.rpartition(":")[0] for x in a.data_specs]
-    if weights is not None and not mixtures:
-        raise InvalidInput(f"--data weights are for pretrain and finetune; {a.cmd} takes plain datasets")
-    a.data = roots if isinstance(a.data, list) else roots[0]
-    return weights, maps, (grippers if grippers and any(grippers) else None)
+def _resolve_data(a, mixtures: bool = False) -> DataSpec:
+    """``--data`` parsed once (``DataSpec.parse``): ``a.data`` becomes the local roots (one root for a
+    one-dataset command) and ``a.data_specs`` the datasets as given. Weights and mixture files are
+    refused unless the command takes ``mixtures``."""
+    spec = DataSpec.parse(a.data if isinstance(a.data, list) else [a.data])
+    if not mixtures:
+        spec.plain(a.cmd)
+    a.data_specs = spec.specs
+    a.data = spec.roots if isinstance(a.data, list) else spec.roots[0]
+    return spec
 
 
 def _default_vae(a) -> str:
@@ -349,8 +302,8 @@ def _cmd_pretrain(a) -> None:
     from vidman.training.stages import pretrain
 
     cfg = config_of(a)
-    weights, maps, _ = _resolve_data(a, mixtures=True)
-    pretrain(a.data, a.out, cfg, vae=_default_vae(a), weights=weights, camera_maps=maps)
+    spec = _resolve_data(a, mixtures=True)
+    pretrain(spec, a.out, cfg, vae=_default_vae(a))
     print(f"stage-1 model: {Path(a.out) / 'model'}")
 
 
@@ -358,9 +311,8 @@ def _cmd_finetune(a) -> None:
     from vidman.training.stages import finetune
 
     cfg = config_of(a)
-    weights, maps, grippers = _resolve_data(a, mixtures=True)
-    finetune(a.data, a.out, cfg, init=a.init, vae=None if a.init else _default_vae(a), weights=weights,
-             camera_maps=maps, grippers=grippers)
+    spec = _resolve_data(a, mixtures=True)
+    finetune(spec, a.out, cfg, init=a.init, vae=None if a.init else _default_vae(a))
     print(f"policy: {Path(a.out) / 'model'}")
 
 

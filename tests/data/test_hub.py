@@ -46,16 +46,21 @@ def test_offline_missing_dataset_says_where_a_copy_goes(hub):
 
 
 def test_cli_takes_hub_ids_and_weights(hub, tmp_path, capsys):
-    from vidman.cli import _data_specs, main
+    from vidman.cli import main
+    from vidman.data.spec import DataSpec
 
     assert main(["dataset", "info", "vidman/v30_image_wrist"]) == 0
     assert "frames 46" in capsys.readouterr().out
     other = shutil.copytree(FIXTURE, tmp_path / "local")
-    roots, weights = _data_specs(["vidman/v30_image_wrist:0.7", f"{other}:0.3"])
-    assert roots[0].endswith(SHA) and roots[1] == str(other) and weights == [0.7, 0.3]
-    assert _data_specs([str(other)]) == ([str(other)], None)
+    spec = DataSpec.parse(["vidman/v30_image_wrist:0.7", f"{other}:0.3"])
+    assert spec.roots[0].endswith(SHA) and spec.roots[1] == str(other) and spec.weights == [0.7, 0.3]
+    assert spec.specs == ["vidman/v30_image_wrist", str(other)]
+    plain = DataSpec.parse([str(other)])
+    assert (plain.roots, plain.weights, plain.camera_maps, plain.grippers) == ([str(other)], None, None, None)
     with pytest.raises(ValueError, match="give a weight to every dataset or to none"):
-        _data_specs(["vidman/v30_image_wrist:0.7", str(other)])
+        DataSpec.parse(["vidman/v30_image_wrist:0.7", str(other)])
+    with pytest.raises(ValueError, match="weights are for pretrain and finetune; eval takes plain datasets"):
+        spec.plain("eval")
 
 
 def test_train_vae_keeps_a_hub_datasets_vae_out_of_the_hub_cache(hub, tmp_path, monkeypatch):

@@ -16,6 +16,7 @@ from vidman.data.latents import encode_datasets
 from vidman.data.lerobot import LeRobotMeta, decode_frames
 from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import WindowSource
+from vidman.data.spec import DataSpec
 from vidman.models.vae import FrameTokenizer, VAEConfig
 from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 
@@ -205,10 +206,10 @@ def test_pretrain_with_weights_records_them(vae, tmp_path):
 
     data = [str(WRIST), str(FIXTURES / "v21_image_wrist")]  # one v3.0 and one v2.1 dataset, both 10 fps
     cfg = Stage1Config.resolve("tiny", steps=1, batch_size=4, window=WindowConfig(cameras=("image",), interval=2))
-    s1 = pretrain(data, tmp_path / "s1", cfg, vae=vae, progress=False, weights=[0.25, 0.75])
+    s1 = pretrain(DataSpec.of(data, weights=[0.25, 0.75]), tmp_path / "s1", cfg, vae=vae, progress=False)
     assert json.loads((s1 / "run.json").read_text())["weights"] == [0.25, 0.75]
     with pytest.raises(ValueError, match="weights"):  # resuming with other weights is refused, naming them
-        pretrain(data, s1, cfg, vae=vae, progress=False, weights=[0.5, 0.5])
+        pretrain(DataSpec.of(data, weights=[0.5, 0.5]), s1, cfg, vae=vae, progress=False)
 
 
 def test_an_action_of_unsupported_dtype_names_the_file_and_the_key(tok, tmp_path):
@@ -237,8 +238,8 @@ def test_a_weighted_mixture_normalises_each_dataset_with_its_own_statistics(tmp_
     vae = tmp_path / "vae"
     train_vae_on_dataset(str(big), str(vae), VAETrainConfig.resolve(steps=1, batch_size=4), progress=False)
     cfg = Stage2Config.resolve(steps=1, batch_size=4, chunk=4, cameras=("corner",), val_every=2)
-    run = finetune([str(big), str(small)], tmp_path / "s2", cfg, vae=str(vae), progress=False, weights=[0.5, 0.5],
-                   grippers=[None, {"index": 3, "open": -1.0, "closed": 1.0}])
+    spec = DataSpec.of([str(big), str(small)], weights=[0.5, 0.5], grippers=[None, {"index": 3, "open": -1.0, "closed": 1.0}])
+    run = finetune(spec, tmp_path / "s2", cfg, vae=str(vae), progress=False)
     norm = VidManPolicy.from_pretrained(run / "model").normalizer
     assert sorted(norm.modes) == ["action", "action@1", "observation.state", "observation.state@1"]
     assert norm.stats["action"]["max"][1] > 30 and norm.stats[norm_key("action", 1)]["max"][1] <= 6
@@ -307,7 +308,7 @@ def test_gripper_conventions_map_every_datasets_open_gripper_to_plus_one(tok, tm
     """Dataset 0 opens at +1, dataset 1 (inverted convention) at -1: normalised, open is +1 in both, and
     unnormalising with dataset 0's statistics (the deployed policy) gives dataset 0's raw values."""
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
-    from vidman.cli import _mixture_file
+
     from vidman.data.normalize import per_dataset_stats
     a = write_tiny_dataset(tmp_path / "a", lengths=(20, 17))  # action[3] alternates +1 (even frames), -1
     b = write_tiny_dataset(tmp_path / "b", lengths=(9, 8))
@@ -315,7 +316,7 @@ def test_gripper_conventions_map_every_datasets_open_gripper_to_plus_one(tok, tm
     mix.write_text(json.dumps({"datasets": [
         {"data": str(a), "weight": 0.5, "gripper": {"index": 3, "open": 1, "closed": -1}},
         {"data": str(b), "weight": 0.5, "gripper": {"index": -1, "open": -1, "closed": 1}}]}))
-    *_, grippers = _mixture_file(str(mix))
+    grippers = DataSpec.parse([str(mix)]).grippers
     data = encode_datasets([str(a), str(b)], ("corner",), tok, FakeText(), 16)
     stats = per_dataset_stats(data, np.arange(len(data)), grippers)
     norm = Normalizer(stats, {k: "min_max" for k in stats})
@@ -325,4 +326,4 @@ def test_gripper_conventions_map_every_datasets_open_gripper_to_plus_one(tok, tm
     assert torch.allclose(norm.unnormalize("action", torch.tensor([[0, 0, 0, 1.0]]))[0, 3], torch.tensor(1.0))
     mix.write_text(json.dumps({"datasets": [{"data": str(a), "gripper": {"index": 3, "open": 1, "closed": -1}}]}))
     with pytest.raises(ValueError, match="gripper conventions apply to a weighted mixture"):
-        _mixture_file(str(mix))
+        DataSpec.parse([str(mix)])

@@ -15,6 +15,7 @@ import torch
 from vidman.config import WindowConfig, to_dict
 from vidman.data.latents import encode_datasets, split_episodes
 from vidman.data.normalize import Normalizer, action_stats, per_dataset_stats
+from vidman.data.spec import DataSpec
 from vidman.data.windows import WindowSource
 from vidman.errors import InvalidInput
 from vidman.io import save_json
@@ -107,16 +108,16 @@ def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
 
 # -- stage 1 -------------------------------------------------------------------------------------
 
-def pretrain(data: list[str], out: str | Path, cfg: Stage1Config, *, vae: str, progress: bool = True,
-             weights: list[float] | None = None, camera_maps: list[dict[str, str]] | None = None) -> Path:
+def pretrain(data: DataSpec | list[str], out: str | Path, cfg: Stage1Config, *, vae: str, progress: bool = True) -> Path:
     """Stage 1: video diffusion pretraining (``cfg``: ``Stage1Config.resolve(preset, ...)``) on the frames
     of ``data`` through the VAE ``vae``. Writes RUN_DIR/model (EMA weights + VAE + config).
 
-    ``weights``: per-dataset sampling weights (``WindowSource``); None samples frames uniformly
-    across the datasets. ``camera_maps``: each dataset's camera for each camera role
-    (``encode_datasets``), from a mixture file."""
+    ``data``: a ``DataSpec`` (or local roots): its per-dataset sampling weights (``WindowSource``; none:
+    frames uniformly across the datasets) and camera roles (``encode_datasets``) come with it."""
     from vidman.models.vae import FrameTokenizer
 
+    spec = DataSpec.of(data)
+    data, weights, camera_maps = spec.roots, spec.weights, spec.camera_maps
     out = Path(out)
     p = run_preset(cfg.preset)
     window = cfg.window
@@ -236,18 +237,18 @@ def stage2_parts(cfg: Stage2Config, *, init: str | Path | None = None, vae: str 
     return wcfg, None, tokenizer, text, text_cfg, p.image_size
 
 
-def finetune(data: list[str], out: str | Path, cfg: Stage2Config, *, init: str | Path | None = None,
-             vae: str | None = None, progress: bool = True, weights: list[float] | None = None,
-             camera_maps: list[dict[str, str]] | None = None, grippers: list[dict | None] | None = None) -> Path:
+def finetune(data: DataSpec | list[str], out: str | Path, cfg: Stage2Config, *, init: str | Path | None = None,
+             vae: str | None = None, progress: bool = True) -> Path:
     """Stage 2: action fine-tuning (``cfg``: ``Stage2Config.resolve(preset, ...)``) from a stage-1 run
     (``init``) or from scratch (``vae`` given).
 
-    ``weights``: per-dataset sampling weights (``WindowSource``; None samples frames uniformly), and
-    then each dataset is normalised with its own statistics; ``camera_maps``: each dataset's camera
-    for each camera role, from a mixture file; ``grippers``: each dataset's gripper convention in a
-    mixture (``per_dataset_stats``)."""
+    ``data``: a ``DataSpec`` (or local roots). With per-dataset sampling weights (``WindowSource``;
+    none: frames uniformly) each dataset is normalised with its own statistics, under its gripper
+    convention (``per_dataset_stats``); camera roles map each dataset's cameras (``encode_datasets``)."""
     from vidman.models.vidman import VidManNet, VidManPolicy
 
+    spec = DataSpec.of(data)
+    data, weights, camera_maps, grippers = spec.roots, spec.weights, spec.camera_maps, spec.grippers
     out = Path(out)
     p = run_preset(cfg.preset)
     wcfg, world, tokenizer, text, text_cfg, image_size = stage2_parts(cfg, init=init, vae=vae)
