@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from vidman.sim.collect import collect_metaworld
+from vidman.sim.collect import CollectConfig, collect_metaworld
 from vidman.sim.metaworld import MT10, MetaWorldEnv
 
 
@@ -62,8 +62,7 @@ def main(argv: list[str] | None = None) -> None:
     tmp = tempfile.mkdtemp(prefix="vidman_bench_")
     try:
         per_task = a.episodes if a.full else 1
-        s = collect_metaworld(MT10, per_task, ("corner",), a.size, seed=0, out=f"{tmp}/ds", workers=a.workers,
-                              progress=True)
+        s = collect_metaworld(CollectConfig(MT10, per_task, ("corner",), a.size, seed=0, workers=a.workers), f"{tmp}/ds")
         label = "measured" if a.full else "measured (1 ep/task)"
         print(f"MT10 x {per_task} with {a.workers} workers, {label}: {s['seconds']:.1f} s, {s['episodes']} "
               f"episodes, {s['frames_rendered']} frames, {s['frames_per_second']:.1f} frames/s, "

@@ -150,9 +150,10 @@ def recorder(tmp_path, monkeypatch, tiny):
     root = (tmp_path / "w").resolve()
     root.mkdir()
 
-    def fake_collect(tasks, episodes, cameras, size, seed, out, **kw):
+    def fake_collect(cfg, out, **kw):
         shutil.copytree(tiny, out, dirs_exist_ok=True)
-        return {"tasks": list(tasks), "episodes": episodes, "cameras": list(cameras), "size": size, "seed": seed, **kw}
+        return {"tasks": list(cfg.tasks), "episodes": cfg.episodes_per_task, "cameras": list(cfg.cameras),
+                "size": cfg.size, "seed": cfg.seed, "workers": cfg.workers, "max_steps": cfg.max_steps}
 
     monkeypatch.setattr(collect, "collect_metaworld", fake_collect)
     from vidman.evaluation import report, runs

@@ -283,11 +283,11 @@ def _cmd_dataset_info(a) -> None:
 
 
 def _cmd_collect_metaworld(a) -> None:
-    from vidman.sim.collect import collect_metaworld
-    from vidman.sim.metaworld import resolve_tasks
+    from vidman.sim.collect import CollectConfig, collect_metaworld
 
-    _print_json(collect_metaworld(resolve_tasks(a.tasks), a.episodes_per_task, a.cameras, a.image_size, a.seed, a.out,
-                                  workers=a.workers, max_steps=a.max_steps, video_only=a.video_only))
+    cfg = CollectConfig(a.tasks, a.episodes_per_task, a.cameras, a.image_size, a.seed, a.workers, a.max_steps,
+                        video_only=a.video_only)
+    _print_json(collect_metaworld(cfg, a.out))
 
 
 def _cmd_train_vae(a) -> None:
@@ -341,13 +341,14 @@ def _cmd_predict_video(a) -> None:
 
 
 def _cmd_eval_metaworld(a) -> None:
-    from vidman.evaluation.runs import eval_metaworld
+    from vidman.evaluation.runs import EvalConfig, eval_metaworld
     from vidman.runs import checkpoint_run
 
     if a.checkpoint is not None:
         a.run_dir = str(checkpoint_run(a.run_dir, a.checkpoint))
-    res = eval_metaworld(a.run_dir, a.tasks, a.episodes_per_task, a.seed, a.workers, a.max_steps,
-                         a.videos_per_task, a.server, _api_key(a), a.out, a.n_action_steps, a.temporal_ensemble)
+    cfg = EvalConfig(a.tasks, a.episodes_per_task, a.seed, a.workers, a.max_steps, a.videos_per_task, a.server,
+                     _api_key(a), a.out, a.n_action_steps, a.temporal_ensemble)
+    res = eval_metaworld(a.run_dir, cfg)
     _print_json({"tasks": res["tasks"], "mean_success": res["mean_success"], **({"groups": res["groups"]} if "groups" in res else {})})
 
 
@@ -388,10 +389,10 @@ def _cmd_report(a) -> None:
 
 
 def _cmd_serve(a) -> None:
-    from vidman.serving.server import serve
+    from vidman.serving.server import ServerConfig, serve
 
-    serve(a.run_dir, host=a.host, port=a.port, api_key=_api_key(a), insecure=a.insecure, state_range=a.state_range,
-          out_of_range=a.out_of_range)
+    serve(a.run_dir, ServerConfig(host=a.host, port=a.port, api_key=_api_key(a), insecure=a.insecure,
+                                  state_range=a.state_range, out_of_range=a.out_of_range))
 
 
 def _cmd_export_lerobot(a) -> None:

@@ -58,7 +58,7 @@ def test_server_gives_the_same_chunks_and_eval_as_in_process(tmp_path):
 
 
 def test_a_bc_policy_is_served_and_evaluated_through_the_server_as_in_process(tmp_path):
-    from vidman.evaluation.runs import eval_metaworld
+    from vidman.evaluation.runs import EvalConfig, eval_metaworld
     from vidman.models.bc import BCPolicy
     from vidman.serving.server import load_policy as server_load_policy
 
@@ -81,7 +81,7 @@ def test_a_bc_policy_is_served_and_evaluated_through_the_server_as_in_process(tm
                 np.testing.assert_array_equal(client.predict_action_chunk({**obs, "step": 3 * t}), chunks[t])
             assert not np.allclose(chunks[0], chunks[-1])  # the actions follow the observations
         # `vidman eval metaworld --server URI --tasks T --out DIR`: cameras and frame size from the server's metadata
-        remote = eval_metaworld(None, TASK, server=st.uri, out=str(tmp_path / "remote"), **kw)
+        remote = eval_metaworld(None, EvalConfig(TASK, server=st.uri, out=str(tmp_path / "remote"), **kw))
     local = evaluate_metaworld(functools.partial(load_policy, str(tmp_path / "run")), TASK, cameras=("corner", "gripperPOV"),
                                size=16, out_dir=tmp_path / "local", **kw)
     assert remote["settings"]["cameras"] == ["corner", "gripperPOV"] and remote["settings"]["size"] == 16

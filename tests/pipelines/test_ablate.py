@@ -142,13 +142,13 @@ class _Fakes:
         import vidman.training.vae as vae_mod
 
         # the shared data phase (quickstart.prepare_data) imports these at call time
-        m.setattr(collect_mod, "collect_metaworld", lambda tasks, *a, **k: self.calls.append(("collect", tuple(tasks))) or {})
+        m.setattr(collect_mod, "collect_metaworld", lambda cfg, *a, **k: self.calls.append(("collect", tuple(cfg.tasks))) or {})
         m.setattr(vae_mod, "train_vae_on_dataset", lambda *a, **k: self.calls.append(("vae",)) or {})
         m.setattr(ab, "pretrain", self.pretrain)
         m.setattr(ab, "finetune", self.finetune)
         m.setattr(bcmod, "train_bc", self.train_bc)
         m.setattr(ab, "eval_offline", lambda run, seed: self._offline(run))
-        m.setattr(ab, "eval_metaworld", lambda run, tasks, *a: self._closed(run))
+        m.setattr(ab, "eval_metaworld", lambda run, cfg: self._closed(run))
 
     @staticmethod
     def _done(out, seconds):

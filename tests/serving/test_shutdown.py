@@ -24,8 +24,8 @@ SCRIPT = """
 import sys
 sys.path.insert(0, {root!r})
 from tests.helpers.serving_fakes import FakePolicy
-from vidman.serving import serve
-serve(FakePolicy(delay_s=0.5), port=0)
+from vidman.serving import ServerConfig, serve
+serve(FakePolicy(delay_s=0.5), ServerConfig(port=0))
 print("serve returned", flush=True)
 """
 

@@ -6,18 +6,18 @@ import numpy as np
 import pytest
 
 import vidman.sim.collect as collect
-from vidman.sim.collect import COLLECTION_FILE, collect_metaworld, expert_episode
+from vidman.sim.collect import CollectConfig, COLLECTION_FILE, collect_metaworld, expert_episode
 from vidman.sim.metaworld import INSTRUCTIONS, close_cached_env
 
 TASK, SIZE, STEPS = "reach-v3", 32, 150
 ARGS = dict(tasks=TASK, episodes_per_task=2, cameras=("corner",), size=SIZE, seed=0, workers=1,
-            max_steps=STEPS, n_eval_configs=5, progress=False)
+            max_steps=STEPS, n_eval_configs=5)
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("mw") / "ds"
-    summary = collect_metaworld(out=out, **ARGS)
+    summary = collect_metaworld(CollectConfig(**ARGS), out, progress=False)
     return out, summary
 
 
@@ -62,7 +62,7 @@ def test_collection_reads_back_the_rendered_episodes(dataset):
 def test_finished_output_is_refused(dataset):
     out, _ = dataset
     with pytest.raises(FileExistsError, match="finished"):
-        collect_metaworld(out=out, **ARGS)
+        collect_metaworld(CollectConfig(**ARGS), out, progress=False)
 
 
 def test_interrupted_collection_resumes_to_the_same_dataset(dataset, tmp_path, monkeypatch):
@@ -79,16 +79,16 @@ def test_interrupted_collection_resumes_to_the_same_dataset(dataset, tmp_path, m
 
     monkeypatch.setattr(collect, "expert_episode", dies_on_second)
     with pytest.raises(KeyboardInterrupt):
-        collect_metaworld(out=out, **ARGS)
+        collect_metaworld(CollectConfig(**ARGS), out, progress=False)
     partial = json.loads((out / COLLECTION_FILE).read_text())
     assert not partial["complete"] and len(partial["episodes"]) == 1
     with pytest.raises(ValueError, match="incomplete"):
         LeRobotMeta.load(out)  # recognisably unfinished
     with pytest.raises(ValueError, match="episodes_per_task"):
-        collect_metaworld(out=out, **{**ARGS, "episodes_per_task": 3})  # resume must not change settings
+        collect_metaworld(CollectConfig(**{**ARGS, "episodes_per_task": 3}), out, progress=False)  # resume must not change settings
 
     monkeypatch.setattr(collect, "expert_episode", real)
-    summary = collect_metaworld(out=out, **ARGS)
+    summary = collect_metaworld(CollectConfig(**ARGS), out, progress=False)
     assert summary["episodes"] == 2 and summary["attempts"] == 1  # only the missing episode was rerun
     resumed = json.loads((out / COLLECTION_FILE).read_text())
     full = json.loads((dataset[0] / COLLECTION_FILE).read_text())
@@ -102,18 +102,18 @@ def test_interrupted_collection_resumes_to_the_same_dataset(dataset, tmp_path, m
 
 def test_bad_arguments_name_the_value(tmp_path):
     with pytest.raises(ValueError, match="frontview"):
-        collect_metaworld(out=tmp_path / "x", **{**ARGS, "cameras": ("frontview",)})
+        collect_metaworld(CollectConfig(**{**ARGS, "cameras": ("frontview",)}), tmp_path / "x", progress=False)
     with pytest.raises(ValueError, match="pick-plce-v3"):
-        collect_metaworld(out=tmp_path / "x", **{**ARGS, "tasks": "pick-plce-v3"})
+        collect_metaworld(CollectConfig(**{**ARGS, "tasks": "pick-plce-v3"}), tmp_path / "x", progress=False)
     with pytest.raises(ValueError, match="33"):
-        collect_metaworld(out=tmp_path / "x", **{**ARGS, "size": 33})
+        collect_metaworld(CollectConfig(**{**ARGS, "size": 33}), tmp_path / "x", progress=False)
 
 
 @pytest.mark.slow
 def test_two_workers_write_the_same_dataset(dataset, tmp_path):
     from vidman.data.lerobot import read_columns
 
-    summary = collect_metaworld(out=tmp_path / "ds2", **{**ARGS, "workers": 2})
+    summary = collect_metaworld(CollectConfig(**{**ARGS, "workers": 2}), tmp_path / "ds2", progress=False)
     assert summary["episodes"] == 2
     a = json.loads((tmp_path / "ds2" / COLLECTION_FILE).read_text())
     b = json.loads((dataset[0] / COLLECTION_FILE).read_text())
@@ -126,9 +126,9 @@ _COLLECT_IN_A_CHILD = """
 import json, os, sys
 cpus = sorted(os.sched_getaffinity(0))
 os.sched_setaffinity(0, cpus[:1])  # one CPU: what libx264 sizes its thread pool by when left to choose
-from vidman.sim.collect import collect_metaworld
+from vidman.sim.collect import CollectConfig, collect_metaworld
 args = json.loads(sys.argv[1])
-collect_metaworld(out=sys.argv[2], **{**args, "cameras": tuple(args["cameras"])})
+collect_metaworld(CollectConfig(**{**args, "cameras": tuple(args["cameras"])}), sys.argv[2], progress=False)
 print(len(cpus))
 """
 
@@ -148,7 +148,7 @@ def test_two_collections_with_the_same_seed_are_bit_identical(tmp_path):
 
     args = {**ARGS, "cameras": ["corner", "gripperPOV"], "size": 128}
     a, b = tmp_path / "a", tmp_path / "b"
-    collect_metaworld(out=a, **{**args, "cameras": tuple(args["cameras"])})
+    collect_metaworld(CollectConfig(**{**args, "cameras": tuple(args["cameras"])}), a, progress=False)
     close_cached_env()
     repo = str(Path(__file__).resolve().parents[2])
     env = {**os.environ, "PYTHONHASHSEED": "12345", "OMP_NUM_THREADS": "1",
@@ -176,7 +176,7 @@ def test_a_video_only_collection_keeps_the_frames_and_no_actions(dataset, tmp_pa
     from vidman.data.lerobot import DatasetError, LeRobotMeta, decode_video, read_columns
 
     out = tmp_path / "videos"
-    summary = collect_metaworld(out=out, **{**ARGS, "episodes_per_task": 1, "video_only": True})
+    summary = collect_metaworld(CollectConfig(**{**ARGS, "episodes_per_task": 1, "video_only": True}), out, progress=False)
     close_cached_env()
     meta, record = LeRobotMeta.load(out), json.loads((out / COLLECTION_FILE).read_text())
     assert summary["episodes"] == 1 and record["video_only"] is True

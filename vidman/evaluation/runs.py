@@ -11,6 +11,7 @@ checkpoints, a kept checkpoint as a run of its own) is ``vidman.runs``'.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -244,14 +245,38 @@ def eval_offline(run_dir: str, data=None, episodes=None, seed: int = 0, batch_si
     return _jsonable(result)
 
 
-def eval_metaworld(run_dir: str | None, tasks=None, episodes_per_task: int = 10, seed: int = 0, workers: int = 2,
-                   max_steps: int = 500, videos_per_task: int = 2, server: str | None = None, api_key: str | None = None,
-                   out: str | None = None, n_action_steps: int | None = None,
-                   temporal_ensemble: float | None = None) -> dict:
-    """Closed-loop success of a run's policy (VidMan or BC; in-process, or behind ``server``) on held-out
+@dataclass
+class EvalConfig:
+    """How ``eval_metaworld`` scores a run (``vidman eval metaworld``'s flags)."""
+
+    tasks: str | None = None  # comma list (None: the tasks of the run's collection)
+    episodes_per_task: int = 10  # held-out configurations per task
+    seed: int = 0  # the policy's sampling and the episodes
+    workers: int = 2  # parallel simulator processes
+    max_steps: int = 500  # episode step limit
+    videos_per_task: int = 2  # episodes per task saved as MP4
+    server: str | None = None  # ws://host:port: the policy behind a vidman/openpi server instead of in-process
+    api_key: str | None = None  # that server's key
+    out: str | None = None  # output directory (None: RUN_DIR/eval, or RUN_DIR/eval_<override>)
+    n_action_steps: int | None = None  # override of the actions executed per chunk (Policy.set_execution)
+    temporal_ensemble: float | None = None  # override: ACT temporal ensembling coefficient
+
+    def __post_init__(self) -> None:
+        for name in ("episodes_per_task", "workers", "max_steps"):
+            if getattr(self, name) < 1:
+                raise InvalidInput(f"EvalConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.videos_per_task < 0:
+            raise InvalidInput(f"EvalConfig.videos_per_task must be >= 0, got {self.videos_per_task}")
+
+
+def eval_metaworld(run_dir: str | None, cfg: EvalConfig | None = None) -> dict:
+    """Closed-loop success of a run's policy (VidMan or BC; in-process, or behind ``cfg.server``) on held-out
     configurations; writes OUT/eval.json. ``n_action_steps`` / ``temporal_ensemble`` override how the
     policy executes its chunks (``Policy.set_execution``); OUT defaults to RUN_DIR/eval, or with an
     override to RUN_DIR/eval_<override> (``execution_tag``), so the default evaluation is kept."""
+    cfg = cfg or EvalConfig()
+    tasks, server, api_key, out, seed = cfg.tasks, cfg.server, cfg.api_key, cfg.out, cfg.seed
+    n_action_steps, temporal_ensemble = cfg.n_action_steps, cfg.temporal_ensemble
     if run_dir is None and (server is None or out is None):
         raise InvalidInput("give RUN_DIR, or --server together with --out and --tasks")
     run = read_run(run_dir) if run_dir else {"data": []}
@@ -280,8 +305,9 @@ def eval_metaworld(run_dir: str | None, tasks=None, episodes_per_task: int = 10,
                                         temporal_ensemble)
         cams, size = policy_cameras(Path(run_dir) / "model"), int(collection.get("size", 64))
     out_dir = Path(out) if out else Path(run_dir) / ("eval" + execution_tag(execution))
-    return evaluate_metaworld(make_policy, tasks, episodes_per_task, cameras=cams, size=size, seed=seed, out_dir=out_dir,
-                              workers=workers, max_steps=max_steps, collection_meta=data_root, videos_per_task=videos_per_task,
+    return evaluate_metaworld(make_policy, tasks, cfg.episodes_per_task, cameras=cams, size=size, seed=seed, out_dir=out_dir,
+                              workers=cfg.workers, max_steps=cfg.max_steps, collection_meta=data_root,
+                              videos_per_task=cfg.videos_per_task,
                               policy_settings={"execution": execution} if execution else None)
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 
 from vidman.config import WindowConfig
 from vidman.errors import InvalidInput, MissingInput
-from vidman.evaluation.runs import eval_metaworld, eval_offline
+from vidman.evaluation.runs import EvalConfig, eval_metaworld, eval_offline
 from vidman.evaluation.tables import render_markdown, summarize, write_results
 from vidman.io import read_json
 from vidman.pipelines.ablation_axes import VARIANTS, Variant, paper_axes, resolve_variants
@@ -141,7 +141,7 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
     closed = None
     if v.closed_loop:
         closed = phases.run(f"{tag}: closed loop", lambda: _eval_summary(eval_metaworld(
-            run, ",".join(targets), prof.eval_episodes, seed, workers, prof.max_steps)), console)
+            run, EvalConfig(",".join(targets), prof.eval_episodes, seed, workers, prof.max_steps))), console)
     return {"seconds": trained["seconds"], "offline": offline, "closed_loop": closed}
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from vidman.errors import MissingInput
-from vidman.evaluation.runs import eval_metaworld, eval_offline
+from vidman.evaluation.runs import EvalConfig, eval_metaworld, eval_offline
 from vidman.runs import checkpoint_run, read_run
 from vidman.io import read_json, save_json
 from vidman.sim.collect import read_collection
@@ -74,7 +74,7 @@ def _score(run_dir: Path, step: int, closed_loop: bool, episodes: int, workers: 
             ev = read_json(ev_file)
         else:
             tasks = read_collection(info["data"][0])["tasks"]
-            ev = eval_metaworld(str(run), ",".join(tasks), episodes, seed, workers, max_steps)
+            ev = eval_metaworld(str(run), EvalConfig(",".join(tasks), episodes, seed, workers, max_steps))
         success = float(ev["mean_success"])
     return {"xyz_accuracy": off.get("xyz_accuracy"), "mse": off.get("mse"), "success": success}
 

@@ -94,18 +94,18 @@ def prepare_data(out: Path, prof: Profile, phases: Phases, console, workers: int
 
     Returns (target task names, target dataset root, every video dataset root for stage 1)."""
     from vidman.training.vae import train_vae_on_dataset
-    from vidman.sim.collect import collect_metaworld
+    from vidman.sim.collect import CollectConfig, collect_metaworld
 
     targets = _expand(prof.tasks)
     extra = [t for t in _expand(prof.pretrain_tasks) if t not in targets]
     tgt, pre = out / "data" / "target", out / "data" / "pretrain"
-    phases.run("collect target demos", lambda: collect_metaworld(
-        targets, prof.demos_per_task, (*prof.cameras, *prof.wrist_cameras), prof.size, prof.seed, tgt,
-        workers=workers, max_steps=prof.max_steps), console)
+    phases.run("collect target demos", lambda: collect_metaworld(CollectConfig(
+        targets, prof.demos_per_task, (*prof.cameras, *prof.wrist_cameras), prof.size, prof.seed, workers=workers,
+        max_steps=prof.max_steps), tgt), console)
     if extra:
-        phases.run("collect pretraining videos", lambda: collect_metaworld(
-            extra, prof.pretrain_episodes_per_task, prof.cameras, prof.size, prof.seed + 1, pre, workers=workers,
-            max_steps=prof.max_steps), console)
+        phases.run("collect pretraining videos", lambda: collect_metaworld(CollectConfig(
+            extra, prof.pretrain_episodes_per_task, prof.cameras, prof.size, prof.seed + 1, workers=workers,
+            max_steps=prof.max_steps), pre), console)
     phases.run("train VAE", lambda: train_vae_on_dataset(str(tgt), str(out / "vae"), vae_config(prof)), console)
     return targets, tgt, [str(tgt)] + ([str(pre)] if extra else [])
 
@@ -114,7 +114,7 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
     from rich.console import Console
 
     from vidman.evaluation.report import build_report
-    from vidman.evaluation.runs import eval_metaworld, eval_offline, predict_video
+    from vidman.evaluation.runs import EvalConfig, eval_metaworld, eval_offline, predict_video
     from vidman.training.stages import finetune, pretrain
 
     console = Console()
@@ -139,7 +139,7 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
     for label, run in runs.items():
         phases.run(f"offline metrics: {label}", lambda run=run: _offline_summary(eval_offline(str(run), seed=prof.seed)), console)
         phases.run(f"closed-loop eval: {label}", lambda run=run: _eval_summary(eval_metaworld(
-            str(run), ",".join(targets), prof.eval_episodes, prof.seed, workers, prof.max_steps)), console)
+            str(run), EvalConfig(",".join(targets), prof.eval_episodes, prof.seed, workers, prof.max_steps))), console)
     compare = {k: str(v) for k, v in runs.items() if v != out / "stage2"}
     report = build_report(out / "stage2", compare=compare or None)
     total = time.time() - t_start

@@ -453,29 +453,16 @@ def _as_policy(run_dir_or_policy: Any) -> Any:
     return run_dir_or_policy
 
 
-def serve(
-    run_dir_or_policy: str | Path | Any,
-    host: str = "127.0.0.1",
-    port: int = 8000,
-    api_key: str | None = None,
-    max_message_bytes: int = ServerConfig.max_message_bytes,
-    max_batch: int = ServerConfig.max_batch,
-    n_action_steps: int | None = None,
-    on_ready: Callable[[int], None] | None = None,
-    insecure: bool = False,
-    state_range: float = ServerConfig.state_range,
-    out_of_range: str = ServerConfig.out_of_range,
-) -> None:
-    """Load (if given a run dir) and warm the policy, then serve until SIGINT/SIGTERM; returns cleanly.
+def serve(run_dir_or_policy: str | Path | Any, config: ServerConfig | None = None,
+          on_ready: Callable[[int], None] | None = None) -> None:
+    """Load (if given a run dir) and warm the policy, then serve it as ``config`` says (``vidman serve``'s
+    flags; default: loopback port 8000) until SIGINT/SIGTERM; returns cleanly.
 
     Prints ``vidman serving on ws://HOST:PORT`` (flushed) once listening, so a parent process that
     passed ``port=0`` can read the port.
     """
-    config = ServerConfig(
-        host=host, port=port, api_key=api_key, max_message_bytes=max_message_bytes,
-        max_batch=max_batch, n_action_steps=n_action_steps, insecure=insecure, state_range=state_range,
-        out_of_range=out_of_range,
-    )
+    config = config or ServerConfig()
+    host = config.host
     server = PolicyServer(_as_policy(run_dir_or_policy), config)
     server.warmup()
 

@@ -25,6 +25,7 @@ import json
 import multiprocessing as mp
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -122,32 +123,39 @@ def _resume_state(out: Path, settings: dict, num_written: int) -> tuple[list, di
 
 
 # ------------------------------------------------------------------------- collection
-def collect_metaworld(
-    tasks: str | list[str],
-    episodes_per_task: int,
-    cameras: tuple[str, ...] | list[str] = ("corner",),
-    size: int = 128,
-    seed: int = 0,
-    out: str | Path = "data/metaworld",
-    workers: int = 2,
-    max_steps: int = 500,
-    fps: int = DEFAULT_FPS,
-    n_eval_configs: int = 50,
-    progress: bool = True,
-    video_only: bool = False,
-) -> dict:
-    """Collect successful scripted-expert episodes; returns a summary (episodes, attempts, frames,
-    seconds, frames_per_second, out). Re-running the same call on an interrupted output resumes.
-    ``video_only`` keeps the camera frames alone (no actions or states: a stage-1 dataset)."""
+@dataclass
+class CollectConfig:
+    """What ``collect_metaworld`` collects (``vidman collect metaworld``'s flags)."""
+
+    tasks: str | list[str]  # task names, comma list, or a set name (mt10, mt50, ...)
+    episodes_per_task: int  # successful episodes to keep per task
+    cameras: tuple[str, ...] = ("corner",)  # rendered cameras
+    size: int = 128  # square frame side in pixels
+    seed: int = 0  # training and held-out configurations derive from it
+    workers: int = 2  # parallel simulator processes
+    max_steps: int = 500  # episode step limit
+    fps: int = DEFAULT_FPS  # the dataset's frame rate
+    n_eval_configs: int = 50  # held-out configurations recorded per task
+    video_only: bool = False  # keep the camera frames alone (no actions or states: a stage-1 dataset)
+
+    def __post_init__(self) -> None:
+        self.tasks = resolve_tasks(self.tasks)
+        self.cameras = tuple(self.cameras)
+        if self.episodes_per_task < 1:
+            raise InvalidInput(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if self.workers < 1:
+            raise InvalidInput(f"workers must be >= 1, got {self.workers}")
+        MetaWorldEnv.check_settings(self.cameras, self.size, self.max_steps)
+
+
+def collect_metaworld(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
+    """Collect successful scripted-expert episodes into the LeRobot dataset ``out``; returns a summary
+    (episodes, attempts, frames, seconds, frames_per_second, out). Re-running the same call on an
+    interrupted output resumes."""
     from vidman.data.lerobot import LeRobotWriter
 
-    tasks = resolve_tasks(tasks)
-    cameras = tuple(cameras)
-    if episodes_per_task < 1:
-        raise InvalidInput(f"episodes_per_task must be >= 1, got {episodes_per_task}")
-    if workers < 1:
-        raise InvalidInput(f"workers must be >= 1, got {workers}")
-    MetaWorldEnv.check_settings(cameras, size, max_steps)
+    tasks, episodes_per_task, cameras, size, seed = cfg.tasks, cfg.episodes_per_task, cfg.cameras, cfg.size, cfg.seed
+    workers, max_steps, fps, n_eval_configs, video_only = cfg.workers, cfg.max_steps, cfg.fps, cfg.n_eval_configs, cfg.video_only
     out = Path(out)
     settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, cameras=list(cameras), size=size,
                     seed=seed, max_steps=max_steps, fps=fps, n_eval_configs=n_eval_configs, video_only=bool(video_only))
