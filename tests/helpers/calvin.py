@@ -23,7 +23,7 @@ def frame(i: int) -> dict[str, np.ndarray]:
     return {
         "rgb_static": static, "rgb_gripper": gripper,
         "rgb_tactile": np.zeros((160, 120, 6), np.uint8),
-        "depth_static": rng.random((200, 200), dtype=np.float32), "depth_gripper": rng.random((84, 84), dtype=np.float32),
+        "depth_static": np.full((200, 200), i, np.float32), "depth_gripper": np.full((84, 84), i, np.float32),
         "depth_tactile": np.zeros((160, 120, 2), np.float32),
         "robot_obs": rng.normal(size=15), "scene_obs": rng.normal(size=24),  # float64, as CALVIN stores them
         "actions": rng.normal(size=7),
