@@ -65,3 +65,12 @@ def test_launcher_files():
     assert subprocess.run(["bash", "-n", str(sbatch)]).returncode == 0
     text = sbatch.read_text()
     assert "--nodes=2" in text and "--nproc_per_node 8" in text and "--config paper/stage1" in text
+
+
+def test_calvin_abc_d_config_carries_the_papers_calvin_settings():
+    a = cli.parse_args(["finetune", "--config", "paper/calvin_abc_d", "--data", "d", "--out", "o", "--init", "s1"])
+    assert (a.preset, a.chunk, a.batch_size, a.grad_accum, a.wrist_cameras) == ("paper", 10, 400, 1, ("rgb_gripper",))
+    assert (a.variant, a.future_input, a.freeze_backbone, a.schedule, a.steps) == ("adapter", "noise", False, "inverse_sqrt", 58000)
+    assert a.cameras is None  # stage 1's camera (a mixture file maps rgb_static to its name)
+    cfg = cli.config_of(a)
+    assert (cfg.chunk, cfg.batch_size, cfg.wrist_cameras) == (10, 400, ("rgb_gripper",))

@@ -17,6 +17,8 @@ import sys
 from pathlib import Path
 
 from vidman.config import WindowConfig
+from vidman.data.calvin import CalvinConvertConfig
+from vidman.evaluation.calvin import CalvinEvalConfig
 from vidman.errors import InvalidInput, MissingInput, UserError
 from vidman.io import read_json
 from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES, Profile
@@ -335,6 +337,22 @@ def _cmd_collect_metaworld(a) -> None:
                                   workers=a.workers, max_steps=a.max_steps))
 
 
+def _cmd_convert_calvin(a) -> None:
+    from vidman.data.calvin import convert_calvin
+
+    cfg = CalvinConvertConfig(cameras=a.cameras, max_episode_frames=a.max_episode_frames, limit=a.limit)
+    _print_json(convert_calvin(a.split, a.out, cfg, all_frames_video=a.all_frames_video))
+
+
+def _cmd_eval_calvin(a) -> None:
+    from vidman.evaluation.calvin import eval_calvin
+
+    cfg = CalvinEvalConfig(num_sequences=a.sequences, ep_len=a.ep_len, videos=a.videos, seed=a.seed,
+                           camera_map=dict(_labelled(a.camera_map, "--camera-map")))
+    res = eval_calvin(a.run_dir, a.calvin_data, cfg, a.server, _api_key(a), a.out)
+    _print_json({k: res[k] for k in ("avg_len", "chain_sr", "chains_done")})
+
+
 def _cmd_train_vae(a) -> None:
     from vidman.training.vae import train_vae_on_dataset
 
@@ -508,6 +526,20 @@ def build_parser() -> argparse.ArgumentParser:
     _workers_arg(p)
     p.add_argument("--max-steps", type=_positive, default=500, help="episode step limit")
 
+    cv = sub.add_parser("convert", help="convert a benchmark's raw data to LeRobot v3.0", formatter_class=_Help).add_subparsers(
+        dest="vcmd", required=True, metavar="SOURCE")
+    p = command(cv, "calvin", _cmd_convert_calvin, "a CALVIN split's language-annotated windows -> LeRobot v3.0 episodes "
+                                                  "with their instructions (streamed, resumable)")
+    p.add_argument("split", help="a CALVIN split folder, e.g. task_ABC_D/training (episode_*.npz, ep_start_end_ids.npy, "
+                                 "lang_annotations/)")
+    p.add_argument("--out", required=True, help="dataset directory to write (required; re-run to resume)")
+    p.add_argument("--all-frames-video", default=None,
+                   help="also write every frame, camera-only, as a stage-1 dataset in this directory (default: none)")
+    p.add_argument("--cameras", type=_csv, default=_default(CalvinConvertConfig, "cameras"), help="CALVIN rgb keys to keep")
+    p.add_argument("--max-episode-frames", type=_positive, default=_default(CalvinConvertConfig, "max_episode_frames"),
+                   help="--all-frames-video: play segments are cut into episodes of at most this many frames")
+    p.add_argument("--limit", type=_positive, default=None, help="convert only the first N windows (default: all)")
+
     p = command(sub, "train-vae", _cmd_train_vae, "train a small AutoencoderKL on a dataset's frames")
     p.add_argument("--data", required=True, help="dataset directory or hub id (required)")
     p.add_argument("--out", default=None, help="VAE directory (default: DATA/vae; for a hub id $VIDMAN_CACHE/vae/ORG--NAME)")
@@ -641,6 +673,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--temporal-ensemble", type=float, default=None,
                    help="ACT temporal ensembling: predict every step and average the overlapping chunks with "
                         "weights exp(-C*i), oldest first (default: the policy's own, off)")
+    p = command(ev, "calvin", _cmd_eval_calvin, "CALVIN's long-horizon benchmark: chains of 5 subtasks, the 1..5 rates "
+                                               "and the average length (needs calvin_env)")
+    p.add_argument("run_dir", nargs="?", default=None, help="stage-2 or BC run directory (optional with --server)")
+    p.add_argument("--calvin-data", required=True,
+                   help="a CALVIN task folder, e.g. task_ABC_D: calvin_env loads the scene of its validation/ (required)")
+    p.add_argument("--sequences", type=_positive, default=_default(CalvinEvalConfig, "num_sequences"),
+                   help="chains to run (CALVIN reports 1000)")
+    p.add_argument("--ep-len", type=_positive, default=_default(CalvinEvalConfig, "ep_len"), help="steps a subtask may take")
+    p.add_argument("--videos", type=_nonnegative, default=_default(CalvinEvalConfig, "videos"),
+                   help="the first N chains saved as MP4, one per subtask")
+    p.add_argument("--camera-map", type=_csv, default=(),
+                   help="POLICY_CAMERA=CALVIN_KEY pairs, e.g. primary=rgb_static for a stage 1 trained under another "
+                        "camera name (default: none; a camera c reads rgb_obs[c] or rgb_obs['rgb_' + c])")
+    _seed_arg(p, "seed of the policy's sampling (chain i uses seed + i)")
+    p.add_argument("--server", default=None, help="ws://host:port: the policy behind a vidman/openpi server (default: RUN_DIR's in-process)")
+    p.add_argument("--api-key", default=None,
+                   help=f"the server's API key (default: ${API_KEY_ENV}, which keeps it out of `ps`)")
+    p.add_argument("--out", default=None, help="output directory (default: RUN_DIR/eval_calvin; required without RUN_DIR)")
     p = command(ev, "offline", _cmd_eval_offline, "Octo's offline action metrics on held-out episodes")
     p.add_argument("run_dir", help="stage-2 run directory (writes RUN_DIR/offline.json)")
     p.add_argument("--data", nargs="+", default=None, help="datasets (default: the run's data)")

@@ -146,6 +146,8 @@ def test_policy_obs_maps_short_camera_names_and_names_a_missing_one():
     env.reset(np.zeros(15), np.zeros(24))
     obs = policy_obs(env.get_obs(), ["static", "rgb_gripper"], "x")
     assert obs["images"]["static"].shape == (200, 200, 3) and obs["state"].shape == (15,)
+    obs = policy_obs(env.get_obs(), ["primary"], "x", {"primary": "rgb_gripper"})
+    assert obs["images"]["primary"].shape == (84, 84, 3)
     with pytest.raises(KeyError, match="calvin_env renders"):
         policy_obs(env.get_obs(), ["tactile"], "x")
 

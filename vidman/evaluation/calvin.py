@@ -46,6 +46,8 @@ class CalvinEvalConfig:
     videos: int = 5  # the first N chains are recorded, one mp4 per subtask attempted
     seed: int = 0  # seeds numpy / torch / random before each chain (the policy's sampling noise)
     binarize_gripper: bool = True  # CalvinEnvWrapper.step: gripper = 1 if > 0 else -1
+    camera_map: dict = dataclasses.field(default_factory=dict)  # policy camera -> rgb_obs key, e.g. stage 1's
+    # "primary" -> "rgb_static"; a camera not named reads rgb_obs[c], else rgb_obs["rgb_" + c]
 
     def __post_init__(self):
         if self.num_sequences < 1 or self.ep_len < 1 or self.videos < 0:
@@ -76,12 +78,13 @@ def task_success(chains: list[tuple[tuple[str, ...], int]]) -> dict[str, dict]:
 
 
 # ------------------------------------------------------------------------- one chain
-def policy_obs(obs: dict, cameras: list[str], instruction: str) -> dict:
-    """calvin_env's observation as vidman's (docs/DESIGN.md): a camera ``c`` is rgb_obs[c], or rgb_obs["rgb_" + c]."""
+def policy_obs(obs: dict, cameras: list[str], instruction: str, camera_map: dict | None = None) -> dict:
+    """calvin_env's observation as vidman's (docs/DESIGN.md): a camera ``c`` is rgb_obs[camera_map[c]], else
+    rgb_obs[c], else rgb_obs["rgb_" + c]."""
     rgb = obs["rgb_obs"]
     images = {}
     for c in cameras:
-        key = c if c in rgb else f"rgb_{c}"
+        key = (camera_map or {}).get(c) or (c if c in rgb else f"rgb_{c}")
         if key not in rgb:
             raise KeyError(f"the policy reads camera {c!r}; calvin_env renders {sorted(rgb)}")
         images[c] = np.asarray(rgb[key])
@@ -127,7 +130,7 @@ def run_chain(env, policy, oracle, condition: dict, chain: tuple[str, ...], cfg:
         frames = [_frame(obs)] if video_prefix is not None else None
         success = False
         for t in range(cfg.ep_len):
-            action = np.asarray(policy.select_action(policy_obs(obs, cameras, instruction)), dtype=np.float64).copy()
+            action = np.asarray(policy.select_action(policy_obs(obs, cameras, instruction, cfg.camera_map)), dtype=np.float64).copy()
             if cfg.binarize_gripper:
                 action[-1] = 1.0 if action[-1] > 0 else -1.0
             obs, _, _, info = env.step(action)
