@@ -37,6 +37,12 @@ README_EXPECTED = {
     "vidman train-bc --data DS --out bc --steps 10000 --shift-views 8":
         ("_cmd_train_bc", {"steps": 10000, "shift_views": 8, "out": "bc"}),
     "vidman export-lerobot RUN --out DIR": ("_cmd_export_lerobot", {"run_dir": "RUN", "out": "DIR"}),
+    "vidman convert calvin task_ABC_D/training --out calvin_abc --all-frames-video calvin_abc_video":
+        ("_cmd_convert_calvin", {"split": "task_ABC_D/training", "out": "calvin_abc", "all_frames_video": "calvin_abc_video",
+                                 "cameras": ("rgb_static", "rgb_gripper"), "max_episode_frames": 1000, "limit": None}),
+    "vidman eval calvin RUN --calvin-data task_ABC_D --camera-map primary=rgb_static":
+        ("_cmd_eval_calvin", {"run_dir": "RUN", "calvin_data": "task_ABC_D", "camera_map": ("primary=rgb_static",),
+                              "sequences": 1000, "ep_len": 360, "videos": 5, "server": None}),
     "vidman pretrain --data DS --out s1 --cameras image --interval 2":
         ("_cmd_pretrain", {"steps": 1500, "window": {"history": 2, "interval": 2, "cameras": ("image",), "chunk": 10}}),
     "vidman finetune --data DS --out s2 --init s1 --wrist-cameras wrist --chunk 4":
@@ -86,7 +92,8 @@ SUBCOMMANDS = [path for path, _ in _subparsers(build_parser())]
 def test_every_subcommand_is_listed_and_dispatches():
     assert {" ".join(p) for p in SUBCOMMANDS} == {
         "quickstart", "ablate", "dataset info", "collect metaworld", "train-vae", "pretrain", "finetune", "predict-video",
-        "eval metaworld", "eval offline", "curves", "report", "serve", "train-bc", "export-lerobot"}
+        "eval metaworld", "eval offline", "curves", "report", "serve", "train-bc", "export-lerobot",
+        "convert calvin", "eval calvin"}
     for path, p in _subparsers(build_parser()):
         assert callable(p.get_default("func")), path
 
