@@ -19,6 +19,7 @@ from pathlib import Path
 from vidman.config import WindowConfig
 from vidman.data.calvin import CalvinConvertConfig
 from vidman.evaluation.calvin import CalvinEvalConfig
+from vidman.evaluation.libero import LiberoEvalConfig
 from vidman.errors import InvalidInput, MissingInput, UserError
 from vidman.io import read_json
 from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES, Profile
@@ -351,6 +352,16 @@ def _cmd_eval_calvin(a) -> None:
                            camera_map=dict(_labelled(a.camera_map, "--camera-map")))
     res = eval_calvin(a.run_dir, a.calvin_data, cfg, a.server, _api_key(a), a.out)
     _print_json({k: res[k] for k in ("avg_len", "chain_sr", "chains_done")})
+
+
+def _cmd_eval_libero(a) -> None:
+    from vidman.evaluation.libero import eval_libero
+
+    cfg = LiberoEvalConfig(suites=a.suites, episodes_per_task=a.episodes_per_task, task_ids=a.task_ids,
+                           image_size=a.image_size, max_steps=a.max_steps, videos_per_task=a.videos_per_task, seed=a.seed,
+                           camera_map=dict(_labelled(a.camera_map, "--camera-map")))
+    res = eval_libero(a.run_dir, cfg, a.server, _api_key(a), a.out)
+    _print_json({"suites": {k: v["success_rate"] for k, v in res["suites"].items()}, "mean_success": res["mean_success"]})
 
 
 def _cmd_train_vae(a) -> None:
@@ -691,6 +702,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--api-key", default=None,
                    help=f"the server's API key (default: ${API_KEY_ENV}, which keeps it out of `ps`)")
     p.add_argument("--out", default=None, help="output directory (default: RUN_DIR/eval_calvin; required without RUN_DIR)")
+    p = command(ev, "libero", _cmd_eval_libero, "success on LIBERO's suites, episodes from each task's fixed initial "
+                                               "states (needs the libero package)")
+    p.add_argument("run_dir", nargs="?", default=None, help="stage-2 or BC run directory (optional with --server)")
+    p.add_argument("--suites", type=_csv, default=_default(LiberoEvalConfig, "suites"), help="LIBERO suites, comma list")
+    p.add_argument("--episodes-per-task", type=_positive, default=_default(LiberoEvalConfig, "episodes_per_task"),
+                   help="episodes per task, one per initial state (LIBERO reports 50)")
+    p.add_argument("--task-ids", type=lambda x: tuple(_ints(x)), default=None,
+                   help="task indices of each suite, e.g. 0,3-5 (default: all)")
+    p.add_argument("--image-size", type=_positive, default=_default(LiberoEvalConfig, "image_size"), help="render size")
+    p.add_argument("--max-steps", type=_positive, default=None,
+                   help="episode step limit (default: the suite's: 280 spatial/object, 300 goal, 520 libero_10)")
+    p.add_argument("--videos-per-task", type=_nonnegative, default=_default(LiberoEvalConfig, "videos_per_task"),
+                   help="episodes per task saved as MP4")
+    p.add_argument("--camera-map", type=_csv, default=(),
+                   help="POLICY_CAMERA=LIBERO_CAMERA pairs (default: none; image=agentview_image, "
+                        "wrist_image=robot0_eye_in_hand_image, image2=robot0_eye_in_hand_image)")
+    _seed_arg(p, "seed of the environment and the policy's sampling (episode k uses seed + k)")
+    p.add_argument("--server", default=None, help="ws://host:port: the policy behind a vidman/openpi server (default: RUN_DIR's in-process)")
+    p.add_argument("--api-key", default=None,
+                   help=f"the server's API key (default: ${API_KEY_ENV}, which keeps it out of `ps`)")
+    p.add_argument("--out", default=None, help="output directory (default: RUN_DIR/eval_libero; required without RUN_DIR)")
     p = command(ev, "offline", _cmd_eval_offline, "Octo's offline action metrics on held-out episodes")
     p.add_argument("run_dir", help="stage-2 run directory (writes RUN_DIR/offline.json)")
     p.add_argument("--data", nargs="+", default=None, help="datasets (default: the run's data)")
