@@ -130,3 +130,32 @@ def test_without_the_libero_package_the_error_says_how_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "libero", None)
     with pytest.raises(FileNotFoundError, match="pip install hf-libero"):
         libero_api()
+
+
+def test_a_policy_trained_on_a_libero_format_dataset_by_hub_id_runs_the_suites(tmp_path, monkeypatch, capsys):
+    """tests/fixtures/lerobot/v30_libero has the features, cameras and instruction layout of LeRobot's LIBERO
+    datasets (written by the official lerobot); served from a hub cache as a user's download would be."""
+    import shutil
+    from pathlib import Path
+
+    from vidman import cli
+    from vidman.models import load_policy
+
+    sha = "0123456789abcdef0123456789abcdef01234567"
+    repo = tmp_path / "hub" / "datasets--IPEC-COMMUNITY--libero_spatial_no_noops_lerobot"
+    shutil.copytree(Path(__file__).parents[1] / "fixtures" / "lerobot" / "v30_libero", repo / "snapshots" / sha)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(sha)
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
+    run = tmp_path / "bc"
+    assert cli.main(["train-bc", "--data", "IPEC-COMMUNITY/libero_spatial_no_noops_lerobot", "--out", str(run), "--steps", "3",
+                     "--model", "tiny", "--image-size", "16", "--batch-size", "4", "--cameras", "image",
+                     "--wrist-cameras", "wrist_image", "--chunk", "4", "--val-every", "0"]) == 0
+    policy = load_policy(str(run / "model"))
+    assert policy.metadata["cameras"] == ["image", "wrist_image"] and policy.metadata["state_dim"] == 8
+    assert policy.metadata["action_dim"] == 7
+    FakeOffScreenRenderEnv.made.clear()
+    cfg = LiberoEvalConfig(suites=("libero_spatial",), task_ids=(0,), episodes_per_task=2, image_size=32, max_steps=4)
+    res = evaluate_libero(policy, fake_libero(), cfg, tmp_path / "eval", progress=False)
+    assert len(res["episodes"]) == 2 and 0.0 <= res["mean_success"] <= 1.0
+    assert FakeOffScreenRenderEnv.made[0].steps == 10 + res["episodes"][-1]["steps"]
