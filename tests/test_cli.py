@@ -43,6 +43,13 @@ README_EXPECTED = {
     "vidman eval calvin RUN --calvin-data task_ABC_D --camera-map primary=rgb_static":
         ("_cmd_eval_calvin", {"run_dir": "RUN", "calvin_data": "task_ABC_D", "camera_map": ("primary=rgb_static",),
                               "sequences": 1000, "ep_len": 360, "videos": 5, "server": None}),
+    "vidman train-bc --data IPEC-COMMUNITY/libero_spatial_no_noops_lerobot --out bc_libero --steps 20000 --cameras image "
+    "--wrist-cameras wrist_image":
+        ("_cmd_train_bc", {"data": ["IPEC-COMMUNITY/libero_spatial_no_noops_lerobot"], "steps": 20000, "cameras": ("image",),
+                           "wrist_cameras": ("wrist_image",)}),
+    "vidman eval libero RUN --suites libero_spatial,libero_object,libero_goal,libero_10 --episodes-per-task 50":
+        ("_cmd_eval_libero", {"run_dir": "RUN", "episodes_per_task": 50, "task_ids": None, "max_steps": None,
+                              "suites": ("libero_spatial", "libero_object", "libero_goal", "libero_10")}),
     "vidman pretrain --data DS --out s1 --cameras image --interval 2":
         ("_cmd_pretrain", {"steps": 1500, "window": {"history": 2, "interval": 2, "cameras": ("image",), "chunk": 10}}),
     "vidman finetune --data DS --out s2 --init s1 --wrist-cameras wrist --chunk 4":
