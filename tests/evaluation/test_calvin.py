@@ -152,8 +152,9 @@ def test_policy_obs_maps_short_camera_names_and_names_a_missing_one():
         policy_obs(env.get_obs(), ["tactile"], "x")
 
 
-def test_a_policy_trained_on_converted_calvin_data_runs_the_long_horizon_evaluation(tmp_path):
-    """The bar's "vidman trains on it": BC for a few steps on the converted synthetic split, then two chains."""
+def test_a_policy_trained_on_converted_calvin_data_runs_the_long_horizon_evaluation(tmp_path, monkeypatch, capsys):
+    """The bar's "vidman trains on it": BC for a few steps on the converted synthetic split, then two chains
+    through `vidman eval calvin` (calvin_env and its oracle replaced by the fakes)."""
     from vidman.data.calvin import convert_calvin
     from vidman.models import load_policy
     from vidman.training.bc import train_bc
@@ -170,8 +171,15 @@ def test_a_policy_trained_on_converted_calvin_data_runs_the_long_horizon_evaluat
     policy = load_policy(str(run / "model"))
     assert policy.metadata["action_dim"] == 7 and policy.metadata["state_dim"] == 15
     assert policy.metadata["cameras"] == ["rgb_static", "rgb_gripper"]
+    from vidman import cli
+
     env = FakeCalvinEnv()
-    res = evaluate_calvin(policy, env, FakeOracle(), calvin.chain_sequences(2), CalvinEvalConfig(num_sequences=2, ep_len=4, videos=1),
-                          tmp_path / "eval", progress=False)
-    assert res["avg_len"] == 0.0 and env.steps == 8 and len(env.actions[0]) == 7  # an untrained policy solves nothing
-    assert (tmp_path / "eval" / res["chains"][0]["videos"][0]).exists()
+    monkeypatch.setattr(calvin, "make_env", lambda data: env)
+    monkeypatch.setattr(calvin, "task_oracle", FakeOracle)
+    assert cli.main(["eval", "calvin", str(run), "--calvin-data", "task_ABC_D", "--sequences", "2", "--ep-len", "4",
+                     "--videos", "1"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["avg_len"] == 0.0 and printed["chains_done"] == 2  # an untrained policy solves nothing
+    res = json.loads((run / "eval_calvin" / "results.json").read_text())
+    assert env.steps == 8 and len(env.actions[0]) == 7 and res["settings"]["sequences"] == "vidman"
+    assert (run / "eval_calvin" / res["chains"][0]["videos"][0]).exists()

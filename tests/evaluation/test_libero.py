@@ -154,8 +154,14 @@ def test_a_policy_trained_on_a_libero_format_dataset_by_hub_id_runs_the_suites(t
     policy = load_policy(str(run / "model"))
     assert policy.metadata["cameras"] == ["image", "wrist_image"] and policy.metadata["state_dim"] == 8
     assert policy.metadata["action_dim"] == 7
+    import vidman.evaluation.libero as libero_eval
+
     FakeOffScreenRenderEnv.made.clear()
-    cfg = LiberoEvalConfig(suites=("libero_spatial",), task_ids=(0,), episodes_per_task=2, image_size=32, max_steps=4)
-    res = evaluate_libero(policy, fake_libero(), cfg, tmp_path / "eval", progress=False)
+    monkeypatch.setattr(libero_eval, "libero_api", fake_libero)
+    capsys.readouterr()
+    assert cli.main(["eval", "libero", str(run), "--suites", "libero_spatial", "--task-ids", "0", "--episodes-per-task", "2",
+                     "--image-size", "32", "--max-steps", "4"]) == 0
+    assert set(json.loads(capsys.readouterr().out)["suites"]) == {"libero_spatial"}
+    res = json.loads((run / "eval_libero" / "results.json").read_text())
     assert len(res["episodes"]) == 2 and 0.0 <= res["mean_success"] <= 1.0
     assert FakeOffScreenRenderEnv.made[0].steps == 10 + res["episodes"][-1]["steps"]
