@@ -228,7 +228,7 @@ def _columns(cfg: CalvinConvertConfig, actions: bool) -> dict[str, str]:
     return cols
 
 
-def _features(sample: dict[str, np.ndarray], cfg: CalvinConvertConfig, where: Path) -> dict:
+def _features(sample: dict[str, np.ndarray], where: Path) -> dict:
     feats = {}
     for key, x in sample.items():
         if key.startswith("observation.images."):
@@ -269,7 +269,7 @@ def _write(out: Path, episodes: list[tuple[int, int, str, dict]], cfg: CalvinCon
             return {**record["summary"], "resumed": "already complete"}
     first = _window(frames, episodes[0][0], episodes[0][0], cols)
     resume = (out / INCOMPLETE_MARKER).exists()
-    writer = LeRobotWriter(out, fps=cfg.fps, features=_features(first, cfg, frames.path(episodes[0][0])),
+    writer = LeRobotWriter(out, fps=cfg.fps, features=_features(first, frames.path(episodes[0][0])),
                            robot_type="franka_calvin", codec=cfg.codec, resume=resume)
     record = _record(out, settings, resume)
     record["episodes"] = record["episodes"][: writer.num_episodes]
