@@ -37,6 +37,19 @@ README_EXPECTED = {
     "vidman train-bc --data DS --out bc --steps 10000 --shift-views 8":
         ("_cmd_train_bc", {"steps": 10000, "shift_views": 8, "out": "bc"}),
     "vidman export-lerobot RUN --out DIR": ("_cmd_export_lerobot", {"run_dir": "RUN", "out": "DIR"}),
+    "vidman convert calvin task_ABC_D/training --out calvin_abc --all-frames-video calvin_abc_video":
+        ("_cmd_convert_calvin", {"split": "task_ABC_D/training", "out": "calvin_abc", "all_frames_video": "calvin_abc_video",
+                                 "cameras": ("rgb_static", "rgb_gripper"), "max_episode_frames": 1000, "limit": None}),
+    "vidman eval calvin RUN --calvin-data task_ABC_D --camera-map primary=rgb_static":
+        ("_cmd_eval_calvin", {"run_dir": "RUN", "calvin_data": "task_ABC_D", "camera_map": ("primary=rgb_static",),
+                              "sequences": 1000, "ep_len": 360, "videos": 5, "server": None}),
+    "vidman train-bc --data IPEC-COMMUNITY/libero_spatial_no_noops_lerobot --out bc_libero --steps 20000 --cameras image "
+    "--wrist-cameras wrist_image":
+        ("_cmd_train_bc", {"data": ["IPEC-COMMUNITY/libero_spatial_no_noops_lerobot"], "steps": 20000, "cameras": ("image",),
+                           "wrist_cameras": ("wrist_image",)}),
+    "vidman eval libero RUN --suites libero_spatial,libero_object,libero_goal,libero_10 --episodes-per-task 50":
+        ("_cmd_eval_libero", {"run_dir": "RUN", "episodes_per_task": 50, "task_ids": None, "max_steps": None,
+                              "suites": ("libero_spatial", "libero_object", "libero_goal", "libero_10")}),
     "vidman pretrain --data DS --out s1 --cameras image --interval 2":
         ("_cmd_pretrain", {"steps": 1500, "window": {"history": 2, "interval": 2, "cameras": ("image",), "chunk": 10}}),
     "vidman finetune --data DS --out s2 --init s1 --wrist-cameras wrist --chunk 4":
@@ -96,7 +109,8 @@ SUBCOMMANDS = [path for path, _ in _subparsers(build_parser())]
 def test_every_subcommand_is_listed_and_dispatches():
     assert {" ".join(p) for p in SUBCOMMANDS} == {
         "quickstart", "ablate", "dataset info", "collect metaworld", "train-vae", "pretrain", "finetune", "predict-video",
-        "eval metaworld", "eval offline", "curves", "report", "serve", "train-bc", "export-lerobot"}
+        "eval metaworld", "eval offline", "curves", "report", "serve", "train-bc", "export-lerobot",
+        "convert calvin", "eval calvin", "eval libero"}
     for path, p in _subparsers(build_parser()):
         assert callable(p.get_default("func")), path
 
