@@ -11,6 +11,7 @@ import pytest
 from vidman import cli
 from vidman.cli import build_parser, config_of
 from vidman.errors import InvalidInput
+from vidman.training.configs import Stage2Config
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs" / "guide").glob("*.md"))]  # what a user copies commands from
@@ -174,7 +175,7 @@ def test_training_settings_resolve_once_with_the_presets_values():
     cfg = config_of(build_parser().parse_args(["pretrain", "--data", "d", "--out", "o", "--preset", "paper", "--residual"]))
     assert (cfg.prediction_type, cfg.residual, cfg.lr, cfg.batch_size) == ("epsilon", True, 2e-5, 384)
     with pytest.raises(TypeError, match="Stage2Config has no setting"):
-        cli.Stage2Config.resolve("tiny", stepz=3)
+        Stage2Config.resolve("tiny", stepz=3)
 
 
 def test_the_frame_size_is_image_size_everywhere_and_size_still_works(capsys):

@@ -1,0 +1,7 @@
+"""``python -m vidman.cli``: the ``vidman`` command."""
+
+import sys
+
+from vidman.cli import main
+
+sys.exit(main())
