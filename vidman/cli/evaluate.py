@@ -73,6 +73,7 @@ def _cmd_report(a) -> None:
 
 
 def add_commands(sub) -> None:
+    # long only as a flat list of option declarations, one add_argument each; no logic lives here
     p = command(sub, "predict-video", _cmd_predict_video, "sample future frames with a stage-1 run; PNG grid + PSNR/SSIM")
     p.add_argument("run_dir", help="stage-1 run directory")
     p.add_argument("--data", required=True, help="dataset directory or hub id (required)")

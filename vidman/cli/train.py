@@ -65,6 +65,7 @@ def _cmd_train_bc(a) -> None:
 
 
 def add_commands(sub) -> None:
+    # long only as a flat list of option declarations, one add_argument each; no logic lives here
     p = command(sub, "train-vae", _cmd_train_vae, "train a small AutoencoderKL on a dataset's frames")
     p.add_argument("--data", required=True, help="dataset directory or hub id (required)")
     p.add_argument("--out", default=None, help="VAE directory (default: DATA/vae; for a hub id $VIDMAN_CACHE/vae/ORG--NAME)")

@@ -250,6 +250,9 @@ def train(
     params: the (name, parameter) pairs to optimise (default: all with requires_grad).
     Returns {"step", "loss" (mean of the last logged window), "seconds"}.
     """
+    # One function on purpose: the order of set-up (precision, resume, sharding, optimizer, EMA, prepare)
+    # and of each step's operations is what makes resume and multi-process runs bit-identical, and it is
+    # checked by reading it in one place; its pieces (checkpoints, FSDP, EMA, logging) live in their modules.
     from accelerate import Accelerator
     from accelerate.state import AcceleratorState
     from accelerate.utils import DistributedDataParallelKwargs, DistributedType
