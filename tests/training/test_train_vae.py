@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from vidman.models.vae import FrameTokenizer, VAEConfig
+from vidman.training.configs import VAETrainConfig
 from vidman.training.vae import psnr, train_vae
 
 
@@ -39,7 +40,7 @@ def test_train_vae_learns_and_saves(tmp_path):
     (out / "stale.txt").write_text("replaced atomically")
     x = torch.from_numpy(frames).permute(0, 3, 1, 2) / 255
     baseline = psnr(x.mean(0, keepdim=True).expand_as(x), x)  # predict the mean frame: ~14.9 dB
-    m = train_vae(frames, cfg, out, steps=150, batch_size=8, lr=3e-3, seed=0, progress=False)
+    m = train_vae(frames, cfg, out, VAETrainConfig(steps=150, batch_size=8, lr=3e-3, seed=0), progress=False)
     assert m["psnr_val"] > baseline + 0.7 and m["psnr"] > baseline + 1.0, (m, baseline)
     assert m["scaling_factor"] > 0 and m["latent_shape"] == [4, 8, 8]
     assert not (out / "stale.txt").exists() and not list(tmp_path.glob(".vae.*"))
@@ -54,6 +55,6 @@ def test_train_vae_learns_and_saves(tmp_path):
 def test_train_vae_rejects_bad_input(tmp_path):
     cfg = VAEConfig(image_size=16, block_out_channels=(8, 16), norm_num_groups=8)
     with pytest.raises(ValueError, match="uint8"):
-        train_vae(np.zeros((4, 16, 16, 3), np.float32), cfg, tmp_path / "v", steps=1)
+        train_vae(np.zeros((4, 16, 16, 3), np.float32), cfg, tmp_path / "v", VAETrainConfig(steps=1))
     with pytest.raises(ValueError, match="pretrained"):
-        train_vae(_blob_frames(4), VAEConfig(pretrained="x"), tmp_path / "v", steps=1)
+        train_vae(_blob_frames(4), VAEConfig(pretrained="x"), tmp_path / "v", VAETrainConfig(steps=1))

@@ -40,22 +40,13 @@ def _resize(frames: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(frames, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
 
 
-def train_vae(
-    frames: np.ndarray,
-    cfg: VAEConfig,
-    out_dir: str | Path,
-    steps: int = VAETrainConfig.steps,
-    batch_size: int = VAETrainConfig.batch_size,
-    lr: float = VAETrainConfig.lr,
-    kl_weight: float = 1e-6,
-    seed: int = 0,
-    val_fraction: float = 0.1,
-    sample_posterior: bool = False,
-    recon_loss: str = "mse",
-    progress: bool = True,
-) -> dict:
-    """Train on uint8 (N, H, W, 3) frames; returns {psnr, psnr_val, scaling_factor, ...}. The step,
-    batch and LR defaults are ``VAETrainConfig``'s (the quickstart's), as every entry point's."""
+def train_vae(frames: np.ndarray, cfg: VAEConfig, out_dir: str | Path, train: VAETrainConfig | None = None, *,
+              kl_weight: float = 1e-6, val_fraction: float = 0.1, sample_posterior: bool = False,
+              recon_loss: str = "mse", progress: bool = True) -> dict:
+    """Train the VAE ``cfg`` on uint8 (N, H, W, 3) frames with ``train``'s steps, batch, LR and seed
+    (``VAETrainConfig``: the quickstart's by default, as for every entry point); returns {psnr,
+    psnr_val, scaling_factor, ...} and writes the tokenizer to ``out_dir``."""
+    train = train or VAETrainConfig()
     if cfg.pretrained is not None:
         raise ValueError(f"train_vae builds a VAE from scratch; VAEConfig.pretrained={cfg.pretrained!r} must be None")
     frames = np.asarray(frames)
@@ -65,18 +56,47 @@ def train_vae(
         raise ValueError(f"train_vae needs at least 2 frames (train + held-out), got {len(frames)}")
     if recon_loss not in ("mse", "l1"):
         raise ValueError(f"train_vae recon_loss must be 'mse' or 'l1', got {recon_loss!r}")
-    if steps < 1 or batch_size < 1:
-        raise ValueError(f"train_vae steps and batch_size must be >= 1, got {steps}, {batch_size}")
 
-    g = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(train.seed)
+    torch.manual_seed(train.seed)
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0  # (N, 3, H, W) in [0, 1]
     x = _resize(x, cfg.image_size)
     perm = torch.randperm(len(x), generator=g)
     n_val = max(1, int(round(len(x) * val_fraction)))
-    val, train = x[perm[:n_val]], x[perm[n_val:]]
+    val, fit = x[perm[:n_val]], x[perm[n_val:]]
 
     vae = build_vae(cfg).train()
+    start = time.time()
+    _fit(vae, fit, train, g, kl_weight, sample_posterior, recon_loss, progress)
+    vae.eval()
+    with torch.no_grad():
+        tok = FrameTokenizer(vae, 1.0, cfg)
+        lat = tok.encode(fit)  # unscaled posterior means
+        scaling = float(1.0 / lat.std().clamp_min(1e-6))
+        tok = FrameTokenizer(vae, scaling, dataclasses.replace(cfg, scaling_factor=scaling))
+        metrics = {
+            "psnr": psnr(tok.decode(tok.encode(fit[:256])), fit[:256]),
+            "psnr_val": psnr(tok.decode(tok.encode(val)), val),
+            "scaling_factor": scaling,
+            "steps": train.steps,
+            "train_frames": len(fit),
+            "val_frames": len(val),
+            "seconds": time.time() - start,
+            "latent_shape": list(lat.shape[1:]),
+        }
+    vae.config.scaling_factor = scaling  # diffusers config agrees with ours
+
+    with atomic_dir(out_dir) as tmp:
+        tok.save_pretrained(tmp, extra={"train": metrics})
+        (tmp / "train_vae.json").write_text(json.dumps(metrics, indent=2))
+    metrics["identity"] = tok.identity
+    return metrics
+
+
+def _fit(vae, frames: torch.Tensor, train: VAETrainConfig, g: torch.Generator, kl_weight: float,
+         sample_posterior: bool, recon_loss: str, progress: bool) -> None:
+    """The VAE's optimisation: AdamW, 50-step warm-up, cosine to a tenth of the LR, reconstruction + KL."""
+    steps, lr = train.steps, train.lr
     opt = torch.optim.AdamW(vae.parameters(), lr=lr, weight_decay=0.0)
     start = time.time()
     log_every = max(1, steps // 10)
@@ -84,7 +104,7 @@ def train_vae(
         lr_now = lr * min(1.0, (step + 1) / 50) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / steps)))
         for group in opt.param_groups:
             group["lr"] = lr_now
-        batch = train[torch.randint(len(train), (batch_size,), generator=g)] * 2 - 1  # [-1, 1]
+        batch = frames[torch.randint(len(frames), (train.batch_size,), generator=g)] * 2 - 1  # [-1, 1]
         post = vae.encode(batch).latent_dist
         # decoding the posterior mean (KL still bounds the latents) learns far faster on CPU than
         # decoding samples, and the tokenizer encodes with the mean anyway
@@ -98,30 +118,6 @@ def train_vae(
         opt.step()
         if progress and (step % log_every == 0 or step == steps - 1):
             print(f"vae step {step:5d}  {recon_loss} {rec.item():.4f}  kl {kl.item():.4f}  {time.time() - start:.0f}s", flush=True)
-
-    vae.eval()
-    with torch.no_grad():
-        tok = FrameTokenizer(vae, 1.0, cfg)
-        lat = tok.encode(train)  # unscaled posterior means
-        scaling = float(1.0 / lat.std().clamp_min(1e-6))
-        tok = FrameTokenizer(vae, scaling, dataclasses.replace(cfg, scaling_factor=scaling))
-        metrics = {
-            "psnr": psnr(tok.decode(tok.encode(train[:256])), train[:256]),
-            "psnr_val": psnr(tok.decode(tok.encode(val)), val),
-            "scaling_factor": scaling,
-            "steps": steps,
-            "train_frames": len(train),
-            "val_frames": len(val),
-            "seconds": time.time() - start,
-            "latent_shape": list(lat.shape[1:]),
-        }
-    vae.config.scaling_factor = scaling  # diffusers config agrees with ours
-
-    with atomic_dir(out_dir) as tmp:
-        tok.save_pretrained(tmp, extra={"train": metrics})
-        (tmp / "train_vae.json").write_text(json.dumps(metrics, indent=2))
-    metrics["identity"] = tok.identity
-    return metrics
 
 
 __all__ = ["train_vae", "psnr"]
@@ -153,5 +149,4 @@ def train_vae_on_dataset(data: str, out: str, cfg: VAETrainConfig | None = None,
                 frames.append((x.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy())
     vae = VAEConfig(image_size=cfg.image_size, latent_channels=cfg.latent_channels,
                     **({"block_out_channels": cfg.block_out_channels} if cfg.block_out_channels else {}))
-    return train_vae(np.concatenate(frames), vae, out, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr,
-                     seed=cfg.seed, progress=progress)
+    return train_vae(np.concatenate(frames), vae, out, cfg, progress=progress)
