@@ -130,9 +130,10 @@ class _Recorder:
                                           "image_size": config["image_size"], "vae": rec["vae"]}
         raise _Written
 
-    def _train_vae(self, frames, cfg, out, **kw):
+    def _train_vae(self, frames, cfg, out, train, **kw):
+        budget = {"steps": train.steps, "batch_size": train.batch_size, "lr": train.lr, "seed": train.seed}
         self.records[self.rel(out)] = {"stage": "vae", "config": json.loads(json.dumps(self.to_dict(cfg))),
-                                       "frames": list(np.asarray(frames).shape), **kw}
+                                       "frames": list(np.asarray(frames).shape), **budget, **kw}
         Path(out).mkdir(parents=True, exist_ok=True)
         (Path(out) / "vidman_vae.json").write_text("{}")
         return {"psnr_val": 0.0}

@@ -23,7 +23,7 @@ def data(tmp_path_factory):
 
 
 def test_pretrain_backbone_gpt_then_finetune_then_act(data, tmp_path, capsys):
-    from vidman.evaluation.runs import predict_video
+    from vidman.evaluation.runs import PredictConfig, predict_video
     from vidman.models.gpt import GPTWorldModel
     from vidman.models.policy import load_policy
     from vidman.models.world_model import load_world_model
@@ -36,7 +36,7 @@ def test_pretrain_backbone_gpt_then_finetune_then_act(data, tmp_path, capsys):
     assert world["gpt"]["mlp_ratio"] > 4 and world["stdit"]["depth"] == 4  # the tiny preset's shape
     model, *_ = load_world_model(s1)
     assert isinstance(model, GPTWorldModel)
-    pred = predict_video(str(s1), root, samples=2, steps=1)  # the autoregressive rollout, scored as STDiT's
+    pred = predict_video(str(s1), root, PredictConfig(samples=2, steps=1))  # the autoregressive rollout, scored as STDiT's
     assert pred["psnr"] is not None and pred["latent_mse"] >= 0
     assert main(["finetune", "--data", root, "--out", str(s2), "--init", str(s1), "--steps", "2", "--batch-size", "4",
                  "--wrist-cameras", "gripperPOV"]) == 0

@@ -7,7 +7,7 @@ import torch
 from safetensors.torch import load_file
 
 from vidman.models.vidman import VidManPolicy
-from vidman.evaluation.runs import eval_offline, predict_video
+from vidman.evaluation.runs import PredictConfig, eval_offline, predict_video
 from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 from vidman.training.stages import finetune, pretrain
 from vidman.training.vae import train_vae_on_dataset
@@ -49,7 +49,7 @@ def test_finetune_from_stage1_and_from_scratch_then_evaluate(data, tmp_path, mon
 
     root, vae = data
     s1 = pretrain([str(root)], tmp_path / "s1", Stage1Config.resolve("tiny", steps=2, batch_size=4), vae=str(vae), progress=False)
-    pred = predict_video(str(s1), str(root), samples=2, steps=2)
+    pred = predict_video(str(s1), str(root), PredictConfig(samples=2, steps=2))
     assert (s1 / "video_pred" / "grid.png").exists() and pred["psnr_copy_last_frame"] is not None
     assert "not computed" in pred["fid"]
     started = []  # the stage-2 world model's weights when training begins
@@ -100,7 +100,7 @@ def test_predict_video_scores_dynamics_apart_from_the_vae(data, tmp_path, monkey
         return torch.cat([video[:, :, :m], video[:, :, m - 1:m].expand_as(video[:, :, m:])], dim=2)
 
     monkeypatch.setattr(VideoWorldModel, "sample", no_change)
-    pred = predict_video(str(s1), str(root), samples=2, steps=2)
+    pred = predict_video(str(s1), str(root), PredictConfig(samples=2, steps=2))
     assert pred["latent_mse"] == pytest.approx(pred["latent_mse_copy_last_frame"])
     assert pred["psnr_anchored"] == pytest.approx(pred["psnr_copy_last_frame"], abs=1e-4)
     saved = json.loads((s1 / "video_pred" / "metrics.json").read_text())

@@ -273,7 +273,7 @@ def test_encode_a_dataset_spread_over_chunks_and_files(tok):
 def test_a_mixture_file_maps_each_datasets_cameras_to_roles(vae, tmp_path):
     """Two datasets whose main cameras have different names ("image", "front") train as role "primary"."""
     from vidman.cli import main
-    from vidman.evaluation.runs import predict_video
+    from vidman.evaluation.runs import PredictConfig, predict_video
 
     mix = tmp_path / "mix.json"
     mix.write_text(json.dumps({"datasets": [
@@ -285,7 +285,7 @@ def test_a_mixture_file_maps_each_datasets_cameras_to_roles(vae, tmp_path):
     run = json.loads((s1 / "run.json").read_text())
     assert run["weights"] == [0.7, 0.3] and run["camera_maps"][1] == {"primary": "front"}
     assert run["config"]["world"]["window"]["cameras"] == ["primary"]
-    pred = predict_video(str(s1), str(FIXTURES / "v30_multifile"), samples=1, steps=1)  # re-reads the map
+    pred = predict_video(str(s1), str(FIXTURES / "v30_multifile"), PredictConfig(samples=1, steps=1))  # re-reads the map
     assert pred["psnr"] is not None
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"datasets": [{"weight": 1}]}))

@@ -50,9 +50,9 @@ def test_pretrain_on_a_folder_of_videos(footage, tmp_path, capsys):
     run = json.loads((s1 / "run.json").read_text())
     assert run["data"] == [str(footage.resolve())] and (s1 / "model").is_dir()
     assert _latent_rows(footage) == [21]  # the cache holds every frame of both videos
-    from vidman.evaluation.runs import predict_video
+    from vidman.evaluation.runs import PredictConfig, predict_video
 
-    pred = predict_video(str(s1), str(footage), episodes=[0, 1], samples=2, steps=1, out=str(tmp_path / "pred"))
+    pred = predict_video(str(s1), str(footage), PredictConfig(episodes=[0, 1], samples=2, steps=1, out=str(tmp_path / "pred")))
     assert pred["psnr"] is not None  # its real frames: both videos, 48x64 and 32x32, resized alike
 
 

@@ -13,11 +13,12 @@ from vidman.evaluation.libero import LiberoEvalConfig
 
 
 def _cmd_predict_video(a) -> None:
-    from vidman.evaluation.runs import predict_video
+    from vidman.evaluation.runs import PredictConfig, predict_video
 
     _resolve_data(a)
-    _print_json(predict_video(a.run_dir, a.data, a.episodes, a.samples, a.steps, a.guidance, a.seed, a.out,
-                              a.fid_weights, a.fvd_weights))
+    cfg = PredictConfig(a.episodes, a.samples, a.steps, a.guidance, a.seed, a.out, a.fid_weights, a.fvd_weights)
+    _print_json(predict_video(a.run_dir, a.data, cfg))
+
 
 def _cmd_eval_metaworld(a) -> None:
     from vidman.evaluation.runs import EvalConfig, eval_metaworld

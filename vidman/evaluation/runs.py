@@ -66,10 +66,30 @@ def _window_starts(data, episodes: np.ndarray, count: int, span: int) -> np.ndar
     return cand[np.linspace(0, len(cand) - 1, num=min(count, len(cand))).round().astype(int)]
 
 
-def predict_video(run_dir: str, data: str, episodes=None, samples: int = 8, steps: int = 50, guidance: float = 1.0,
-                  seed: int = 0, out: str | None = None, fid_weights: str | None = None,
-                  fvd_weights: str | None = None) -> dict:
+@dataclass
+class PredictConfig:
+    """How ``predict_video`` samples and scores a stage-1 run (``vidman predict-video``'s flags)."""
+
+    episodes: list[int] | None = None  # episode indices (None: the run's held-out episodes)
+    samples: int = 8  # windows to predict
+    steps: int = 50  # DDIM steps
+    guidance: float = 1.0  # classifier-free guidance scale
+    seed: int = 0  # sampling seed
+    out: str | None = None  # output directory (None: RUN_DIR/video_pred)
+    fid_weights: str | None = None  # TorchScript Inception feature extractor for FID (None: no FID)
+    fvd_weights: str | None = None  # TorchScript I3D feature extractor for FVD (None: no FVD)
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "steps"):
+            if getattr(self, name) < 1:
+                raise InvalidInput(f"PredictConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+def predict_video(run_dir: str, data: str, cfg: PredictConfig | None = None) -> dict:
     """Sample future frames for held-out windows; write a PNG grid and PSNR/SSIM vs the copy baseline."""
+    cfg = cfg or PredictConfig()
+    episodes, samples, steps, guidance, seed = cfg.episodes, cfg.samples, cfg.steps, cfg.guidance, cfg.seed
+    out, fid_weights, fvd_weights = cfg.out, cfg.fid_weights, cfg.fvd_weights
     from vidman.evaluation.video import paired_psnr_gain, video_prediction_metrics
     from vidman.models.text import TextEncoder
     from vidman.models.world_model import history_anchor, load_world_model, mse_per_frame

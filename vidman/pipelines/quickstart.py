@@ -114,7 +114,7 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
     from rich.console import Console
 
     from vidman.evaluation.report import build_report
-    from vidman.evaluation.runs import EvalConfig, eval_metaworld, eval_offline, predict_video
+    from vidman.evaluation.runs import EvalConfig, PredictConfig, eval_metaworld, eval_offline, predict_video
     from vidman.training.stages import finetune, pretrain
 
     console = Console()
@@ -135,7 +135,7 @@ def quickstart(out: str = "vidman_quickstart", budget: str = "quick", workers: i
         phases.run("baseline: no video pretraining", lambda: str(finetune(
             [str(tgt)], out / "stage2_scratch", cfgs["stage2_scratch"], vae=str(out / "vae"))), console)
         runs["no video pretraining"] = out / "stage2_scratch"
-    phases.run("video prediction", lambda: predict_video(str(out / "stage1"), str(tgt), seed=prof.seed), console)
+    phases.run("video prediction", lambda: predict_video(str(out / "stage1"), str(tgt), PredictConfig(seed=prof.seed)), console)
     for label, run in runs.items():
         phases.run(f"offline metrics: {label}", lambda run=run: _offline_summary(eval_offline(str(run), seed=prof.seed)), console)
         phases.run(f"closed-loop eval: {label}", lambda run=run: _eval_summary(eval_metaworld(
