@@ -223,14 +223,18 @@ def resume_checkpoint(run_dir: str | Path) -> tuple[Path | None, dict | None]:
     return None, None
 
 
-def final_weights(run_dir: str | Path) -> dict[str, torch.Tensor]:
-    """The weights a run exports: its newest checkpoint's EMA over its trained weights ({} without a checkpoint)."""
+def ema_weights(run_dir: str | Path) -> dict[str, torch.Tensor]:
+    """The EMA of the trainable weights in a run's newest checkpoint ({} without a checkpoint or an EMA):
+    what a run exports over the weights it trained."""
     ckpt = latest_checkpoint(run_dir)
-    if ckpt is None:
-        return {}
-    weights = load_safetensors(ckpt / "model.safetensors")
-    if (ckpt / "ema.safetensors").exists():
-        weights.update(load_safetensors(ckpt / "ema.safetensors"))
+    return load_safetensors(ckpt / "ema.safetensors") if ckpt and (ckpt / "ema.safetensors").exists() else {}
+
+
+def checkpoint_weights(ckpt: str | Path) -> dict[str, torch.Tensor]:
+    """A checkpoint's weights as its export would hold them: its EMA over its trained weights."""
+    weights = load_safetensors(Path(ckpt) / "model.safetensors")
+    if (Path(ckpt) / "ema.safetensors").exists():
+        weights.update(load_safetensors(Path(ckpt) / "ema.safetensors"))
     return weights
 
 
@@ -251,9 +255,7 @@ def checkpoint_run(run_dir: str | Path, step: int) -> Path:
     if (out / MODEL_DIR / "model.safetensors").exists():
         return out
     export = load_safetensors(model_dir(run_dir) / "model.safetensors")
-    weights = load_safetensors(ckpt / "model.safetensors")
-    if (ckpt / "ema.safetensors").exists():
-        weights.update(load_safetensors(ckpt / "ema.safetensors"))
+    weights = checkpoint_weights(ckpt)
     missing = sorted(k for k in export if k not in weights)
     if missing:  # the trainer trains the exported network itself: its state dict is the export's
         raise InvalidInput(f"{ckpt}: its weights do not match the export in {model_dir(run_dir)} (missing "

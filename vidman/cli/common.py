@@ -237,6 +237,14 @@ def _labelled(pairs, what: str) -> list[tuple[str, str]]:
     return out
 
 
+def _server_args(p: argparse.ArgumentParser, default_out: str) -> None:
+    """--server, --api-key and --out of an evaluation that can drive a served policy."""
+    p.add_argument("--server", default=None, help="ws://host:port: the policy behind a vidman/openpi server (default: RUN_DIR's in-process)")
+    p.add_argument("--api-key", default=None,
+                   help=f"the server's API key (default: ${API_KEY_ENV}, which keeps it out of `ps`)")
+    p.add_argument("--out", default=None, help=f"output directory (default: RUN_DIR/{default_out}; required without RUN_DIR)")
+
+
 def command(parent, name: str, func, help: str) -> argparse.ArgumentParser:
     """A subcommand parser whose handler is ``func`` (``set_defaults(func=...)``)."""
     p = parent.add_parser(name, help=help, description=help, formatter_class=_Help)

@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from vidman.cli.common import (API_KEY_ENV, _api_key, _config_arg, _csv, _default, _Help, _ints, _labelled,
-                               _nonnegative, _positive, _print_json, _resolve_data, _seed_arg, _workers_arg, command)
+                               _nonnegative, _positive, _print_json, _resolve_data, _seed_arg, _server_args,
+                               _workers_arg, command)
 from vidman.evaluation.calvin import CalvinEvalConfig
 from vidman.evaluation.libero import LiberoEvalConfig
 
@@ -124,10 +125,7 @@ def add_commands(sub) -> None:
                    help="POLICY_CAMERA=CALVIN_KEY pairs, e.g. primary=rgb_static for a stage 1 trained under another "
                         "camera name (default: none; a camera c reads rgb_obs[c] or rgb_obs['rgb_' + c])")
     _seed_arg(p, "seed of the policy's sampling (chain i uses seed + i)")
-    p.add_argument("--server", default=None, help="ws://host:port: the policy behind a vidman/openpi server (default: RUN_DIR's in-process)")
-    p.add_argument("--api-key", default=None,
-                   help=f"the server's API key (default: ${API_KEY_ENV}, which keeps it out of `ps`)")
-    p.add_argument("--out", default=None, help="output directory (default: RUN_DIR/eval_calvin; required without RUN_DIR)")
+    _server_args(p, "eval_calvin")
     p = command(ev, "libero", _cmd_eval_libero, "success on LIBERO's suites, episodes from each task's fixed initial "
                                                "states (needs the libero package)")
     p.add_argument("run_dir", nargs="?", default=None, help="stage-2 or BC run directory (optional with --server)")
@@ -145,10 +143,7 @@ def add_commands(sub) -> None:
                    help="POLICY_CAMERA=LIBERO_CAMERA pairs (default: none; image=agentview_image, "
                         "wrist_image=robot0_eye_in_hand_image, image2=robot0_eye_in_hand_image)")
     _seed_arg(p, "seed of the environment and the policy's sampling (episode k uses seed + k)")
-    p.add_argument("--server", default=None, help="ws://host:port: the policy behind a vidman/openpi server (default: RUN_DIR's in-process)")
-    p.add_argument("--api-key", default=None,
-                   help=f"the server's API key (default: ${API_KEY_ENV}, which keeps it out of `ps`)")
-    p.add_argument("--out", default=None, help="output directory (default: RUN_DIR/eval_libero; required without RUN_DIR)")
+    _server_args(p, "eval_libero")
     p = command(ev, "offline", _cmd_eval_offline, "Octo's offline action metrics on held-out episodes")
     p.add_argument("run_dir", help="stage-2 run directory (writes RUN_DIR/offline.)")
     p.add_argument("--data", nargs="+", default=None, help="datasets (default: the run's data)")

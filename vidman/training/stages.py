@@ -24,7 +24,7 @@ from vidman.models.world_model import (WorldModelConfig, build_world_model, hist
                                        save_world_model)
 from vidman.training.configs import Stage1Config, Stage2Config, augment_record, refuse_other_augment
 from vidman.training.presets import run_preset
-from vidman.runs import final_weights, run_record, write_run
+from vidman.runs import ema_weights, run_record, write_run
 from vidman.training.trainer import (TrainConfig, is_main_process, main_process_first, train, train_conflicts,
                                      wait_for_everyone)
 
@@ -100,8 +100,8 @@ def world_config_for(window: WindowConfig, preset, latent: tuple[int, int, int],
 
 
 def _ema_into(model: torch.nn.Module, run_dir: Path) -> None:
-    """The run's final weights (its newest checkpoint's EMA) into ``model``, which is what was trained."""
-    unexpected = model.load_state_dict(final_weights(run_dir), strict=False).unexpected_keys
+    """The EMA weights of the run's newest checkpoint into ``model``, which holds what was trained."""
+    unexpected = model.load_state_dict(ema_weights(run_dir), strict=False).unexpected_keys
     if unexpected:
         raise ValueError(f"{run_dir}: its checkpoint holds weights this model does not have: {unexpected[:5]}")
 
