@@ -111,7 +111,7 @@ def test_every_subcommand_is_listed_and_dispatches():
     assert {" ".join(p) for p in SUBCOMMANDS} == {
         "quickstart", "ablate", "dataset info", "collect metaworld", "train-vae", "pretrain", "finetune", "predict-video",
         "eval metaworld", "eval offline", "curves", "report", "serve", "train-bc", "export-lerobot",
-        "convert calvin", "eval calvin", "eval libero"}
+        "convert calvin", "eval calvin", "eval libero", "data-efficiency"}
     for path, p in _subparsers(build_parser()):
         assert callable(p.get_default("func")), path
 

@@ -235,7 +235,7 @@ def test_ablate_cpu_reproduces_the_recorded_runs_profile_and_stage1_parametrisat
     prof = ab.ablate_profile("ablate-cpu")
     now = json.loads(json.dumps(asdict(prof)))  # tuples read back as lists
     assert {k: v for k, v in now.items() if k in recorded["profile"]} == recorded["profile"]
-    assert {k: now[k] for k in set(now) - set(recorded["profile"])} == {"shift_views": 0, "shift_pad": 4}  # added since: off
+    assert {k: now[k] for k in set(now) - set(recorded["profile"])} == {"shift_views": 0, "shift_pad": 4, "val_every": 5}  # added since: off
     cfg = ab.stage1_config(ab.VARIANTS["vidman"], prof, 0)
     assert cfg.prediction_type == recorded["profile"]["stage1_prediction_type"]
     assert cfg.residual is recorded["profile"]["stage1_residual"]

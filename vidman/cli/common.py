@@ -97,7 +97,7 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
         text = action.help or ""
         if action.default in (None, False, argparse.SUPPRESS) or "default" in text or not action.option_strings:
             return text
-        shown = ",".join(action.default) if isinstance(action.default, (tuple, list)) else action.default
+        shown = ",".join(map(str, action.default)) if isinstance(action.default, (tuple, list)) else action.default
         return f"{text} (default: {shown})".replace("%", "%%")
 
 

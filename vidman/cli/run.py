@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
+
 from vidman.cli.common import API_KEY_ENV, _api_key, _csv, _positive, _shift_args, _workers_arg, command
 from vidman.errors import MissingInput
-from vidman.pipelines.profiles import ABLATE_PROFILES, PROFILES, Profile
+from vidman.pipelines.profiles import ABLATE_PROFILES, ARMS, PROFILES, EfficiencyConfig as E, Profile
 
 
 
@@ -18,6 +20,14 @@ def _cmd_ablate(a) -> None:
 
     ablate(a.out, a.budget, a.variants, a.seeds, workers=a.workers, first_seed=a.first_seed, shift_views=a.shift_views,
            shift_pad=a.shift_pad)
+
+def _cmd_data_efficiency(a) -> None:
+    from vidman.pipelines.efficiency import data_efficiency
+
+    cfg = E(a.tasks, demos=a.demos, videos=a.videos, arms=a.arms, seeds=a.seeds, first_seed=a.first_seed,
+                           stage1_steps=a.stage1_steps, stage2_steps=a.stage2_steps, eval_episodes=a.eval_episodes,
+                           shift_views=a.shift_views, shift_pad=a.shift_pad, workers=a.workers)
+    data_efficiency(a.out, cfg)
 
 def _cmd_serve(a) -> None:
     from vidman.serving.server import ServerConfig, serve
@@ -53,6 +63,31 @@ def add_pipeline_commands(sub) -> None:
                    help="offset of the first seed (run seeds in separate processes, e.g. --seeds 1 --first-seed 2)")
     _shift_args(p, Profile, "image augmentation for VidMan's two stages and BC alike: K shifted views of every frame")
     _workers_arg(p)
+
+
+    p = command(sub, "data-efficiency", _cmd_data_efficiency,
+                "few labelled demos x many action-free videos: VidMan, co-training, VidMan-GPT, stage 2 from scratch, BC")
+    p.add_argument("--out", required=True, help="study directory (required; re-run to resume or to add seeds)")
+    p.add_argument("--tasks", type=_csv, required=True, help="target tasks, comma list (chosen before any VidMan run)")
+    p.add_argument("--demos", type=_ints, default=E.demos, help="N: labelled demos a target task, comma list")
+    p.add_argument("--videos", type=_ints, default=E.videos, help="M: action-free videos a target task, comma list")
+    p.add_argument("--arms", type=_csv, default=ARMS, help=f"comma list of {', '.join(ARMS)} (default: all)")
+    p.add_argument("--seeds", type=_positive, default=E.seeds, help="seeds of every arm")
+    p.add_argument("--first-seed", type=int, default=0, help="offset of the first seed")
+    p.add_argument("--stage1-steps", type=_positive, default=E.stage1_steps, help="stage-1 optimizer steps")
+    p.add_argument("--stage2-steps", type=_positive, default=E.stage2_steps,
+                   help="stage-2 optimizer steps of the VidMan arms (stage 2 from scratch: stage 1 + stage 2)")
+    p.add_argument("--eval-episodes", type=_positive, default=E.eval_episodes, help="held-out episodes a task and seed")
+    p.add_argument("--shift-views", type=int, default=E.shift_views, help="shifted views of every arm (0: none)")
+    p.add_argument("--shift-pad", type=_positive, default=E.shift_pad, help="the most pixels a view moves each way")
+    p.add_argument("--workers", type=_positive, default=E.workers, help="simulator processes")
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a comma list of integers, got {text!r}") from None
 
 
 def add_deploy_commands(sub) -> None:

@@ -42,11 +42,13 @@ def _cmd_pretrain(a) -> None:
     print(f"stage-1 model: {Path(a.out) / 'model'}")
 
 def _cmd_finetune(a) -> None:
+    from vidman.data.spec import DataSpec
     from vidman.training.stages import finetune
 
     cfg = config_of(a)
     spec = _resolve_data(a, mixtures=True)
-    finetune(spec, a.out, cfg, init=a.init, vae=None if a.init else _default_vae(a))
+    videos = DataSpec.parse(a.cotrain_data) if a.cotrain_data else None
+    finetune(spec, a.out, cfg, init=a.init, vae=None if a.init else _default_vae(a), cotrain=videos)
     print(f"policy: {Path(a.out) / 'model'}")
 
 def bc_config_of(a: argparse.Namespace):
@@ -109,6 +111,9 @@ def add_commands(sub) -> None:
     p.add_argument("--vae", default=None, help="VAE dir when training from scratch (default: DATA/vae)")
     p.add_argument("--variant", default=_default(Stage2Config, "variant"), choices=["adapter", "no_adapter", "cotrain"],
                    help="adapter (VidMan), no_adapter (action tokens before the blocks) or cotrain (video + action loss)")
+    p.add_argument("--cotrain-data", nargs="+", default=None,
+                   help="with --variant cotrain: action-free video datasets or video indexes (each optionally :WEIGHT) "
+                        "whose windows join every batch for the video loss alone (default: the demos' own videos only)")
     p.add_argument("--future-input", default=_default(Stage2Config, "future_input"), choices=["noise", "zeros", "clean"],
                    help="the future latents the backbone sees (clean: offline evaluation only)")
     p.add_argument("--freeze-backbone", action="store_true", help="train only the adapters and the action head")

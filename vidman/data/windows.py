@@ -138,3 +138,51 @@ class WindowSource:
             state = d.state[torch.as_tensor(cur)]  # (B, D); (B, 0) without proprioception
             out["state"] = normalize_by_dataset(self.normalizer, STATE_KEY, state, owner) if d.has_state else state
         return out
+
+
+VIDEO_KEYS = ("video", "video_is_pad", "text", "text_mask")  # what the video loss reads of a batch
+
+
+class CotrainSource:
+    """Stage 2's co-training batches (``--variant cotrain --cotrain-data``): every batch of ``actions``
+    (a ``WindowSource`` of demos) plus as many windows of ``videos`` (a ``WindowSource`` of action-free
+    video, ``with_actions=False``) under ``"cotrain"``, which only the video loss reads.
+
+    The demo positions are the trainer's seeded draw, as without co-training, so the action loss sees
+    the same batches as an action-only run; the video positions are a pure function of those (a
+    generator seeded by them), so a resumed run draws them again exactly."""
+
+    def __init__(self, actions: WindowSource, videos: WindowSource):
+        if videos.with_actions:
+            raise ValueError("CotrainSource: the video source must be built with with_actions=False")
+        if list(videos.window.cameras) != list(actions.window.cameras) or videos.window.frame_offsets != actions.window.frame_offsets:
+            raise ValueError(f"CotrainSource: the video windows (cameras {list(videos.window.cameras)}, offsets "
+                             f"{videos.window.frame_offsets}) must be the demos' ({list(actions.window.cameras)}, "
+                             f"{actions.window.frame_offsets})")
+        self.actions, self.videos = actions, videos
+        self.sample_weights = actions.sample_weights
+        w = videos.sample_weights
+        self._video_p = None if w is None else w / w.sum()
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def video_positions(self, idx: np.ndarray) -> np.ndarray:
+        rng = np.random.default_rng(np.asarray(idx, dtype=np.int64).ravel().tolist())
+        return rng.choice(len(self.videos), size=len(idx), p=self._video_p)
+
+    def batch(self, idx: np.ndarray) -> dict:
+        out = self.actions.batch(idx)
+        v = self.videos.batch(self.video_positions(idx))
+        out["cotrain"] = {k: v[k] for k in VIDEO_KEYS}
+        return out
+
+
+def with_videos(batch: dict, extra: dict | None) -> dict:
+    """The video-loss batch: ``batch``'s windows with ``extra``'s (``CotrainSource``) appended."""
+    if extra is None:
+        return batch
+    if extra["text"].shape[1:] != batch["text"].shape[1:]:
+        raise ValueError(f"co-training videos' instructions are encoded as {tuple(extra['text'].shape[1:])}, the demos' "
+                         f"as {tuple(batch['text'].shape[1:])}: encode both with one text encoder")
+    return {k: torch.cat([batch[k], extra[k].to(batch[k].dtype)]) for k in VIDEO_KEYS}

@@ -32,6 +32,7 @@ from torch import nn
 
 from vidman.config import from_dict, to_dict
 from vidman.data.normalize import Normalizer
+from vidman.data.windows import with_videos
 from vidman.errors import InvalidInput
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
@@ -212,8 +213,8 @@ class VidManNet(nn.Module):
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         cond = self.action_tokens(batch)
         loss, metrics = self.head.loss(batch["action"], cond, ~batch["action_is_pad"], state=self._head_state(batch))
-        if self.cfg.variant == "cotrain":
-            video_loss, _ = self.world(batch)
+        if self.cfg.variant == "cotrain":  # on the demos' windows, and on action-free videos' if given
+            video_loss, _ = self.world(with_videos(batch, batch.get("cotrain")))
             metrics["video_loss"] = video_loss.detach()
             loss = loss + self.cfg.cotrain_weight * video_loss
         return loss, metrics

@@ -70,7 +70,7 @@ def stage1_config(v: Variant, prof: Profile, seed: int) -> Stage1Config | None:
     return Stage1Config.resolve(prof.preset, steps=prof.stage1_steps, batch_size=prof.batch_size, seed=seed,
                                 window=window_of(v, prof), ckpt_every=250, prediction_type=prof.stage1_prediction_type,
                                 residual=prof.stage1_residual, shift_views=prof.shift_views, shift_pad=prof.shift_pad,
-                                backbone=v.backbone)
+                                backbone=v.backbone, val_every=prof.val_every)
 
 
 def stage2_config(v: Variant, prof: Profile, seed: int) -> Stage2Config | None:
@@ -79,7 +79,8 @@ def stage2_config(v: Variant, prof: Profile, seed: int) -> Stage2Config | None:
     if v.kind == "bc":
         return None
     kw = dict(batch_size=prof.batch_size, seed=seed, wrist_cameras=prof.wrist_cameras, ckpt_every=CKPT_EVERY,
-              keep_checkpoints=KEEP_CHECKPOINTS, shift_views=prof.shift_views, shift_pad=prof.shift_pad, **v.finetune)
+              keep_checkpoints=KEEP_CHECKPOINTS, shift_views=prof.shift_views, shift_pad=prof.shift_pad,
+              val_every=prof.val_every, **v.finetune)
     if v.kind == "stage2_only":
         m, n, s = v.window
         return Stage2Config.resolve(prof.preset, steps=prof.stage1_steps + prof.stage2_steps, history=m, future=n,
@@ -96,7 +97,8 @@ def bc_config(v: Variant, prof: Profile, seed: int, seconds: float | None = None
     window = WindowConfig(history=m, future=n, interval=s, cameras=prof.cameras, wrist_cameras=prof.wrist_cameras)
     return BCTrainConfig.resolve(window=window, image_size=prof.size, seconds=seconds, steps=steps,
                                  batch_size=prof.batch_size, seed=seed, ckpt_every=CKPT_EVERY,
-                                 keep_checkpoints=KEEP_CHECKPOINTS, shift_views=prof.shift_views, shift_pad=prof.shift_pad)
+                                 keep_checkpoints=KEEP_CHECKPOINTS, shift_views=prof.shift_views, shift_pad=prof.shift_pad,
+                                 val_every=prof.val_every)
 
 
 def _train_seconds(run: Path) -> float:

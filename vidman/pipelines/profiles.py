@@ -7,7 +7,7 @@ profile leaves None take the preset's (``training.configs``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from vidman.errors import InvalidInput
 from vidman.training.configs import VAETrainConfig, ShiftedViews
@@ -36,6 +36,7 @@ class Profile(ShiftedViews):
     stage1_residual: bool | None = None  # None: the preset's
     shift_views: int = 0  # image augmentation of stage 2 and of BC alike (Stage2Config / BCTrainConfig.shift_views)
     shift_pad: int = 4  # the most pixels a shifted view moves each way
+    val_every: int = 5  # every stage holds out every k-th episode of each task for offline metrics (0: none)
 
 
 MT10_EXTRA = ["reach-v3", "pick-place-v3", "drawer-close-v3", "button-press-topdown-v3", "peg-insert-side-v3",
@@ -103,3 +104,69 @@ def ablate_profile(name: str) -> Profile:
     if name in PROFILES:
         return PROFILES[name]
     raise InvalidInput(f"unknown budget {name!r}; choose one of {sorted(ABLATE_PROFILES) + sorted(PROFILES)}")
+
+
+# -- the data-efficiency study (pipelines/efficiency.py) ---------------------------------------------
+
+ARMS = ("vidman", "cotrain", "gpt", "stage2_only", "bc")  # pipelines.efficiency's module docstring says what each is
+VIDEO_FREE = ("stage2_only", "bc")  # arms that see no action-free video: one run per N
+
+
+def _expand(tasks: list[str]) -> list[str]:
+    from vidman.sim.metaworld import resolve_tasks
+
+    return resolve_tasks(",".join(tasks))
+
+
+@dataclass
+class EfficiencyConfig:
+    """The study's cells, arms and budget (``vidman data-efficiency``'s flags)."""
+
+    tasks: list[str]  # the target tasks (chosen before any VidMan run: experiments/data_efficiency/pilot.sh)
+    demos: tuple[int, ...] = (3, 10)  # N: labelled demos a target task
+    videos: tuple[int, ...] = (0, 100)  # M: action-free videos a target task
+    arms: tuple[str, ...] = ARMS
+    seeds: int = 3
+    first_seed: int = 0
+    others: list[str] = field(default_factory=lambda: ["mt50"])  # the other tasks whose videos stage 1 sees too
+    others_per_task: int = 5  # videos of each other task
+    stage1_steps: int = 1000
+    stage2_steps: int = 1200
+    eval_episodes: int = 30  # held-out episodes a task and seed
+    shift_views: int = 8  # image augmentation of every arm (both VidMan stages and BC)
+    shift_pad: int = 4
+    max_steps: int = 300  # episode step limit (collection and evaluation)
+    workers: int = 1  # simulator processes
+    vae_steps: int = VAETrainConfig.steps  # the frame VAE's training steps
+
+    def __post_init__(self) -> None:
+        self.tasks = _expand(list(self.tasks))
+        self.demos, self.videos, self.arms = tuple(self.demos), tuple(self.videos), tuple(self.arms)
+        bad = [a for a in self.arms if a not in ARMS]
+        if bad:
+            raise InvalidInput(f"data-efficiency: unknown arms {bad}; choose from {', '.join(ARMS)}")
+        if not self.demos or min(self.demos) < 1:
+            raise InvalidInput(f"data-efficiency: --demos must be positive counts, got {list(self.demos)}")
+        if not self.videos or min(self.videos) < 0:
+            raise InvalidInput(f"data-efficiency: --videos must be counts >= 0, got {list(self.videos)}")
+        if "bc" in self.arms and "vidman" not in self.arms:
+            raise InvalidInput("data-efficiency: the bc arm's budget is the vidman arm's wall-clock; add the vidman arm")
+
+    def profile(self, n: int) -> Profile:
+        """The ablation profile of N demos: the ablate pipeline's configs are built from it."""
+        return Profile(tasks=self.tasks, pretrain_tasks=self.others, demos_per_task=n,
+                       pretrain_episodes_per_task=self.others_per_task, stage1_steps=self.stage1_steps,
+                       stage2_steps=self.stage2_steps, eval_episodes=self.eval_episodes, max_steps=self.max_steps,
+                       shift_views=self.shift_views, shift_pad=self.shift_pad, val_every=0, vae_steps=self.vae_steps)
+
+    def cells(self) -> list[tuple[int, int, str]]:
+        """(N, M, arm) in the order they run: the video-free arms once per N (under the first M), co-training
+        where there are videos, VidMan-GPT in the cells of the most videos."""
+        out = []
+        for n in self.demos:
+            for i, m in enumerate(self.videos):
+                for arm in self.arms:
+                    if (arm in VIDEO_FREE and i) or (arm == "gpt" and m != max(self.videos)) or (arm == "cotrain" and not m):
+                        continue
+                    out.append((n, m, arm))
+        return out

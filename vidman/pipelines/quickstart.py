@@ -22,7 +22,7 @@ from pathlib import Path
 from vidman.config import WindowConfig
 from vidman.errors import InvalidInput
 from vidman.io import atomic_write_text, read_json, save_json
-from vidman.pipelines.profiles import MT10_EXTRA, PROFILES, Profile, profile  # noqa: F401  (re-exported)
+from vidman.pipelines.profiles import MT10_EXTRA, PROFILES, Profile, _expand, profile  # noqa: F401  (re-exported)
 from vidman.training.configs import Stage1Config, Stage2Config, VAETrainConfig
 
 
@@ -44,12 +44,6 @@ class Phases:
         atomic_write_text(self.path, json.dumps(self.done, indent=2, default=str))
         console.print(f"[green]✓ {name}[/green] in {self.done[name]['seconds']:.0f} s")
         return result
-
-
-def _expand(tasks: list[str]) -> list[str]:
-    from vidman.sim.metaworld import resolve_tasks
-
-    return resolve_tasks(",".join(tasks))
 
 
 def write_profile(out: Path, budget: str, prof: Profile) -> None:

@@ -16,7 +16,7 @@ from vidman.config import WindowConfig, to_dict
 from vidman.data.latents import encode_datasets, split_episodes
 from vidman.data.normalize import Normalizer, action_stats, per_dataset_stats
 from vidman.data.spec import DataSpec
-from vidman.data.windows import WindowSource
+from vidman.data.windows import CotrainSource, WindowSource
 from vidman.errors import InvalidInput
 from vidman.io import save_json
 from vidman.models.stdit import stdit_config
@@ -237,17 +237,43 @@ def stage2_parts(cfg: Stage2Config, *, init: str | Path | None = None, vae: str 
     return wcfg, None, tokenizer, text, text_cfg, p.image_size
 
 
+def _cotrain_fields(videos: DataSpec) -> dict:
+    """run.json's record of the co-training videos (a resumed run with others is refused)."""
+    return {"cotrain_data": [str(Path(r).resolve()) for r in videos.roots],
+            **({"cotrain_weights": videos.weights} if videos.weights else {})}
+
+
+def _video_source(videos: DataSpec, window: WindowConfig, tokenizer, text, image_size: int, cfg: Stage2Config,
+                  fps: float):
+    """The co-training videos' windows (stage 1's window: the video cameras, no wrist cameras), every
+    episode of them, with the run's shifted views; at the demos' ``fps``, since the interval counts frames."""
+    with main_process_first():
+        enc = encode_datasets(videos.roots, window.cameras, tokenizer, text, image_size, with_actions=False,
+                              camera_maps=videos.camera_maps, latent_dtype=cfg.latent_dtype, shifts=cfg.shifts)
+    if enc.fps != fps:
+        raise InvalidInput(f"cotrain data {videos.roots[0]}: fps {enc.fps:g} differs from the demos' {fps:g}; the frame "
+                           "interval counts frames, so co-training videos need the demos' frame rate")
+    return WindowSource(enc, dataclasses.replace(window, wrist_cameras=()), with_actions=False, weights=videos.weights,
+                        views=1 + cfg.shift_views)
+
+
 def finetune(data: DataSpec | list[str], out: str | Path, cfg: Stage2Config, *, init: str | Path | None = None,
-             vae: str | None = None, progress: bool = True) -> Path:
+             vae: str | None = None, progress: bool = True, cotrain: DataSpec | list[str] | None = None) -> Path:
     """Stage 2: action fine-tuning (``cfg``: ``Stage2Config.resolve(preset, ...)``) from a stage-1 run
     (``init``) or from scratch (``vae`` given).
 
     ``data``: a ``DataSpec`` (or local roots). With per-dataset sampling weights (``WindowSource``;
     none: frames uniformly) each dataset is normalised with its own statistics, under its gripper
-    convention (``per_dataset_stats``); camera roles map each dataset's cameras (``encode_datasets``)."""
+    convention (``per_dataset_stats``); camera roles map each dataset's cameras (``encode_datasets``).
+    ``cotrain`` (``cfg.variant == "cotrain"`` only): action-free video datasets (or video indexes) whose
+    windows join every batch for the video loss alone (``CotrainSource``)."""
     from vidman.models.vidman import VidManNet, VidManPolicy
 
     spec = DataSpec.of(data)
+    videos = DataSpec.of(cotrain) if cotrain else None
+    if videos is not None and cfg.variant != "cotrain":
+        raise InvalidInput(f"cotrain data {videos.roots} is read by the video loss of variant 'cotrain' alone, "
+                           f"not by {cfg.variant!r}: pass --variant cotrain, or leave out --cotrain-data")
     data, weights, camera_maps, grippers = spec.roots, spec.weights, spec.camera_maps, spec.grippers
     out = Path(out)
     p = run_preset(cfg.preset)
@@ -274,13 +300,16 @@ def finetune(data: DataSpec | list[str], out: str | Path, cfg: Stage2Config, *, 
     write_run_json(out, "stage2", {"policy": to_dict(pcfg), "train": to_dict(tcfg), "preset": cfg.preset,
                                    "text": to_dict(text_cfg), **augment_record(cfg)}, data, init=init,
                    val_episodes=val_eps.tolist(),
-                   **_mixture_fields(weights, camera_maps, cfg.latent_dtype), **({"grippers": grippers} if grippers else {}))
+                   **_mixture_fields(weights, camera_maps, cfg.latent_dtype), **({"grippers": grippers} if grippers else {}),
+                   **(_cotrain_fields(videos) if videos is not None else {}))
     torch.manual_seed(cfg.seed)
     net = VidManNet(pcfg)
     if world is not None:
         net.world.load_state_dict(world.state_dict())
     source = WindowSource(encoded, window, frames=train_frames, normalizer=normalizer, wrist_history=cfg.wrist_history,
                           weights=weights, views=1 + cfg.shift_views)
+    if videos is not None:
+        source = CotrainSource(source, _video_source(videos, window, tokenizer, text, image_size, cfg, encoded.fps))
     result = train(net, source, tcfg, out, params=net.trainable_parameters(), desc="stage 2: action fine-tuning")
     _ema_into(net, out)
     text_cache = {t: (encoded.text[i], encoded.text_mask[i]) for i, t in enumerate(encoded.tasks)}

@@ -1,0 +1,127 @@
+"""``vidman data-efficiency`` (issue #29): which runs each cell trains on which data, the budget rules,
+resume, and the table and plot. The heavy steps are fakes that write what the real ones write; the
+slow test runs the real pipeline at a tiny budget."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from rich.console import Console
+
+import vidman.pipelines.efficiency as eff
+import vidman.training.bc as bcmod
+import vidman.training.stages as stages
+from vidman.errors import InvalidInput
+from vidman.pipelines.profiles import EfficiencyConfig
+
+TASK = "drawer-close-v3"
+
+
+def _cfg(**kw) -> EfficiencyConfig:
+    return EfficiencyConfig([TASK], **{"demos": (2, 4), "videos": (0, 3), "seeds": 1, "others": ["drawer-open-v3"], **kw})
+
+
+class _Fakes:
+    def __init__(self, monkeypatch):
+        import vidman.sim.collect as collect_mod
+        import vidman.training.vae as vae_mod
+
+        self.calls: list[tuple] = []
+        m = monkeypatch
+        m.setattr(collect_mod, "collect_metaworld", self.collect)
+        m.setattr(vae_mod, "train_vae_on_dataset", lambda *a, **k: self.calls.append(("vae",)) or {})
+        m.setattr(stages, "pretrain", self.pretrain)
+        m.setattr(stages, "finetune", self.finetune)
+        m.setattr(bcmod, "train_bc", self.train_bc)
+        m.setattr(eff, "eval_metaworld", self.closed)
+
+    @staticmethod
+    def _done(out, seconds):
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "train_result.json").write_text(json.dumps({"seconds": seconds}))
+        return Path(out)
+
+    def collect(self, cfg, out, **kw):
+        self.calls.append(("collect", Path(out).name, cfg.episodes_per_task, cfg.seed, cfg.video_only))
+        return {}
+
+    def pretrain(self, data, out, cfg, vae):
+        self.calls.append(("pretrain", Path(out).parent.name, [Path(d).name for d in data], cfg.backbone, cfg.val_every))
+        return self._done(out, 100.0)
+
+    def finetune(self, data, out, cfg, init=None, vae=None, cotrain=None):
+        run = Path(out)
+        self.calls.append(("finetune", f"{run.parent.parent.name}/{run.parent.name}", cfg.steps, cfg.variant,
+                           Path(init).parent.name if init else None, [Path(c).name for c in cotrain or []]))
+        return self._done(out, 50.0)
+
+    def train_bc(self, data, out, cfg):
+        self.calls.append(("bc", Path(out).parent.parent.name, cfg.seconds, cfg.shift_views))
+        return self._done(out, cfg.seconds)
+
+    def closed(self, run, cfg):
+        self.calls.append(("closed", str(Path(run).relative_to(Path(run).parents[2]))))
+        rate = {"vidman": 0.6, "cotrain": 0.7, "gpt": 0.5, "stage2_only": 0.4, "bc": 0.8}[Path(run).parent.name]
+        return {"mean_success": rate, "tasks": {TASK: {"success_rate": rate}}}
+
+    def of(self, kind):
+        return [c[1:] for c in self.calls if c[0] == kind]
+
+
+def test_each_arm_trains_on_its_data_once_and_the_study_resumes(tmp_path, monkeypatch):
+    f = _Fakes(monkeypatch)
+    cfg = _cfg(stage1_steps=10, stage2_steps=20)
+    res = eff.data_efficiency(tmp_path, cfg, Console(quiet=True))
+    # demos of seed 0 (the held-out configurations are theirs), videos of another seed, video only
+    assert sorted(f.of("collect")) == [("demos2", 2, 0, False), ("demos4", 4, 0, False), ("others", 5, 1, False),
+                                       ("videos3", 3, 2, True)]
+    assert f.of("pretrain") == [  # stage 1 on every video of its cell; VidMan-GPT in the M > 0 cells alone
+        ("n2m0", ["demos2", "others"], "stdit", 0), ("n2m3", ["demos2", "videos3", "others"], "stdit", 0),
+        ("n2m3-gpt", ["demos2", "videos3", "others"], "gpt", 0),
+        ("n4m0", ["demos4", "others"], "stdit", 0), ("n4m3", ["demos4", "videos3", "others"], "stdit", 0),
+        ("n4m3-gpt", ["demos4", "videos3", "others"], "gpt", 0)]
+    tune = {c[0]: c[1:] for c in f.of("finetune") if c[0].startswith("n2")}
+    assert tune == {"n2m0/vidman": (20, "adapter", "n2m0", []), "n2m0/stage2_only": (30, "adapter", None, []),
+                    "n2m3/vidman": (20, "adapter", "n2m3", []), "n2m3/cotrain": (20, "cotrain", "n2m3", ["videos3"]),
+                    "n2m3/gpt": (20, "adapter", "n2m3-gpt", [])}
+    assert f.of("bc") == [("n2m0", 150.0, 8), ("n4m0", 150.0, 8)]  # the vidman arm's stage 1 + 2 seconds, same views
+    assert len(f.of("closed")) == 12 and len(f.of("vae")) == 1
+    rows = {(r["arm"], r["n"], r["m"]): r for r in res["rows"]}
+    assert rows[("bc", 2, 3)]["mean"] == rows[("bc", 2, 0)]["mean"] == (0.8, 0.0, 1)  # a video-free arm in every M row
+    assert rows[("cotrain", 4, 3)]["stage1_minutes"][0] == pytest.approx(100 / 60)
+    assert ("cotrain", 2, 0) not in rows and ("gpt", 2, 0) not in rows
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["runs"]["n2m3/cotrain"]["0"]["run"] == "runs/n2m3/cotrain/seed0"  # no machine path
+    assert saved["command"].startswith("vidman data-efficiency --out . --tasks drawer-close-v3 --demos 2,4 --videos 0,3")
+    md = (tmp_path / "results.md").read_text()
+    assert "| VidMan co-train | 2 | 3 | 0 | 0.70 | **0.70** |" in md and (tmp_path / "efficiency.png").stat().st_size > 1000
+    n = len(f.calls)
+    eff.data_efficiency(tmp_path, cfg, Console(quiet=True))
+    assert len(f.calls) == n  # resumed: nothing reruns
+    eff.data_efficiency(tmp_path, _cfg(stage1_steps=10, stage2_steps=20, seeds=2), Console(quiet=True))
+    assert len(f.of("closed")) == 24  # a second seed adds its runs alone
+    with pytest.raises(InvalidInput, match="stage1_steps=10 there, 11 now"):
+        eff.data_efficiency(tmp_path, _cfg(stage1_steps=11, stage2_steps=20), Console(quiet=True))
+
+
+def test_bad_study_settings_are_refused():
+    with pytest.raises(InvalidInput, match="unknown arms \\['bcx'\\]"):
+        _cfg(arms=("vidman", "bcx"))
+    with pytest.raises(InvalidInput, match="the bc arm's budget is the vidman arm's wall-clock"):
+        _cfg(arms=("bc",))
+    with pytest.raises(InvalidInput, match="--demos must be positive"):
+        EfficiencyConfig([TASK], demos=(0,))
+
+
+@pytest.mark.slow
+def test_the_study_runs_for_real_at_a_tiny_budget(tmp_path):
+    cfg = EfficiencyConfig([TASK], demos=(2,), videos=(0, 2), seeds=1, others=["drawer-open-v3"], others_per_task=2,
+                           stage1_steps=2, stage2_steps=2, eval_episodes=1, shift_views=1, max_steps=120, vae_steps=20)
+    res = eff.data_efficiency(tmp_path, cfg, Console(quiet=True))
+    assert {(r["arm"], r["m"]) for r in res["rows"]} == {(a, m) for a in ("vidman", "stage2_only", "bc") for m in (0, 2)} | {
+        ("cotrain", 2), ("gpt", 2)}
+    run = json.loads((tmp_path / "runs" / "n2m2" / "cotrain" / "seed0" / "run.json").read_text())
+    assert run["cotrain_data"] == [str((tmp_path / "data" / "videos2").resolve())]
+    assert (tmp_path / "efficiency.png").exists()
