@@ -15,7 +15,8 @@ import torch
 from safetensors.torch import load_file
 
 from vidman.runs import latest_checkpoint
-from vidman.training.trainer import TrainConfig, lr_at, shard_of, step_indices, train
+from vidman.training.sampling import shard_of, step_indices
+from vidman.training.trainer import TrainConfig, lr_at, train
 
 from tests.helpers.toy import N, RecordingSource, Toy, toy_config
 

@@ -176,7 +176,7 @@ def test_a_v21_dataset_trains_on_the_same_latents_as_its_v30_conversion(tok):
 
 def test_weighted_mixture_draws_datasets_by_weight_deterministically(tok, tmp_path):
     from tests.helpers.lerobot_fixtures import write_tiny_dataset
-    from vidman.training.trainer import _sample_weights, step_indices
+    from vidman.training.sampling import sample_weights_of, step_indices
 
     big = write_tiny_dataset(tmp_path / "big", lengths=(40, 37, 43))  # 120 frames
     small = write_tiny_dataset(tmp_path / "small", lengths=(6, 5))  # 11 frames
@@ -184,7 +184,7 @@ def test_weighted_mixture_draws_datasets_by_weight_deterministically(tok, tmp_pa
     w = WindowConfig(cameras=("corner",))
 
     def drawn(src, steps=200):  # the positions the trainer draws, as train() does
-        p = _sample_weights(src)
+        p = sample_weights_of(src)
         pos = np.concatenate([src.frames[step_indices(len(src), 32, 0, s, weights=p)] for s in range(steps)])
         return data.dataset[pos], pos
 

@@ -55,7 +55,7 @@ def episode_bounds(episode_lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray,
 
 
 class WindowSource:
-    """Training windows over pre-encoded data: ``batch(idx)`` is one gather (see trainer.BatchSource).
+    """Training windows over pre-encoded data: ``batch(idx)`` is one gather (see training.sampling.BatchSource).
 
     ``weights`` (one per dataset of ``data``): each sample comes from dataset k with probability
     ``weights[k] / sum(weights)``, whatever the datasets' sizes, and from a uniform frame within it:

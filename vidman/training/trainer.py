@@ -26,13 +26,10 @@ from __future__ import annotations
 import contextlib
 import math
 import random
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import torch
@@ -40,8 +37,10 @@ from torch import nn
 
 from vidman.errors import InvalidInput
 from vidman.training.ema import EMA
+from vidman.training.interrupt import DeferredInterrupt
 from vidman.training.fsdp import full_state, load_optimizer_state, shard_model, unshard_into
 from vidman.training.monitor import MetricsLog, progress_bar
+from vidman.training.sampling import BatchSource, _step_seed, sample_weights_of, shard_of, step_indices
 from vidman.runs import jsonable, resume_checkpoint, save_checkpoint
 
 
@@ -90,47 +89,6 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
         return cfg.lr * math.sqrt(max(cfg.warmup_steps, 1) / max(step + 1, 1))
     progress = (step - cfg.warmup_steps) / max(cfg.steps - cfg.warmup_steps, 1)
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
-
-
-class BatchSource(Protocol):
-    """In-memory data: ``len`` sampleable positions and a vectorised gather.
-
-    A source may also have ``sample_weights``: (len,) relative sampling weights of its positions
-    (a weighted mixture: ``data.windows.WindowSource(weights=...)``); without it positions are uniform."""
-
-    def __len__(self) -> int: ...
-
-    def batch(self, indices: np.ndarray) -> dict: ...
-
-
-def step_indices(n: int, batch_size: int, seed: int, step: int, micro: int = 0, rank: int = 0,
-                 processes: int = 1, grad_accum: int = 1, weights: np.ndarray | None = None) -> np.ndarray:
-    """Sample positions of one process's micro-batch, a pure function of the arguments.
-
-    A step's global batch (``batch_size`` positions in [0, n), drawn with replacement) is one draw
-    keyed by (seed, step) whatever the number of processes and micro-batches. It is cut into
-    ``processes * grad_accum`` equal shards; micro-batch ``micro`` of process ``rank`` is shard
-    ``micro * processes + rank`` (``shard_of``). So the shards of a step are disjoint slices that
-    together are the global batch, and 2 processes see exactly the samples that 1 process with twice
-    the micro-batches sees (and, with ``_step_seed`` keyed by the shard, the same noise).
-    ``weights`` (n,) probabilities: the global batch is a weighted draw, cut into the same shards."""
-    shards = processes * grad_accum
-    if batch_size % shards:
-        raise InvalidInput(f"batch_size {batch_size} (the global batch) does not split into {processes} processes x "
-                         f"{grad_accum} micro-batches; pick a multiple of {shards}")
-    rng = np.random.default_rng([seed, step, 0, 0])
-    everything = rng.integers(0, n, size=batch_size) if weights is None else rng.choice(n, size=batch_size, p=weights)
-    size, k = batch_size // shards, shard_of(micro, rank, processes)
-    return everything[k * size:(k + 1) * size]
-
-
-def shard_of(micro: int, rank: int, processes: int) -> int:
-    """Which shard of a step's global batch micro-batch ``micro`` of process ``rank`` trains on."""
-    return micro * processes + rank
-
-
-def _step_seed(seed: int, step: int, shard: int) -> int:
-    return int(np.random.default_rng([seed, step, shard, 0, 7]).integers(0, 2**62))
 
 
 def resolve_mixed_precision(mode: str) -> str:
@@ -280,7 +238,7 @@ def train(
         print("note: fsdp in a 1-process run: nothing to shard over, training unsharded", file=sys.stderr)
     # a global batch that does not split into processes x micro-batches is refused before any work
     step_indices(1, cfg.batch_size, cfg.seed, 0, processes=processes, grad_accum=cfg.grad_accum)
-    weights = _sample_weights(data)
+    weights = sample_weights_of(data)
     named = params if params is not None else [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
         raise ValueError("train(): the model has no trainable parameters")
@@ -330,7 +288,7 @@ def train(
     log = MetricsLog(run_dir, cfg, acc.is_main_process, start)
     bar = progress_bar(cfg, start, desc, acc.is_main_process)
     t0, window, step = time.time(), [], start
-    with _DeferredInterrupt() as interrupt:
+    with DeferredInterrupt() as interrupt:
         try:
             for step in range(start, cfg.steps):
                 model.train()
@@ -412,67 +370,12 @@ def _checkpoint(acc, run_dir: Path, step: int, model, ema, optimizer, scheduler,
         _save_checkpoint(run_dir, step, state, scheduler, cfg, extra)
 
 
-def _sample_weights(data) -> np.ndarray | None:
-    """``data.sample_weights`` as probabilities over its positions, or None (uniform)."""
-    w = getattr(data, "sample_weights", None)
-    if w is None:
-        return None
-    w = np.asarray(w.detach().cpu().numpy() if torch.is_tensor(w) else w, dtype=np.float64)
-    if w.shape != (len(data),) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
-        raise ValueError(f"sample_weights must be {len(data)} finite non-negative weights, not all zero "
-                         f"(got shape {w.shape})")
-    return w / w.sum()
-
-
 def _mean_over_processes(acc, metrics: dict[str, float]) -> dict[str, float]:
     """Each metric averaged over the processes (one all-reduce for all of them): equal shards, so
     the mean of the shard means is the global batch's mean."""
     keys = sorted(metrics)
     t = torch.tensor([metrics[k] for k in keys], dtype=torch.float64, device=acc.device)
     return dict(zip(keys, acc.reduce(t, reduction="mean").tolist()))
-
-
-class _DeferredInterrupt:
-    """SIGINT and SIGTERM set a flag that the loop reads between steps (the step in progress
-    completes and is checkpointed); a second SIGINT stops at once, saving nothing. SIGTERM never
-    stops at once: torchrun sends it to the workers after the Ctrl-C they already got (and waits
-    30 s before SIGKILL), and SLURM sends it before preempting. Only in the main thread."""
-
-    def __init__(self) -> None:
-        self.flag = False
-        self._installed = False
-        self._previous: dict = {}
-
-    def __enter__(self) -> "_DeferredInterrupt":
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {signal.SIGINT: signal.signal(signal.SIGINT, self._handle),
-                              signal.SIGTERM: signal.signal(signal.SIGTERM, self._handle_term)}
-            self._installed = True
-        return self
-
-    def _handle(self, signum, frame) -> None:
-        if self.flag:
-            raise KeyboardInterrupt
-        self.flag = True
-        print("\ninterrupt: finishing the current step and checkpointing it (Ctrl-C again: stop now, unsaved)",
-              file=sys.stderr, flush=True)
-
-    def _handle_term(self, signum, frame) -> None:
-        if not self.flag:
-            print("\nSIGTERM: finishing the current step and checkpointing it", file=sys.stderr, flush=True)
-        self.flag = True
-
-    def requested(self, acc) -> bool:
-        if acc.num_processes == 1:
-            return self.flag
-        flag = torch.tensor([float(self.flag)], device=acc.device)  # every rank stops at the same step
-        return bool(acc.reduce(flag, reduction="sum").item() > 0)
-
-    def __exit__(self, *exc) -> None:
-        if self._installed:
-            for sig, previous in self._previous.items():
-                default = signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
-                signal.signal(sig, previous if previous is not None else default)
 
 
 def _to_device(batch, device):
