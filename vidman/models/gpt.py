@@ -50,7 +50,7 @@ from einops import rearrange
 from torch import nn
 
 from vidman.errors import InvalidInput
-from vidman.models.init import init_linears_
+from vidman.models.init import init_caption_mlp_, init_linears_, init_null_caption_, init_patch_embed_, zero_linears_
 from vidman.models.stdit import (STDiT, CaptionEmbedder, Mlp, MultiHeadCrossAttention, PatchEmbed3D, STDiTConfig, _heads,
                                  attention, spatial_pos_embed, temporal_pos_embed)
 
@@ -185,19 +185,11 @@ class FrameGPT(nn.Module):
         """STDiT's initialisation where the parts are the same; a fresh model outputs exactly zero."""
         # every linear: xavier-uniform weights, zero bias; the patch embedder like a linear layer
         init_linears_(self)
-        w = self.x_embedder.proj.weight.data
-        nn.init.xavier_uniform_(w.view(w.shape[0], -1))
-        nn.init.zeros_(self.x_embedder.proj.bias)
-        # caption MLP: normal std 0.02; the null caption randn / sqrt(dim), as STDiT
-        nn.init.normal_(self.y_embedder.y_proj.fc1.weight, std=0.02)
-        nn.init.normal_(self.y_embedder.y_proj.fc2.weight, std=0.02)
-        with torch.no_grad():
-            emb = self.y_embedder.y_embedding
-            emb.copy_(torch.randn_like(emb) / emb.shape[1] ** 0.5)
+        init_patch_embed_(self.x_embedder.proj)  # like a linear layer over the flattened patch
+        init_caption_mlp_(self.y_embedder)  # normal std 0.02
+        init_null_caption_(self.y_embedder)  # randn / sqrt(dim), as STDiT's
         # cross-attention outputs start at zero (as STDiT's), and so does the output layer
-        for lin in [b.cross_attn.proj for b in self.blocks] + [self.final_linear]:
-            nn.init.zeros_(lin.weight)
-            nn.init.zeros_(lin.bias)
+        zero_linears_(*[b.cross_attn.proj for b in self.blocks], self.final_linear)
 
     def prepare(self, x: torch.Tensor, y: torch.Tensor, y_mask: torch.Tensor | None = None,
                 drop_caption: torch.Tensor | None = None, frames: torch.Tensor | None = None) -> GPTState:

@@ -34,7 +34,7 @@ from einops import rearrange
 from torch import nn
 
 from vidman.errors import InvalidInput, MissingInput
-from vidman.models.init import init_linears_
+from vidman.models.init import init_caption_mlp_, init_linears_, init_null_caption_, init_patch_embed_, zero_linears_
 
 # ---------------------------------------------------------------------------------------------
 # Configuration
@@ -422,29 +422,19 @@ class STDiT(nn.Module):
         """DiT / Open-Sora initialisation; a fresh model outputs exactly zero."""
         # every linear: xavier-uniform weights, zero bias (DiT's _basic_init)
         init_linears_(self)
-        # patch embedder like a linear layer over the flattened patch (not conv fan-in init)
-        w = self.x_embedder.proj.weight.data
-        nn.init.xavier_uniform_(w.view(w.shape[0], -1))
-        nn.init.zeros_(self.x_embedder.proj.bias)
+        init_patch_embed_(self.x_embedder.proj)  # like a linear layer over the flattened patch
         # timestep MLP, adaLN-single projection and caption MLP: normal std 0.02
         for lin in (self.t_embedder.mlp[0], self.t_embedder.mlp[2], self.t_block[1]):
             nn.init.normal_(lin.weight, std=0.02)
-        nn.init.normal_(self.y_embedder.y_proj.fc1.weight, std=0.02)
-        nn.init.normal_(self.y_embedder.y_proj.fc2.weight, std=0.02)
+        init_caption_mlp_(self.y_embedder)
         # per-block modulation tables and the null caption: randn / sqrt(dim), as at construction
         with torch.no_grad():
             for tbl in [b.scale_shift_table for b in self.blocks] + [self.final_layer.scale_shift_table]:
                 tbl.copy_(torch.randn_like(tbl) / tbl.shape[1] ** 0.5)
-            emb = self.y_embedder.y_embedding
-            emb.copy_(torch.randn_like(emb) / emb.shape[1] ** 0.5)
-        # cross-attention and temporal-attention outputs start at zero (Open-Sora zeroes both)
-        for b in self.blocks:
-            for lin in (b.cross_attn.proj, b.attn_temp.proj):
-                nn.init.zeros_(lin.weight)
-                nn.init.zeros_(lin.bias)
-        # output layer at zero: the initial prediction is exactly 0
-        nn.init.zeros_(self.final_layer.linear.weight)
-        nn.init.zeros_(self.final_layer.linear.bias)
+        init_null_caption_(self.y_embedder)
+        # cross-attention and temporal-attention outputs start at zero (Open-Sora zeroes both), and the
+        # output layer: the initial prediction is exactly 0
+        zero_linears_(*[lin for b in self.blocks for lin in (b.cross_attn.proj, b.attn_temp.proj)], self.final_layer.linear)
 
     # -- pieces ----------------------------------------------------------------------------------
 
