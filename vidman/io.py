@@ -83,8 +83,9 @@ def save_json(path: str | Path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, default=str))
 
 
-def read_model_config(directory: str | Path, fmt: str, what: str) -> dict:
-    """``directory/config.json`` of a saved model, checked to be of format ``fmt``."""
+def read_model_config(directory: str | Path, fmt: str | tuple[str, ...], what: str) -> dict:
+    """``directory/config.json`` of a saved model, checked to be of format ``fmt`` (or one of them: the
+    current layout first, then the older ones its reader migrates)."""
     cfg_file = Path(directory) / "config.json"
     if not cfg_file.exists():
         raise MissingInput(f"{cfg_file}: not a {what} directory (no config.json)")
@@ -92,8 +93,10 @@ def read_model_config(directory: str | Path, fmt: str, what: str) -> dict:
         meta = json.loads(cfg_file.read_text())
     except json.JSONDecodeError as e:
         raise InvalidInput(f"{cfg_file}: not valid JSON ({e})") from None
-    if meta.get("format") != fmt:
-        raise InvalidInput(f"{cfg_file}: format {meta.get('format')!r} is not {fmt!r} (a {what})")
+    formats = (fmt,) if isinstance(fmt, str) else tuple(fmt)
+    if meta.get("format") not in formats:
+        older = f" (or the older {', '.join(map(repr, formats[1:]))})" if formats[1:] else ""
+        raise InvalidInput(f"{cfg_file}: format {meta.get('format')!r} is not {formats[0]!r}{older} (a {what})")
     return meta
 
 

@@ -26,7 +26,7 @@ def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV"
     from vidman.models.action_head import ActionHeadConfig
     from vidman.models.adapter import AdapterConfig
     from vidman.models.vae import FrameTokenizer, VAEConfig
-    from vidman.models.vidman import PolicyConfig, VidManNet, VidManPolicy
+    from vidman.models.vidman import PolicyConfig, VidManPolicy, VidManPolicyConfig
 
     torch.manual_seed(seed)
     world = tiny_world(gpt=gpt)
@@ -40,10 +40,10 @@ def tiny_policy(instructions=("push the puck to the goal",), wrist=("gripperPOV"
              "observation.state": {"mean": np.zeros(4), "std": np.ones(4)}}
     norm = Normalizer(stats, {"action": "min_max", "observation.state": "mean_std"})
     g = torch.Generator().manual_seed(seed)
-    cache = {t: (torch.randn(1, 8, generator=g), torch.ones(1, dtype=torch.bool)) for t in instructions}
-    pol = VidManPolicy(VidManNet(cfg), tok, norm, cache, None, seed=seed)
-    pol.fps = 20.0
-    pol.input_image_size = 32
+    emb = [torch.randn(1, 8, generator=g) for _ in instructions]  # (L, D) = (1, 8) each
+    config = VidManPolicyConfig(policy=cfg, instructions=list(instructions), fps=20.0, input_image_size=32)
+    pol = VidManPolicy(config, norm, tokenizer=tok, seed=seed)  # builds VidManNet(cfg)
+    pol.load_text(torch.stack(emb) if emb else torch.zeros(0, 1, 8), torch.ones(len(emb), 1, dtype=torch.bool))
     return pol
 
 
@@ -62,7 +62,7 @@ def tiny_bc_policy(instructions=("push the puck to the goal",), cameras=("corner
 
     from vidman.config import WindowConfig
     from vidman.data.normalize import Normalizer
-    from vidman.models.bc import BCConfig, BCPolicy, BCPolicyNet
+    from vidman.models.bc import BCConfig, BCPolicy, BCPolicyConfig, BCPolicyNet
 
     torch.manual_seed(seed)
     w = WindowConfig(cameras=tuple(cameras), wrist_cameras=(), future=0, chunk=4, **window_kw)
@@ -74,5 +74,7 @@ def tiny_bc_policy(instructions=("push the puck to the goal",), cameras=("corner
              "observation.state": {"mean": np.zeros(4), "std": np.ones(4)}}
     norm = Normalizer(stats, {"action": "mean_std", "observation.state": "mean_std"})
     g = torch.Generator().manual_seed(seed)
-    cache = {t: torch.randn(8, generator=g) for t in instructions}
-    return BCPolicy(net, norm, cache, w, seed=seed, fps=20.0)
+    emb = [torch.randn(8, generator=g) for _ in instructions]  # one pooled (D,) vector each
+    pol = BCPolicy(BCPolicyConfig(bc=cfg, window=w, instructions=list(instructions), fps=20.0), norm, net=net, seed=seed)
+    pol.load_text(torch.stack(emb)[:, None] if emb else torch.zeros(0, 1, 8), torch.ones(len(emb), 1, dtype=torch.bool))
+    return pol

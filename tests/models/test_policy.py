@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vidman.models import ActionQueue, BCPolicy, VidManPolicy, load_policy
-from vidman.models.policy import Policy, policy_cameras, policy_type
+from vidman.models.policy import Policy, policy_cameras
 
 from tests.helpers.tiny import random_obs, tiny_bc_policy, tiny_policy
 
@@ -75,7 +75,7 @@ def test_load_policy_builds_the_class_the_directory_records(tmp_path, make, cls)
     obs = random_obs()
     pol.save_pretrained(tmp_path / "run" / "model", extra={"val_episodes": [3]})
     cfg = json.loads((tmp_path / "run" / "model" / "config.json").read_text())
-    assert cfg["policy_type"] == pol.policy_type and cfg["val_episodes"] == [3]
+    assert cfg["policy_type"] == pol.policy_type and cfg["origin"] == {"val_episodes": [3]}
     for path in (tmp_path / "run", tmp_path / "run" / "model"):  # a run directory or its model directory
         back = load_policy(path)
         assert type(back) is cls and back.metadata == pol.metadata
@@ -84,19 +84,9 @@ def test_load_policy_builds_the_class_the_directory_records(tmp_path, make, cls)
     assert policy_cameras(tmp_path / "run") == ("corner", "gripperPOV") == tuple(pol.metadata["cameras"])
 
 
-@pytest.mark.parametrize("make, kind", [(tiny_policy, "vidman"), (tiny_bc_policy, "bc")])
-def test_a_model_directory_from_before_policy_type_loads_by_its_format(tmp_path, make, kind):
-    make().save_pretrained(tmp_path / "model")
-    cfg_file = tmp_path / "model" / "config.json"
-    cfg = json.loads(cfg_file.read_text())
-    del cfg["policy_type"]
-    cfg_file.write_text(json.dumps(cfg))
-    assert policy_type(tmp_path / "model") == kind and load_policy(tmp_path / "model").policy_type == kind
-
-
 def test_loading_errors_name_the_file_and_the_value(tmp_path):
     tiny_bc_policy().save_pretrained(tmp_path / "bc")
-    with pytest.raises(ValueError, match="format 'vidman-bc-policy/1' is not 'vidman-policy/1'"):
+    with pytest.raises(ValueError, match="format 'vidman-bc-policy/2' is not 'vidman-policy/2' \\(or the older 'vidman-policy/1'\\)"):
         VidManPolicy.from_pretrained(tmp_path / "bc")
     (tmp_path / "world").mkdir()
     (tmp_path / "world" / "config.json").write_text(json.dumps({"format": "vidman-world-model/1"}))

@@ -24,7 +24,7 @@ def test_from_pretrained_errors_name_the_file(tmp_path):
         VidManPolicy.from_pretrained(tmp_path)
 
 
-@pytest.mark.parametrize("name", ["model.safetensors", "normalizer.safetensors", "text_cache.safetensors"])
+@pytest.mark.parametrize("name", ["model.safetensors", "normalizer.safetensors"])
 def test_corrupt_weights_name_the_file(tmp_path, name):
     tiny_policy().save_pretrained(tmp_path / "model")
     f = tmp_path / "model" / name

@@ -17,7 +17,8 @@ _LAZY = {
     "VAEConfig": "vae", "FrameTokenizer": "vae", "build_vae": "vae", "load_vae": "vae",
     "TextConfig": "text", "TextEncoder": "text", "TextEmbeddingCache": "text",
     "Policy": "policy", "History": "policy", "load_policy": "policy", "ActionQueue": "action_queue",
-    "VidManPolicy": "vidman", "BCPolicy": "bc",
+    "PolicyDirConfig": "policy", "VidManPolicy": "vidman", "VidManPolicyConfig": "vidman", "BCPolicy": "bc",
+    "BCPolicyConfig": "bc",
 }
 
 

@@ -21,21 +21,21 @@ Batch (normalised except frames):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 from einops import rearrange
 from torch import nn
 
-from vidman.config import WindowConfig, from_dict, to_dict
+from vidman.config import WindowConfig
 from vidman.data.pixels import pool_text, to_uint8
 from vidman.data.normalize import Normalizer
 from vidman.errors import InvalidInput
 from vidman.models.init import init_linears_
-from vidman.models.policy import History, Policy
+from vidman.models.policy import History, Policy, PolicyDirConfig
 
-FORMAT = "vidman-bc-policy/1"
+FORMAT = "vidman-bc-policy/2"  # config.json: BCPolicyConfig; model.safetensors: net.* + text.*
+LEGACY_FORMAT = "vidman-bc-policy/1"  # before it: the network alone in model.safetensors, text_cache.safetensors
 
 
 @dataclass
@@ -163,34 +163,67 @@ class BCPolicyNet(nn.Module):
         return self.chunk(batch)
 
 
+@dataclass(kw_only=True)
+class BCPolicyConfig(PolicyDirConfig):
+    """config.json of a BC model directory: the network, its window, the training instructions, the text encoder, fps."""
+
+    bc: BCConfig  # the network (BCPolicyNet)
+    window: WindowConfig  # bc_window: every camera (wrist included) with m history frames, no future
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        b, w = self.bc, self.window
+        if b.cameras != len(w.cameras) or b.history != w.history or b.chunk != w.chunk:
+            raise InvalidInput(f"BCConfig (cameras={b.cameras}, history={b.history}, chunk={b.chunk}) "
+                               f"disagrees with the window {w}")
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(self.window.cameras)
+
+    @property
+    def history_cameras(self) -> tuple[str, ...]:
+        return self.cameras
+
+    @property
+    def executed_steps(self) -> int:
+        return min(self.window.interval, self.window.chunk)  # VidMan's receding horizon
+
+    @property
+    def temporal_ensemble(self) -> float:
+        return 0.0
+
+    @property
+    def text_shape(self) -> tuple[int, int]:
+        """(L, D) of an instruction: one pooled token of the text encoder's width."""
+        return 1, self.bc.text_dim
+
+
 class BCPolicy(Policy):
-    """BC network + Normalizer + pooled instruction embeddings (``Policy``)."""
+    """BC network + Normalizer + pooled instruction embeddings (``Policy``): ``BCPolicy(config, normalizer)``
+    builds the network of ``config.bc`` (or takes ``net``, a trained one of that config)."""
 
     policy_type = "bc"
     FORMAT = FORMAT
+    LEGACY_FORMAT = LEGACY_FORMAT
     DESCRIPTION = "BC policy"
+    config_class = BCPolicyConfig
 
-    def __init__(self, net: BCPolicyNet, normalizer: Normalizer, text_cache: dict, window: WindowConfig,
-                 text_cfg=None, device: str | torch.device = "cpu", seed: int = 0, fps: float | None = None):
-        if net.cfg.cameras != len(window.cameras) or net.cfg.history != window.history or net.cfg.chunk != window.chunk:
-            raise InvalidInput(f"BCConfig (cameras={net.cfg.cameras}, history={net.cfg.history}, chunk={net.cfg.chunk}) "
-                               f"disagrees with the window {window}")
-        self.window = window  # bc_window: every camera (wrist included) with m history frames, no future
-        self.cameras = self.history_cameras = window.cameras
-        self.executed_steps = min(window.interval, window.chunk)  # VidMan's receding horizon
-        super().__init__(net, normalizer, text_cache, text_cfg, device, seed, fps)
+    def __init__(self, config: BCPolicyConfig, normalizer: Normalizer | None = None, *, net: BCPolicyNet | None = None,
+                 device: str | torch.device = "cpu", seed: int = 0):
+        net = net if net is not None else BCPolicyNet(config.bc)
+        if net.cfg != config.bc:
+            raise InvalidInput(f"BCPolicy: the network's BCConfig {net.cfg} differs from config.bc {config.bc}")
+        super().__init__(config, net, normalizer, device, seed)
 
     # -- text: one pooled vector per instruction ------------------------------------------------
     @staticmethod
-    def convert_text(emb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return pool_text(emb.float().cpu(), mask.cpu())[0]  # (D_text,)
-
-    def instruction_tokens(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        emb = self.instructions.get(instruction)[None]  # the pooled embedding as a one-token "encoding"
-        return emb, torch.ones(1, dtype=torch.bool)
+    def convert_text(emb: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pooled embedding as a one-token encoding: (1, D_text), (1,)."""
+        return pool_text(emb.float().cpu(), mask.cpu()), torch.ones(1, dtype=torch.bool)
 
     def _text(self, instruction: str) -> torch.Tensor:
-        return self.instructions.get(instruction).to(self.device)
+        return self.instructions.get(instruction)[0][0].to(self.device)  # (D_text,)
 
     # -- the model code -------------------------------------------------------------------------
     def observation_batch(self, obs: dict, history: History) -> dict:
@@ -205,27 +238,3 @@ class BCPolicy(Policy):
     def sample_chunk(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
         """Normalised chunk (B, h, A): one deterministic regression (``generator`` is unused)."""
         return self.net.predict(batch)
-
-    # -- persistence ----------------------------------------------------------------------------
-    def config_dict(self) -> dict:
-        return {"bc": to_dict(self.cfg), "window": to_dict(self.window)}
-
-    def text_tensors(self, names: list[str]) -> dict[str, torch.Tensor]:
-        return {"emb": torch.stack([self.text_cache[n] for n in names])}
-
-    @staticmethod
-    def text_cache_from(tensors: dict[str, torch.Tensor], names: list[str]) -> dict:
-        return {n: tensors["emb"][i] for i, n in enumerate(names)}
-
-    @staticmethod
-    def cameras_in(meta: dict) -> tuple[str, ...]:
-        return tuple(meta["window"]["cameras"])
-
-    @classmethod
-    def net_from_config(cls, meta: dict) -> BCPolicyNet:
-        return BCPolicyNet(from_dict(BCConfig, meta["bc"]))
-
-    @classmethod
-    def from_parts(cls, path: Path, meta, net, normalizer, text_cache, text_cfg, device, seed) -> "BCPolicy":
-        return cls(net, normalizer, text_cache, from_dict(WindowConfig, meta["window"]), text_cfg, device=device,
-                   seed=seed, fps=meta.get("fps"))

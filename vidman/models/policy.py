@@ -1,15 +1,21 @@
-"""The policy contract evaluation and serving call, and the loader that picks a saved policy's class.
+"""The policy contract evaluation and serving call, its saved form, and the loader that picks a saved policy's class.
 
 ``Policy`` owns what every deployable policy shares: the receding-horizon queue (``select_action``,
 ``reset``), the per-episode ``History`` of frames, the instruction cache (``InstructionCache``:
 training instructions plus a bounded LRU of others, length-checked), the normalisation of the
 state and un-normalisation of the actions with their NaN guards, ``metadata``, ``state_range`` and
-the self-describing model directory (``save_pretrained`` / ``from_pretrained``). A subclass holds
-its network and config and implements only the model code: ``observation_batch`` (one observation
--> a model batch) and ``sample_chunk`` (a model batch -> a normalised chunk). The names follow
-LeRobot's ``PreTrainedPolicy`` (``select_action``, ``predict_action_chunk``, ``reset``,
-``from_pretrained``, ``save_pretrained``); LeRobot's ``forward(batch) -> (loss, metrics)`` is the
-training objective the trainer sees (``VidManNet.forward``, ``BCPolicyNet.forward``: (loss, metrics)).
+the self-describing model directory (``save_pretrained`` / ``from_pretrained``).
+
+It is config-driven, as LeRobot's ``PreTrainedPolicy`` is: each subclass has one typed config
+(``config_class``, a ``PolicyDirConfig``: its network config, the training instructions, the text
+encoder, fps) saved as the model directory's config.json; ``cls(config, normalizer)`` builds the
+network, and ``load_state_dict`` restores the state: the network's weights (``net.*``) and the
+training instructions' embeddings and masks (``text.emb`` (N, L, D), ``text.mask`` (N, L), one row
+per ``config.instructions``). A subclass implements only the model code: ``observation_batch`` (one
+observation -> a model batch) and ``sample_chunk`` (a model batch -> a normalised chunk), and
+overrides what genuinely differs (``convert_text``: how an encoder's output is kept; its own files).
+LeRobot's ``forward(batch) -> (loss, metrics)`` is the training objective the trainer sees
+(``VidManNet.forward``, ``BCPolicyNet.forward``).
 
 The interface, as docs/DESIGN.md states it::
 
@@ -24,15 +30,20 @@ The interface, as docs/DESIGN.md states it::
     policy.knows_instruction(text) / policy.prepare_instruction(text)   # the server's text thread
 
 A model directory records its class in ``config.json`` (``"policy_type": "vidman" | "bc"``);
-``load_policy(path)`` (or ``Policy.from_pretrained``) builds that class.
+``load_policy(path)`` (or ``Policy.from_pretrained``) builds that class. Directories of the layout
+before config-driven policies (``LEGACY_FORMAT``: the network's keys unprefixed in model.safetensors,
+the text cache in text_cache.safetensors) are read into the new state on load, with a warning.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -44,7 +55,7 @@ from vidman.data.normalize import Normalizer, require_finite
 from vidman.errors import InvalidInput, MissingInput
 from vidman.io import atomic_dir, load_safetensors, read_json, read_model_config
 from vidman.models.action_queue import ActionQueue
-from vidman.models.text import InstructionCache
+from vidman.models.text import InstructionCache, TextConfig
 
 # policy_type -> (module, class); imported on first use (the subclasses import this module)
 POLICY_TYPES = {"vidman": ("vidman.models.vidman", "VidManPolicy"), "bc": ("vidman.models.bc", "BCPolicy")}
@@ -111,44 +122,61 @@ def policy_state(state) -> np.ndarray:
     return require_finite("state (as float32)", out, f"got {np.asarray(state).dtype} {state}")
 
 
-class Policy:
-    """A deployable policy: network + Normalizer + instruction embeddings, self-describing on disk.
+NET_PREFIX = "net."  # the network's entries of a policy's state (model.safetensors)
+TEXT_KEYS = ("text.emb", "text.mask")  # the training instructions' embeddings (N, L, D) and masks (N, L)
 
-    A subclass sets ``policy_type``, ``FORMAT`` and ``DESCRIPTION``, and before calling
-    ``Policy.__init__`` the attributes ``window`` (its WindowConfig), ``executed_steps``,
-    ``cameras`` (what an observation must carry) and ``history_cameras`` (what ``History`` keeps);
-    it implements ``observation_batch``, ``sample_chunk`` and the persistence hooks below.
-    ``net.cfg`` has ``action_dim``, ``state_dim`` and ``image_size``.
+
+@dataclass(kw_only=True)
+class PolicyDirConfig:
+    """What every policy's config.json holds beside its own network config (a subclass adds that)."""
+
+    instructions: list[str] = field(default_factory=list)  # training instructions: the rows of text.emb / text.mask
+    text: TextConfig | None = None  # the encoder of unseen instructions; None: only the training ones are known
+    fps: float | None = None  # the training data's frame rate (metadata for robot clients)
+    origin: dict = field(default_factory=dict)  # what made it (held-out episodes, data roots): a record, never read back
+
+    def __post_init__(self) -> None:
+        self.instructions = list(self.instructions)
+        dup = sorted({t for t in self.instructions if self.instructions.count(t) > 1})
+        if dup:
+            raise InvalidInput(f"{type(self).__name__}.instructions must be unique (one text row each), repeats {dup}")
+
+
+class Policy:
+    """A deployable policy: network + Normalizer + instruction embeddings, built from its config.
+
+    A subclass sets ``policy_type``, ``FORMAT``, ``LEGACY_FORMAT``, ``DESCRIPTION`` and ``config_class``
+    (whose config has properties ``window``, ``cameras`` (what an observation must carry),
+    ``history_cameras`` (what ``History`` keeps), ``executed_steps``, ``temporal_ensemble`` and
+    ``text_shape`` (L, D)); it builds its network and implements ``observation_batch`` and
+    ``sample_chunk``. ``net.cfg`` has ``action_dim``, ``state_dim`` and ``image_size``.
     """
 
     policy_type: ClassVar[str]  # recorded in config.json; the key of POLICY_TYPES
-    FORMAT: ClassVar[str]  # config.json "format": the directory layout's version
+    FORMAT: ClassVar[str]  # config.json "format" save_pretrained writes: the directory layout's version
+    LEGACY_FORMAT: ClassVar[str]  # the layout before config-driven policies, migrated on load
     DESCRIPTION: ClassVar[str]  # what error messages call a directory of this class
-    temporal_ensemble: float = 0.0  # >0: ACT-style temporal ensembling in select_action
+    config_class: ClassVar[type[PolicyDirConfig]]
 
-    def __init__(self, net: nn.Module, normalizer: Normalizer, text_cache: dict, text_cfg=None,
-                 device: str | torch.device = "cpu", seed: int = 0, fps: float | None = None):
+    def __init__(self, config: PolicyDirConfig, net: nn.Module, normalizer: Normalizer | None = None,
+                 device: str | torch.device = "cpu", seed: int = 0):
+        self.config = config
         self.net = net.eval().to(device)
         self.cfg = net.cfg
-        self.normalizer = normalizer
-        self.text_cache = text_cache  # the training instructions -> their embedding (saved with the policy)
-        self.text_cfg = text_cfg  # the encoder of unseen instructions; None: only the training ones
-        self.instructions = InstructionCache(text_cache, text_cfg, self.convert_text)
+        self.normalizer = normalizer  # None until given: from_pretrained loads the saved one
+        self.window = config.window
+        self.cameras, self.history_cameras = tuple(config.cameras), tuple(config.history_cameras)
+        self.executed_steps, self.temporal_ensemble = config.executed_steps, config.temporal_ensemble
+        n, (length, dim) = len(config.instructions), config.text_shape
+        # the state's text rows (zeros until load_state_dict / load_text); kept on the CPU, moved per request
+        self.text_emb, self.text_mask = torch.zeros(n, length, dim), torch.zeros(n, length, dtype=torch.bool)
+        self.instructions = InstructionCache({}, config.text, self.convert_text)
+        self._index_text()
         self.device = torch.device(device)
         self.seed = seed
-        self.fps = fps  # the training data's frame rate (metadata for robot clients)
         self.reset()
 
     # -- to implement ---------------------------------------------------------------------------
-    @staticmethod
-    def convert_text(emb: torch.Tensor, mask: torch.Tensor) -> Any:
-        """An encoder's output for one instruction, (1, L, D) and (1, L), as this policy keeps it."""
-        raise NotImplementedError
-
-    def instruction_tokens(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """The instruction as token embeddings (L, D) and mask (L,) on the CPU (a text encoder's output)."""
-        raise NotImplementedError
-
     def observation_batch(self, obs: dict, history: History) -> dict:
         """The model batch (B = 1) for one observation, updating ``history`` (see ``observe``)."""
         raise NotImplementedError
@@ -157,35 +185,64 @@ class Policy:
         """Normalised action chunk (B, h, A) for a model batch (from ``observation_batch`` or a dataset)."""
         raise NotImplementedError
 
-    def config_dict(self) -> dict:
-        """This policy's own entries of config.json (its network config and window)."""
-        raise NotImplementedError
-
-    def text_tensors(self, names: list[str]) -> dict[str, torch.Tensor]:
-        """``text_cache`` of these instructions as the tensors of text_cache.safetensors."""
-        raise NotImplementedError
-
+    # -- overridden where a policy differs ------------------------------------------------------
     @staticmethod
-    def text_cache_from(tensors: dict[str, torch.Tensor], names: list[str]) -> dict:
-        raise NotImplementedError
-
-    @classmethod
-    def net_from_config(cls, meta: dict) -> nn.Module:
-        raise NotImplementedError
-
-    @classmethod
-    def from_parts(cls, path: Path, meta: dict, net: nn.Module, normalizer: Normalizer, text_cache: dict, text_cfg,
-                   device, seed: int) -> "Policy":
-        """The policy from its loaded pieces (a subclass reads its own extra files from ``path``)."""
-        raise NotImplementedError
-
-    @staticmethod
-    def cameras_in(meta: dict) -> tuple[str, ...]:
-        """The cameras (``metadata["cameras"]``) of the policy that config.json ``meta`` describes."""
-        raise NotImplementedError
+    def convert_text(emb: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """An encoder's output for one instruction, (1, L, D) and (1, L), as this policy keeps it: (L, D), (L,)
+        (every token, as the STDiT's caption; BC pools them)."""
+        return emb[0].float().cpu(), mask[0].cpu()
 
     def save_files(self, tmp: Path) -> None:
         """Write the files only this policy has (e.g. its VAE) into the model directory being written."""
+
+    @classmethod
+    def saved_parts(cls, path: Path) -> dict:
+        """Constructor arguments read from those files (``save_files``) of a saved directory."""
+        return {}
+
+    # -- the text state -------------------------------------------------------------------------
+    def _index_text(self) -> None:
+        rows = {t: (self.text_emb[i], self.text_mask[i]) for i, t in enumerate(self.config.instructions)}
+        with self.instructions._lock:  # shared with copies of this policy (the LeRobot plugin's views)
+            self.instructions.known.clear()
+            self.instructions.known.update(rows)
+
+    def load_text(self, emb: torch.Tensor, mask: torch.Tensor) -> None:
+        """The training instructions' embeddings (N, L, D) and masks (N, L), rows in ``config.instructions`` order."""
+        want = (len(self.config.instructions), *self.config.text_shape)
+        if tuple(emb.shape) != want or tuple(mask.shape) != want[:2]:
+            raise InvalidInput(f"text state: emb {tuple(emb.shape)} and mask {tuple(mask.shape)} must be {want} and "
+                               f"{want[:2]} ({want[0]} instructions of config.instructions; text_shape {want[1:]})")
+        self.text_emb, self.text_mask = emb.detach().float().cpu().clone(), mask.detach().bool().cpu().clone()
+        self._index_text()
+
+    @property
+    def known_instructions(self) -> list[str]:
+        """The training instructions (encoded in the state; others need ``config.text``)."""
+        return list(self.config.instructions)
+
+    @property
+    def fps(self) -> float | None:
+        return self.config.fps
+
+    @fps.setter
+    def fps(self, value: float | None) -> None:
+        self.config.fps = value
+
+    # -- the state ------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The network's weights (``net.*``) and the text state (``text.emb``, ``text.mask``): model.safetensors."""
+        state = {NET_PREFIX + k: v for k, v in self.net.state_dict().items()}
+        return {**state, TEXT_KEYS[0]: self.text_emb, TEXT_KEYS[1]: self.text_mask}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore ``state_dict()``'s entries, all of them (a missing or unexpected key raises)."""
+        other = sorted(k for k in state if not k.startswith(NET_PREFIX) and k not in TEXT_KEYS)
+        missing = [k for k in TEXT_KEYS if k not in state]
+        if other or missing:
+            raise InvalidInput(f"{self.DESCRIPTION} state: unexpected entries {other[:5]}, missing {missing}")
+        self.net.load_state_dict({k[len(NET_PREFIX):]: v for k, v in state.items() if k.startswith(NET_PREFIX)})
+        self.load_text(state[TEXT_KEYS[0]], state[TEXT_KEYS[1]])
 
     # -- metadata -------------------------------------------------------------------------------
     @property
@@ -195,13 +252,19 @@ class Policy:
             "policy": self.policy_type, "action_dim": c.action_dim, "chunk": w.chunk,
             "n_action_steps": self.executed_steps, "cameras": list(self.cameras), "image_size": c.image_size,
             "state_dim": c.state_dim, "interval": w.interval, "history": w.history, "instruction": "text",
-            "known_instructions": sorted(self.text_cache), "fps": self.fps,
+            "known_instructions": sorted(self.config.instructions), "fps": self.fps,
         }
 
     def state_range(self, multiple: float) -> tuple[np.ndarray, np.ndarray] | None:
         """(low, high) of the states within ``multiple`` x the training statistics (Normalizer.bounds);
         None without proprioception (nothing to check)."""
-        return self.normalizer.bounds("observation.state", multiple) if self.cfg.state_dim else None
+        return self._normalizer().bounds("observation.state", multiple) if self.cfg.state_dim else None
+
+    def _normalizer(self) -> Normalizer:
+        if self.normalizer is None:
+            raise MissingInput(f"this {self.DESCRIPTION} has no Normalizer: pass one to its constructor "
+                               "(or load a saved policy with from_pretrained)")
+        return self.normalizer
 
     # -- episode state --------------------------------------------------------------------------
     def new_history(self) -> History:
@@ -243,7 +306,7 @@ class Policy:
         if not self.cfg.state_dim:
             return torch.zeros(1, 0, device=self.device)
         state = torch.as_tensor(policy_state(obs["state"]), device=self.device)[None]
-        return require_finite("state after normalisation", self.normalizer.normalize("observation.state", state),
+        return require_finite("state after normalisation", self._normalizer().normalize("observation.state", state),
                               f"state {obs['state']} is far outside the training statistics")
 
     def knows_instruction(self, instruction: str) -> bool:
@@ -260,7 +323,7 @@ class Policy:
         history = history if history is not None else self.new_history()
         with torch.inference_mode():
             batch = self.observation_batch(obs, history)
-            act = self.normalizer.unnormalize("action", self.sample_chunk(batch, history.generator, **sample_kwargs))
+            act = self._normalizer().unnormalize("action", self.sample_chunk(batch, history.generator, **sample_kwargs))
         return require_finite("actions", act[0].float().cpu().numpy(), "refusing to return them")
 
     def select_action(self, obs: dict) -> np.ndarray:
@@ -272,47 +335,68 @@ class Policy:
 
     def warmup(self) -> None:
         """One dummy inference so the first real request pays no allocation cost."""
-        if self.text_cache:
+        if self.config.instructions:
             img = np.zeros((self.cfg.image_size, self.cfg.image_size, 3), np.uint8)
-            self.predict_action_chunk({"images": {c: img for c in self.cameras}, "instruction": next(iter(self.text_cache)),
+            self.predict_action_chunk({"images": {c: img for c in self.cameras}, "instruction": self.config.instructions[0],
                                        "state": np.zeros(self.cfg.state_dim, np.float32)})
         self.reset()
 
     # -- persistence ----------------------------------------------------------------------------
     def save_pretrained(self, out_dir: str | Path, extra: dict | None = None) -> Path:
-        """A self-describing directory, written atomically: config.json (format, policy_type, the
-        subclass's config), model.safetensors, normalizer.safetensors, text_cache.safetensors and
-        the subclass's own files. ``extra``: more config.json entries (held-out episodes, data)."""
+        """A self-describing directory, written atomically: config.json (``format``, ``policy_type`` and the
+        config), model.safetensors (``state_dict()``), normalizer.safetensors and the subclass's own files
+        (``save_files``). ``extra``: more entries of the config's ``origin`` (held-out episodes, data)."""
         out_dir = Path(out_dir)
+        config = to_dict(self.config)
+        config["origin"] = {**config["origin"], **(extra or {})}
         with atomic_dir(out_dir) as tmp:
-            save_file({k: v.contiguous().cpu() for k, v in self.net.state_dict().items()}, tmp / "model.safetensors")
-            self.normalizer.save(tmp / "normalizer.safetensors")
-            names = sorted(self.text_cache)
-            if names:
-                save_file({k: v.contiguous() for k, v in self.text_tensors(names).items()}, tmp / "text_cache.safetensors")
+            save_file({k: v.contiguous().cpu() for k, v in self.state_dict().items()}, tmp / "model.safetensors")
+            self._normalizer().save(tmp / "normalizer.safetensors")
             self.save_files(tmp)
-            meta = {"format": self.FORMAT, "policy_type": self.policy_type, **self.config_dict(), "instructions": names,
-                    "text": to_dict(self.text_cfg) if self.text_cfg is not None else None, "fps": self.fps,
-                    **(extra or {})}
+            meta = {"format": self.FORMAT, "policy_type": self.policy_type, **config}
             (tmp / "config.json").write_text(json.dumps(meta, indent=2, default=str))
         return out_dir
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str = "cpu", seed: int = 0) -> "Policy":
-        """The policy saved in ``path``; on ``Policy`` itself, of the class its config.json records."""
-        from vidman.models.text import TextConfig
-
+        """The policy saved in ``path``: ``cls(config, normalizer)``, then ``load_state_dict``; on ``Policy``
+        itself, of the class its config.json records. A ``LEGACY_FORMAT`` directory is migrated in memory."""
         path = Path(path)
         if cls is Policy:
             cls = policy_class(path)
-        meta = read_model_config(path, cls.FORMAT, cls.DESCRIPTION)
-        net = cls.net_from_config(meta)
-        net.load_state_dict(load_safetensors(path / "model.safetensors"))
-        names = meta["instructions"]
-        text_cache = cls.text_cache_from(load_safetensors(path / "text_cache.safetensors"), names) if names else {}
-        text_cfg = from_dict(TextConfig, meta["text"]) if meta.get("text") else None
-        return cls.from_parts(path, meta, net, Normalizer.load(path / "normalizer.safetensors"), text_cache, text_cfg,
-                              device, seed)
+        config = cls.read_config(path)
+        policy = cls(config, Normalizer.load(path / "normalizer.safetensors"), device=device, seed=seed,
+                     **cls.saved_parts(path))
+        legacy = read_json(path / "config.json")["format"] == cls.LEGACY_FORMAT
+        policy.load_state_dict(legacy_state(path, config) if legacy else load_safetensors(path / "model.safetensors"))
+        return policy
+
+    @classmethod
+    def read_config(cls, path: str | Path) -> PolicyDirConfig:
+        """The ``config_class`` of a saved directory's config.json (either layout)."""
+        path = Path(path)
+        meta = read_model_config(path, (cls.FORMAT, cls.LEGACY_FORMAT), cls.DESCRIPTION)
+        body = {k: v for k, v in meta.items() if k not in ("format", "policy_type")}
+        if meta["format"] == cls.LEGACY_FORMAT:
+            warnings.warn(f"{path}: a {cls.LEGACY_FORMAT} model directory (the layout before config-driven policies) is "
+                          f"read into the {cls.FORMAT} layout in memory; re-save it to upgrade it "
+                          "(Policy.from_pretrained(old).save_pretrained(new))", FutureWarning, stacklevel=3)
+            fields = {f.name for f in dataclasses.fields(cls.config_class)}  # the rest was provenance: now `origin`
+            body = {**{k: v for k, v in body.items() if k in fields},
+                    "origin": {k: v for k, v in body.items() if k not in fields}}
+        return from_dict(cls.config_class, body)
+
+
+def legacy_state(path: Path, config: PolicyDirConfig) -> dict[str, torch.Tensor]:
+    """The state of a ``LEGACY_FORMAT`` directory: model.safetensors held the network's keys unprefixed, and
+    text_cache.safetensors (none without instructions) "emb" (N, L, D) and "mask" (N, L), or BC's pooled
+    "emb" (N, D) without masks (one token each)."""
+    state = {NET_PREFIX + k: v for k, v in load_safetensors(path / "model.safetensors").items()}
+    n, shape = len(config.instructions), config.text_shape
+    text = load_safetensors(path / "text_cache.safetensors") if n else {"emb": torch.zeros(0, *shape)}
+    emb = text["emb"] if text["emb"].ndim == 3 else text["emb"][:, None]
+    mask = text["mask"] if "mask" in text else torch.ones(emb.shape[:2], dtype=torch.bool)
+    return {**state, TEXT_KEYS[0]: emb, TEXT_KEYS[1]: mask}
 
 
 def policy_type(model_dir: str | Path) -> str:
@@ -358,4 +442,4 @@ def load_policy(path: str | Path, device: str = "cpu", seed: int = 0, n_action_s
 def policy_cameras(path: str | Path) -> tuple[str, ...]:
     """The cameras a saved policy reads (what an evaluator must render), from its config.json alone."""
     directory = model_dir(path)
-    return policy_class(directory).cameras_in(read_json(directory / "config.json"))
+    return tuple(policy_class(directory).read_config(directory).cameras)

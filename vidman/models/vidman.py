@@ -30,16 +30,17 @@ import torch
 from einops import rearrange
 from torch import nn
 
-from vidman.config import from_dict, to_dict
+from vidman.config import WindowConfig
 from vidman.data.normalize import Normalizer
-from vidman.errors import InvalidInput
+from vidman.errors import InvalidInput, MissingInput
 from vidman.models.action_head import ActionHeadConfig, DiffusionActionHead
 from vidman.models.adapter import AdapterConfig, GatedSelfAttentionAdapter
-from vidman.models.policy import History, Policy
+from vidman.models.policy import History, Policy, PolicyDirConfig
 from vidman.models.stdit import STDiTBlock, modulate, spatial_pos_embed
 from vidman.models.world_model import WorldModelConfig, build_world_model, history_condition
 
-FORMAT = "vidman-policy/1"
+FORMAT = "vidman-policy/2"  # config.json: VidManPolicyConfig; model.safetensors: net.* + text.*
+LEGACY_FORMAT = "vidman-policy/1"  # before it: the network alone in model.safetensors, text_cache.safetensors
 FUTURE_INPUTS = ("noise", "zeros", "clean")
 VARIANTS = ("adapter", "no_adapter", "cotrain")
 
@@ -230,37 +231,80 @@ class VidManNet(nn.Module):
         return [(n, p) for n, p in self.named_parameters() if p.requires_grad]
 
 
+@dataclass(kw_only=True)
+class VidManPolicyConfig(PolicyDirConfig):
+    """config.json of a VidMan model directory: the network, the training instructions, the text encoder, fps."""
+
+    policy: PolicyConfig  # the network (VidManNet): backbone, adapters, head, window
+    input_image_size: int | list | dict | None = None  # frame size(s) of the training data (what robots should send)
+
+    @property
+    def window(self) -> WindowConfig:
+        return self.policy.world.window
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """What an observation must carry: the video cameras, then the wrist cameras."""
+        return (*self.window.cameras, *self.window.wrist_cameras)
+
+    @property
+    def history_cameras(self) -> tuple[str, ...]:
+        """The frames read again at later steps (the wrist camera's too with ``wrist_history``)."""
+        return self.cameras if self.policy.wrist_history else tuple(self.window.cameras)
+
+    @property
+    def executed_steps(self) -> int:
+        return self.policy.executed_steps
+
+    @property
+    def temporal_ensemble(self) -> float:
+        return self.policy.temporal_ensemble
+
+    @property
+    def text_shape(self) -> tuple[int, int]:
+        """(L, D) of an instruction's tokens: the STDiT's caption (model_max_length, caption_channels)."""
+        s = self.policy.world.stdit
+        return s.model_max_length, s.caption_channels
+
+
 class VidManPolicy(Policy):
-    """The deployable VidMan policy: network + VAE + text embeddings + Normalizer (``Policy``)."""
+    """The deployable VidMan policy: network + VAE + text embeddings + Normalizer (``Policy``).
+
+    ``VidManPolicy(config, normalizer, tokenizer=...)`` builds the network of ``config.policy`` (or takes
+    ``net``, a trained one of that config); the VAE (``tokenizer``) is a frozen model of its own, saved
+    in the model directory's vae/."""
 
     policy_type = "vidman"
     FORMAT = FORMAT
+    LEGACY_FORMAT = LEGACY_FORMAT
     DESCRIPTION = "vidman policy"
+    config_class = VidManPolicyConfig
 
-    def __init__(self, net: VidManNet, tokenizer, normalizer: Normalizer, text_cache: dict, text_cfg=None,
-                 device: str | torch.device = "cpu", seed: int = 0, fps: float | None = None):
-        cfg = net.cfg
-        w = self.window = cfg.world.window
-        self.executed_steps = cfg.executed_steps
-        self.temporal_ensemble = cfg.temporal_ensemble
-        self.cameras = (*w.cameras, *w.wrist_cameras)
-        self.history_cameras = self.cameras if cfg.wrist_history else w.cameras  # the frames read again later
+    def __init__(self, config: VidManPolicyConfig, normalizer: Normalizer | None = None, *legacy, tokenizer=None,
+                 net: VidManNet | None = None, device: str | torch.device = "cpu", seed: int = 0):
+        text = None
+        if isinstance(config, nn.Module):  # the constructor before the config; see _legacy_arguments
+            config, normalizer, tokenizer, net, text = _legacy_arguments(config, normalizer, *legacy)
+        net = net if net is not None else VidManNet(config.policy)
+        if net.cfg != config.policy:
+            raise InvalidInput("VidManPolicy: the network's PolicyConfig differs from config.policy")
         self.tokenizer = tokenizer.to(device) if hasattr(tokenizer, "to") else tokenizer
-        self.input_image_size: int | None = None  # frame size the training data had (what robots should send)
-        super().__init__(net, normalizer, text_cache, text_cfg, device, seed, fps)
+        super().__init__(config, net, normalizer, device, seed)
+        if text is not None:
+            self.load_text(*text)
+
+    @property
+    def input_image_size(self) -> int | list | dict | None:
+        return self.config.input_image_size
+
+    @input_image_size.setter
+    def input_image_size(self, value) -> None:
+        self.config.input_image_size = value
 
     @property
     def metadata(self) -> dict:
         return {**super().metadata, "image_size": self.input_image_size or self.cfg.image_size,
                 "model_image_size": self.cfg.image_size}
-
-    # -- text -----------------------------------------------------------------------------------
-    @staticmethod
-    def convert_text(emb: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return emb[0].float().cpu(), mask[0].cpu()  # (L, D), (L,): the STDiT's caption tokens
-
-    def instruction_tokens(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.instructions.get(instruction)
 
     def _text(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         emb, mask = self.instructions.get(instruction)
@@ -269,6 +313,8 @@ class VidManPolicy(Policy):
     # -- observation encoding -------------------------------------------------------------------
     def _encode(self, frames: np.ndarray) -> torch.Tensor:
         from vidman.data.frames import resize_frames
+        if self.tokenizer is None:
+            raise MissingInput("this VidManPolicy has no VAE: pass tokenizer= (or load a saved policy with from_pretrained)")
         x = torch.as_tensor(np.ascontiguousarray(frames))[None]  # (1, H, W, 3) uint8
         with torch.inference_mode():
             return self.tokenizer.encode(resize_frames(x, self.cfg.image_size).to(self.device))[0]  # (C, h, w)
@@ -312,33 +358,25 @@ class VidManPolicy(Policy):
         return super().predict_action_chunk(obs, history, steps=steps, scheduler=scheduler)
 
     # -- persistence ----------------------------------------------------------------------------
-    def config_dict(self) -> dict:
-        return {"policy": to_dict(self.cfg), "input_image_size": self.input_image_size}
-
-    def text_tensors(self, names: list[str]) -> dict[str, torch.Tensor]:
-        return {"emb": torch.stack([self.text_cache[n][0] for n in names]), "mask": torch.stack([self.text_cache[n][1] for n in names])}
-
-    @staticmethod
-    def text_cache_from(tensors: dict[str, torch.Tensor], names: list[str]) -> dict:
-        return {n: (tensors["emb"][i], tensors["mask"][i]) for i, n in enumerate(names)}
-
-    @staticmethod
-    def cameras_in(meta: dict) -> tuple[str, ...]:
-        w = meta["policy"]["world"]["window"]
-        return (*w["cameras"], *w["wrist_cameras"])
-
     def save_files(self, tmp: Path) -> None:
+        if self.tokenizer is None:
+            raise MissingInput("this VidManPolicy has no VAE to save in vae/ (pass tokenizer=)")
         self.tokenizer.save_pretrained(tmp / "vae")
 
     @classmethod
-    def net_from_config(cls, meta: dict) -> VidManNet:
-        return VidManNet(from_dict(PolicyConfig, meta["policy"]))
-
-    @classmethod
-    def from_parts(cls, path, meta, net, normalizer, text_cache, text_cfg, device, seed) -> "VidManPolicy":
+    def saved_parts(cls, path: Path) -> dict:
         from vidman.models.vae import FrameTokenizer
 
-        pol = cls(net, FrameTokenizer.from_pretrained(path / "vae"), normalizer, text_cache, text_cfg, device=device,
-                  seed=seed, fps=meta.get("fps"))
-        pol.input_image_size = meta.get("input_image_size")
-        return pol
+        return {"tokenizer": FrameTokenizer.from_pretrained(path / "vae")}
+
+
+def _legacy_arguments(net: VidManNet, tokenizer, normalizer: Normalizer, text_cache: dict, text_cfg=None):
+    """The constructor's arguments before ``VidManPolicyConfig``, (net, tokenizer, normalizer, text_cache
+    {instruction: (emb (L, D), mask (L,))}, text_cfg), as training/stages.py's finetune still passes them:
+    (config, normalizer, tokenizer, net, (emb, mask)). Goes once finetune builds the config itself."""
+    names = list(text_cache)
+    config = VidManPolicyConfig(policy=net.cfg, text=text_cfg, instructions=names)
+    shape = (0, *config.text_shape)
+    emb = torch.stack([text_cache[n][0] for n in names]) if names else torch.zeros(shape)
+    mask = torch.stack([text_cache[n][1] for n in names]) if names else torch.zeros(shape[:2], dtype=torch.bool)
+    return config, normalizer, tokenizer, net, (emb, mask)
