@@ -23,7 +23,7 @@ import torch
 from vidman.config import WindowConfig
 from vidman.data.normalize import Normalizer
 from vidman.models.vae import FrameTokenizer, VAEConfig
-from vidman.models.vidman import VidManNet, VidManPolicy
+from vidman.models.vidman import VidManPolicy, VidManPolicyConfig
 from vidman.training.presets import run_preset
 from vidman.training.configs import Stage2Config
 from vidman.training.stages import stage2_policy_config, world_config_for
@@ -41,8 +41,11 @@ def build_policy(preset: str, device: str) -> VidManPolicy:
     cfg = stage2_policy_config(p, Stage2Config.resolve(preset), wcfg, 4, 4, p.image_size)
     stats = {"action": {"min": -np.ones(4), "max": np.ones(4)}, "observation.state": {"mean": np.zeros(4), "std": np.ones(4)}}
     norm = Normalizer(stats, {"action": "min_max", "observation.state": "mean_std"})
-    cache = {"push the puck to the goal": (torch.randn(*text), torch.ones(text[0], dtype=torch.bool))}
-    return VidManPolicy(VidManNet(cfg), tok, norm, cache, None, device=device)
+    emb, mask = torch.randn(1, *text), torch.ones(1, text[0], dtype=torch.bool)  # drawn before the network, as ever
+    policy = VidManPolicy(VidManPolicyConfig(policy=cfg, instructions=["push the puck to the goal"]), norm, tokenizer=tok,
+                          device=device)
+    policy.load_text(emb, mask)
+    return policy
 
 
 def explicit_video_then_action(policy: VidManPolicy, obs: dict, history, video_steps: int = 50) -> np.ndarray:
@@ -78,7 +81,7 @@ def bench(policy: VidManPolicy, label: str, calls: int, device: str,
     rng = np.random.default_rng(0)
     cams = (*policy.cfg.world.window.cameras, *policy.cfg.world.window.wrist_cameras)
     obs = {"images": {c: rng.integers(0, 255, (size, size, 3), dtype=np.uint8) for c in cams},
-           "state": np.zeros(policy.cfg.state_dim, np.float32), "instruction": next(iter(policy.text_cache))}
+           "state": np.zeros(policy.cfg.state_dim, np.float32), "instruction": policy.known_instructions[0]}
     hist = policy.new_history()
     rows = []
     for name in methods:

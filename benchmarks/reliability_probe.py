@@ -78,7 +78,7 @@ def _tiny_policy():
     from vidman.models.text import TextConfig
 
     policy = build_policy("tiny", "cpu")
-    policy.text_cfg = policy.instructions.text_cfg = TextConfig(encoder="minilm")  # new instructions are encoded
+    policy.config.text = policy.instructions.text_cfg = TextConfig(encoder="minilm")  # new instructions are encoded
     return policy
 
 

@@ -255,23 +255,43 @@ def checkpoint_run(run_dir: str | Path, step: int) -> Path:
     if (out / MODEL_DIR / "model.safetensors").exists():
         return out
     export = load_safetensors(model_dir(run_dir) / "model.safetensors")
-    weights = checkpoint_weights(ckpt)
-    missing = sorted(k for k in export if k not in weights)
-    if missing:  # the trainer trains the exported network itself: its state dict is the export's
-        raise InvalidInput(f"{ckpt}: its weights do not match the export in {model_dir(run_dir)} (missing "
-                           f"{missing[:5]}); a run trained by a vidman before the BC objective wrapper went "
-                           "(\"net.\" keys) is evaluated at its final model only")
+    state = _checkpoint_state(export, checkpoint_weights(ckpt), ckpt, model_dir(run_dir))
     out.mkdir(parents=True, exist_ok=True)
     with atomic_dir(out / MODEL_DIR) as tmp:
         for f in model_dir(run_dir).iterdir():
             if f.name != "model.safetensors":
                 (tmp / f.name).symlink_to(f.resolve())
-        save_file({k: weights[k].contiguous() for k in export}, tmp / "model.safetensors")
+        save_file({k: v.contiguous() for k, v in state.items()}, tmp / "model.safetensors")
     save_json(out / RUN_FILE, {**read_run(run_dir), "checkpoint": int(step), "of_run": str(run_dir.resolve())})
     for f in (RESULT_FILE, "metrics.jsonl"):
         if (run_dir / f).exists() and not (out / f).exists():
             (out / f).symlink_to((run_dir / f).resolve())
     return out
+
+
+# a policy's exported state (models/policy.py): its network under "net." (a checkpoint holds the network's own
+# keys: the trainer trains the network itself) beside its text state, which no checkpoint holds
+POLICY_NET_PREFIX, POLICY_TEXT_KEYS = "net.", ("text.emb", "text.mask")
+
+
+def _checkpoint_state(export: dict, weights: dict, ckpt: Path, model: Path) -> dict:
+    """The export's state with a checkpoint's weights in place of the exported ones: every key the
+    checkpoint holds as it is (a world model's export, a policy's of the older layout) or under a
+    policy's "net." prefix; a policy's text state is the export's."""
+    state, missing = {}, []
+    for k, v in export.items():
+        net_key = k[len(POLICY_NET_PREFIX):] if k.startswith(POLICY_NET_PREFIX) else None
+        if k in weights or net_key in weights:
+            state[k] = weights[k] if k in weights else weights[net_key]
+        elif k in POLICY_TEXT_KEYS:
+            state[k] = v
+        else:
+            missing.append(k)
+    if missing:
+        raise InvalidInput(f"{ckpt}: its weights do not match the export in {model} (missing "
+                           f"{sorted(missing)[:5]}); a run trained by a vidman before the BC objective wrapper went "
+                           "(\"net.\" keys) is evaluated at its final model only")
+    return state
 
 
 # -- pickle-free state: tensors in safetensors, the structure around them in JSON ------------------

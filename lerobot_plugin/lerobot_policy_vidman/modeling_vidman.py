@@ -183,14 +183,14 @@ class _VidmanPolicy(PreTrainedPolicy):
     def _tasks(self, batch: dict, n: int) -> list[str]:
         task = batch.get("task")
         if task is None:
-            known = sorted(self.inner.text_cache)
+            known = sorted(self.inner.known_instructions)
             if len(known) != 1:
                 raise KeyError(f"the batch has no 'task' (the instruction) and the policy knows {len(known)} "
                                f"instructions; pass the task (lerobot-eval and lerobot-record do)")
             task = known[0]
         tasks = [task] * n if isinstance(task, str) else list(task)
-        if WARMUP_TASK in tasks and self.inner.text_cache and not self.inner.knows_instruction(WARMUP_TASK):
-            first = sorted(self.inner.text_cache)[0]
+        if WARMUP_TASK in tasks and self.inner.known_instructions and not self.inner.knows_instruction(WARMUP_TASK):
+            first = sorted(self.inner.known_instructions)[0]
             tasks = [first if t == WARMUP_TASK else t for t in tasks]
         return tasks
 
@@ -231,7 +231,7 @@ class VidManPolicy(_VidmanPolicy):
 
     def build(self, config: VidManConfig, dataset_stats) -> Policy:
         """A new stage-2 policy on a vidman stage-1 run (``world_model``) or from scratch (``vae``)."""
-        from vidman.models.vidman import VidManNet
+        from vidman.models.vidman import VidManNet, VidManPolicyConfig
         from vidman.models.vidman import VidManPolicy as Stage2Policy
         from vidman.training.configs import Stage2Config
         from vidman.training.presets import run_preset
@@ -264,13 +264,15 @@ class VidManPolicy(_VidmanPolicy):
             net.world.load_state_dict(world.state_dict())
         meta = getattr(config, "_runtime_dataset_meta", None)
         tasks = list(config.instructions) or (list(meta.tasks.index) if meta is not None else [])
-        text_cache = {t: Stage2Policy.convert_text(*text.encode([t])) for t in tasks}
         modes = {k: v for k, v in NORMALIZATION.items() if k != STATE_KEY or state_dim}
         stats = {k: _stats_numpy(dataset_stats, k) for k in modes}
-        inner = Stage2Policy(net, tokenizer, Normalizer(stats, modes), text_cache, text_cfg, seed=config.seed,
-                             fps=getattr(meta, "fps", None))
         frame = config.image_features[camera_feature(cams[0])].shape  # (3, H, W)
-        inner.input_image_size = int(frame[1]) if frame[1] == frame[2] else [int(frame[1]), int(frame[2])]
+        pconfig = VidManPolicyConfig(policy=pcfg, text=text_cfg, instructions=tasks, fps=getattr(meta, "fps", None),
+                                     input_image_size=int(frame[1]) if frame[1] == frame[2] else [int(frame[1]), int(frame[2])])
+        inner = Stage2Policy(pconfig, Normalizer(stats, modes), tokenizer=tokenizer, net=net, seed=config.seed)
+        rows = [inner.convert_text(*text.encode([t])) for t in tasks]  # each instruction encoded alone, as vidman's stages do
+        if rows:
+            inner.load_text(torch.stack([e for e, _ in rows]), torch.stack([m for _, m in rows]))
         # what the policy was built with, so that config.json describes it without the stage-1 run
         config.history, config.interval, config.chunk = wcfg.window.history, wcfg.window.interval, wcfg.window.chunk
         config.cameras, config.wrist_cameras, config.instructions = list(cams), list(wrist), tasks
@@ -350,7 +352,7 @@ def export_lerobot(run: str | Path, out: str | Path, device: str = "cpu") -> Pat
     action = {ACTION_KEY: PolicyFeature(type=FeatureType.ACTION, shape=(int(md["action_dim"]),))}
     w = inner.window
     common = dict(device=device, input_features=features, output_features=action, push_to_hub=False,
-                  instructions=sorted(inner.text_cache), n_action_steps=inner.executed_steps)
+                  instructions=sorted(inner.known_instructions), n_action_steps=inner.executed_steps)
     if inner.policy_type == "vidman":
         cfg = VidManConfig(**common, history=w.history, interval=w.interval, chunk=w.chunk, cameras=list(w.cameras),
                            wrist_cameras=list(w.wrist_cameras), variant=inner.cfg.variant,

@@ -16,7 +16,7 @@ from vidman.data.latents import EncodedData
 from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.windows import episode_bounds
 from vidman.models import load_policy
-from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet
+from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyConfig, BCPolicyNet
 from vidman.training.configs import BCTrainConfig
 from vidman.training.trainer import TrainConfig, train
 
@@ -63,8 +63,8 @@ def test_bc_trains_with_shared_trainer_and_policy_round_trips(tmp_path):
     first = obj(src.batch(np.arange(len(src))))[0].item()
     res = train(obj, src, TrainConfig(steps=60, batch_size=12, lr=3e-3, ema_decay=0, progress=False, log_every=20), tmp_path / "run")
     assert res["loss"] < first / 3
-    text = {t: src.text[i] for i, t in enumerate(data.tasks)}
-    pol = BCPolicy(obj, norm, text, w, seed=0, fps=20.0)
+    pol = BCPolicy(BCPolicyConfig(bc=cfg, window=w, instructions=list(data.tasks), fps=20.0), norm, net=obj, seed=0)
+    pol.load_text(src.text[:, None], torch.ones(len(data.tasks), 1, dtype=torch.bool))
     pol.save_pretrained(tmp_path / "model")
     back = load_policy(str(tmp_path / "model"))
     assert isinstance(back, BCPolicy)
@@ -81,7 +81,7 @@ def test_bc_trains_with_shared_trainer_and_policy_round_trips(tmp_path):
     with pytest.raises(KeyError, match="unknown instruction 'zzz'"):
         back.predict_action_chunk({**obs, "instruction": "zzz"})
     (tmp_path / "model" / "config.json").write_text(json.dumps({"format": "other"}))
-    with pytest.raises(ValueError, match="is not 'vidman-bc-policy/1'"):
+    with pytest.raises(ValueError, match="is not 'vidman-bc-policy/2'"):
         BCPolicy.from_pretrained(tmp_path / "model")
 
 

@@ -69,7 +69,7 @@ def test_finetune_from_stage1_and_from_scratch_then_evaluate(data, tmp_path, mon
     s1_weights = load_file(s1 / "model" / "model.safetensors")
     assert started[0].keys() == s1_weights.keys()
     assert all(torch.equal(started[0][k], s1_weights[k]) for k in s1_weights)
-    trained = {k[len("world."):]: v for k, v in load_file(s2 / "model" / "model.safetensors").items() if k.startswith("world.")}
+    trained = {k[len("net.world."):]: v for k, v in load_file(s2 / "model" / "model.safetensors").items() if k.startswith("net.world.")}
     assert any(not torch.equal(trained[k], s1_weights[k]) for k in s1_weights)  # and then trained them
     cfg = json.loads((s2 / "run.json").read_text())
     assert cfg["init"] == str(s1.resolve())

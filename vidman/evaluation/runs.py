@@ -33,13 +33,13 @@ from vidman.sim.collect import read_collection
 
 
 class _CachedText:
-    """A text 'encoder' over a policy's stored instruction embeddings (``Policy.instruction_tokens``)."""
+    """A text 'encoder' over a policy's stored instruction embeddings (``Policy.instructions``: (L, D), (L,) each)."""
 
     def __init__(self, policy):
         self.policy = policy
 
     def encode(self, texts):
-        embs = [self.policy.instruction_tokens(t) for t in texts]
+        embs = [self.policy.instructions.get(t) for t in texts]
         return torch.stack([e for e, _ in embs]).cpu(), torch.stack([m for _, m in embs]).cpu()
 
 

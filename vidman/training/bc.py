@@ -23,7 +23,7 @@ from vidman.data.normalize import Normalizer, action_stats
 from vidman.data.pixels import PixelSource, load_frame_data, pixel_window
 from vidman.errors import InvalidInput
 from vidman.io import read_json, save_json
-from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyNet
+from vidman.models.bc import BC_PRESETS, BCPolicy, BCPolicyConfig, BCPolicyNet
 from vidman.training.configs import BCTrainConfig, augment_record, refuse_other_augment
 from vidman.training.trainer import TrainConfig, is_main_process, main_process_first, train, wait_for_everyone
 
@@ -89,8 +89,9 @@ def train_bc(data: list[str], out: str | Path, cfg: BCTrainConfig, *, progress: 
     result = train(net, source, tcfg, out, desc="bc: image behaviour cloning")
     result["seconds"] += probe_seconds
     _ema_into(net, out)
-    text_cache = {t: source.text[i] for i, t in enumerate(encoded.tasks)}
-    policy = BCPolicy(net, normalizer, text_cache, window, text_cfg, seed=seed, fps=encoded.fps)
+    config = BCPolicyConfig(bc=net_cfg, window=window, instructions=list(encoded.tasks), text=text_cfg, fps=encoded.fps)
+    policy = BCPolicy(config, normalizer, net=net, seed=seed)
+    policy.load_text(source.text[:, None], torch.ones(len(encoded.tasks), 1, dtype=torch.bool))  # pooled: one token each
     if is_main_process():
         policy.save_pretrained(out / "model", extra={"val_episodes": val_eps.tolist(), "data": [str(Path(d).resolve()) for d in data]})
         save_json(out / "train_result.json", result)
