@@ -195,9 +195,10 @@ def test_a_kept_checkpoint_evaluates_as_a_run(data, tmp_path):
     ema2 = load_file(s2 / "checkpoints" / "step-0000002" / "ema.safetensors")
     got = load_file(run2 / "model" / "model.safetensors")
     assert got.keys() == load_file(s2 / "model" / "model.safetensors").keys()
-    assert all((got[k] == v).all() for k, v in ema2.items())
+    assert all((got["net." + k] == v).all() for k, v in ema2.items())  # the policy's state holds its network as net.*
     final = load_file(s2 / "model" / "model.safetensors")
-    assert any(not (got[k] == final[k]).all() for k in ema2)  # step 2 is not the final (step 4) model
+    assert any(not (got["net." + k] == final["net." + k]).all() for k in ema2)  # step 2 is not the final (step 4) model
+    assert all((got[k] == final[k]).all() for k in ("text.emb", "text.mask"))  # the text state is the export's
     assert json.loads((run2 / "run.json").read_text())["checkpoint"] == 2
     off = eval_offline(str(run2))
     assert (run2 / "offline.json").exists() and off["mse_normalization"].startswith("min-max")
