@@ -279,15 +279,45 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
         raise ValueError(f"the first view must be the frames themselves, (0, 0); got shifts {shifts}")
     if camera_maps is not None and len(camera_maps) != len(roots):
         raise ValueError(f"{len(camera_maps)} camera maps for {len(roots)} datasets")
+    metas = [load_source(root) for root in roots]
+    names = camera_maps or [{}] * len(roots)
+    dims = _check_sources(roots, metas, cameras, names, with_actions)  # every dataset, before any is encoded
     lat: dict[str, list] = {c: [] for c in cameras}
     views: list[dict[str, list]] = [{c: [] for c in cameras} for _ in shifts[1:]]
-    states, actions, tasks_col, episodes, lengths, owners = [], [], [], [], [], []
-    tasks: list[str] = []
     sizes: dict[str, tuple[int, int]] = {}
-    # every dataset is checked (fps, cameras, widths) before any is encoded: a bad one fails at once
-    metas = [load_source(root) for root in roots]
+    tasks: list[str] = []  # one task table across datasets, keyed by instruction text
+    parts: list[dict] = []
+    for i, (meta, nm) in enumerate(zip(metas, names)):
+        _encode_cameras(meta, cameras, nm, tokenizer, image_size, latent_dtype, shifts, lat, views, sizes)
+        parts.append(_frame_columns(meta, i, tasks, sum(len(p["lengths"]) for p in parts), with_actions, dims))
+    _, ep_from, ep_to = episode_bounds(np.asarray([n for p in parts for n in p["lengths"]]))
+    text, mask = text_encoder.encode(tasks)
+    join = lambda parts: {c: v[0] if len(v) == 1 else ConcatLatents(v) for c, v in parts.items()}  # noqa: E731
+    cat = lambda key: np.concatenate([p[key] for p in parts])  # noqa: E731
+    return EncodedData(
+        latents=join(lat),
+        shifted=[join(v) for v in views],
+        shifts=shifts,
+        state=torch.cat([p["state"] for p in parts]) if with_actions else None,
+        action=torch.cat([p["action"] for p in parts]) if with_actions else None,
+        task=torch.as_tensor(cat("task"), dtype=torch.long),
+        episode=cat("episode"),
+        ep_from=ep_from,
+        ep_to=ep_to,
+        tasks=tasks,
+        text=text.float().cpu(),
+        text_mask=mask.cpu(),
+        fps=float(metas[0].fps),
+        frame_sizes=sizes,
+        dataset=cat("owner"),
+        roots=[str(r) for r in roots],
+    )
+
+
+def _check_sources(roots, metas, cameras, names, with_actions: bool) -> tuple[int, int] | None:
+    """Refuse datasets one run cannot train on together (fps, video indexes, cameras, state/action widths);
+    the (state, action) widths with actions (state 0: no observation.state), else None."""
     first, fps = roots[0], metas[0].fps
-    names = camera_maps or [{}] * len(roots)
     dims = None
     for root, meta, nm in zip(roots, metas, names):
         if meta.fps != fps:
@@ -305,55 +335,43 @@ def encode_datasets(roots, cameras, tokenizer, text_encoder, image_size: int, wi
                 raise InvalidInput(f"{root}: (state, action) widths {d} differ from {dims} of {first}; one run trains "
                                    f"one state and action space (state 0 = no observation.state)")
             dims = d
-    ep_offset = 0
-    for i, (root, meta) in enumerate(zip(roots, metas)):
-        for c in cameras:
-            key = meta.camera_key(names[i].get(c, c))
-            sizes.setdefault(c, meta.image_size(key))
-            lat[c].append(encode_camera(meta, key, tokenizer, image_size, dtype=latent_dtype))
-            for view, shift in zip(views, shifts[1:]):
-                view[c].append(encode_camera(meta, key, tokenizer, image_size, dtype=latent_dtype, shift=shift))
-        keys = ["task_index", "episode_index"]
-        if with_actions:
-            keys += [ACTION_KEY] + ([STATE_KEY] if dims[0] else [])
-        cols = meta.read_columns(keys) if isinstance(meta, VideoFolder) else read_columns(meta, keys)
-        for t in meta.tasks:  # one task table across datasets, keyed by instruction text
-            if t not in tasks:
-                tasks.append(t)
-        tasks_col.append(np.asarray([tasks.index(t) for t in meta.tasks])[cols["task_index"]])
-        ep = np.asarray(cols["episode_index"])  # frames are stored episode after episode
-        starts = np.r_[0, np.flatnonzero(np.diff(ep)) + 1]
-        lens = np.diff(np.r_[starts, len(ep)])
-        episodes.append(np.repeat(np.arange(len(lens)) + ep_offset, lens))
-        owners.append(np.full(len(ep), i))
-        lengths.extend(lens.tolist())
-        ep_offset += len(lens)
-        if with_actions:
-            action = torch.as_tensor(np.asarray(cols[ACTION_KEY]), dtype=torch.float32).reshape(len(ep), -1)
-            actions.append(action)
-            states.append(torch.as_tensor(np.asarray(cols[STATE_KEY]), dtype=torch.float32).reshape(len(ep), -1)
-                          if dims[0] else torch.zeros(len(ep), 0))
-    _, ep_from, ep_to = episode_bounds(np.asarray(lengths))
-    text, mask = text_encoder.encode(tasks)
-    join = lambda parts: {c: v[0] if len(v) == 1 else ConcatLatents(v) for c, v in parts.items()}  # noqa: E731
-    return EncodedData(
-        latents=join(lat),
-        shifted=[join(v) for v in views],
-        shifts=shifts,
-        state=torch.cat(states) if with_actions else None,
-        action=torch.cat(actions) if with_actions else None,
-        task=torch.as_tensor(np.concatenate(tasks_col), dtype=torch.long),
-        episode=np.concatenate(episodes),
-        ep_from=ep_from,
-        ep_to=ep_to,
-        tasks=tasks,
-        text=text.float().cpu(),
-        text_mask=mask.cpu(),
-        fps=float(fps),
-        frame_sizes=sizes,
-        dataset=np.concatenate(owners),
-        roots=[str(r) for r in roots],
-    )
+    return dims
+
+
+def _encode_cameras(meta, cameras, names: dict, tokenizer, image_size: int, latent_dtype: str, shifts: list,
+                    lat: dict, views: list[dict], sizes: dict) -> None:
+    """Append one dataset's latents of each camera (role -> its key by ``names``) to ``lat``, and of each
+    shifted view to ``views``; record each camera's stored frame size (the first dataset's) in ``sizes``."""
+    for c in cameras:
+        key = meta.camera_key(names.get(c, c))
+        sizes.setdefault(c, meta.image_size(key))
+        lat[c].append(encode_camera(meta, key, tokenizer, image_size, dtype=latent_dtype))
+        for view, shift in zip(views, shifts[1:]):
+            view[c].append(encode_camera(meta, key, tokenizer, image_size, dtype=latent_dtype, shift=shift))
+
+
+def _frame_columns(meta, index: int, tasks: list[str], ep_offset: int, with_actions: bool, dims) -> dict:
+    """One dataset's per-frame columns: "task" (into ``tasks``, which gains its new instructions), "episode"
+    (global, from ``ep_offset``), "owner" (``index``), "lengths" of its episodes, and with actions "action"
+    and "state" ((N, 0) without observation.state)."""
+    keys = ["task_index", "episode_index"]
+    if with_actions:
+        keys += [ACTION_KEY] + ([STATE_KEY] if dims[0] else [])
+    cols = meta.read_columns(keys) if isinstance(meta, VideoFolder) else read_columns(meta, keys)
+    for t in meta.tasks:
+        if t not in tasks:
+            tasks.append(t)
+    ep = np.asarray(cols["episode_index"])  # frames are stored episode after episode
+    starts = np.r_[0, np.flatnonzero(np.diff(ep)) + 1]
+    lens = np.diff(np.r_[starts, len(ep)])
+    out = {"task": np.asarray([tasks.index(t) for t in meta.tasks])[cols["task_index"]],
+           "episode": np.repeat(np.arange(len(lens)) + ep_offset, lens), "owner": np.full(len(ep), index),
+           "lengths": lens.tolist()}
+    if with_actions:
+        out["action"] = torch.as_tensor(np.asarray(cols[ACTION_KEY]), dtype=torch.float32).reshape(len(ep), -1)
+        out["state"] = (torch.as_tensor(np.asarray(cols[STATE_KEY]), dtype=torch.float32).reshape(len(ep), -1)
+                        if dims[0] else torch.zeros(len(ep), 0))
+    return out
 
 
 def split_episodes(data: EncodedData, val_every: int) -> tuple[np.ndarray, np.ndarray]:
