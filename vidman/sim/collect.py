@@ -152,88 +152,121 @@ def collect_metaworld(cfg: CollectConfig, out: str | Path, progress: bool = True
     """Collect successful scripted-expert episodes into the LeRobot dataset ``out``; returns a summary
     (episodes, attempts, frames, seconds, frames_per_second, out). Re-running the same call on an
     interrupted output resumes."""
-    from vidman.data.lerobot import LeRobotWriter
-
-    tasks, episodes_per_task, cameras, size, seed = cfg.tasks, cfg.episodes_per_task, cfg.cameras, cfg.size, cfg.seed
-    workers, max_steps, fps, n_eval_configs, video_only = cfg.workers, cfg.max_steps, cfg.fps, cfg.n_eval_configs, cfg.video_only
     out = Path(out)
-    settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, cameras=list(cameras), size=size,
-                    seed=seed, max_steps=max_steps, fps=fps, n_eval_configs=n_eval_configs, video_only=bool(video_only))
-    max_attempts = MAX_ATTEMPT_FACTOR * episodes_per_task + 20
-    train, evals = split_configs(seed, max_attempts, n_eval_configs)
-
-    meta_path = out / COLLECTION_FILE
-    resume = meta_path.exists()
-    if resume and read_collection(out).get("complete"):
-        raise FileExistsError(f"{out} already holds a finished collection ({meta_path}); "
-                              "choose a new output directory or delete it")
-    writer = LeRobotWriter(out, fps=fps, features=features(cameras, size, video_only), robot_type="sawyer",
-                           codec="h264", resume=resume)
-    episodes, attempts = _resume_state(out, settings, writer.num_episodes) if resume else ([], {})
-    meta = dict(format="vidman_collection", complete=False, **settings,
-                instructions={t: INSTRUCTIONS[t] for t in tasks}, episodes=episodes, attempts=attempts,
-                eval_configs={t: [list(c) for c in evals] for t in tasks})
-
-    # Per task: successes so far and the next training configuration to try.
-    done = {t: sum(e["task"] == t for e in episodes) for t in tasks}
-    next_k = {t: len(attempts.get(t, [])) for t in tasks}
-    for t in tasks:
-        attempts.setdefault(t, [])
-
+    col = _Collection.open(cfg, out)
     start, frames, n_attempts = time.perf_counter(), 0, 0
-    bar = _progress(len(tasks) * episodes_per_task, len(episodes), progress)
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
+    bar = _progress(len(cfg.tasks) * cfg.episodes_per_task, len(col.episodes), progress)
+    pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) if cfg.workers > 1 else None
     inflight: dict[tuple[int, int], Future] = {}  # (task position, k) -> running attempt
     try:
-        for ti, task in enumerate(tasks):
-            while done[task] < episodes_per_task:
-                if pool is not None:
-                    _submit(pool, inflight, tasks[ti:], ti, done, next_k, train, max_attempts, 2 * workers,
-                            episodes_per_task, (cameras, size, max_steps, video_only))
-                if next_k[task] >= max_attempts and not any(key[0] == ti for key in inflight):
-                    raise RuntimeError(f"{task}: the scripted expert succeeded on only {done[task]} of "
-                                       f"{max_attempts} training configurations (seed {seed})")
-                # Consume this task's attempts strictly in configuration order.
-                if pool is not None:
-                    k = min(key[1] for key in inflight if key[0] == ti)
-                    res = inflight.pop((ti, k)).result()
-                else:
-                    k = next_k[task]
-                    next_k[task] += 1
-                    res = expert_episode(task, train[k], cameras, size, max_steps, video_only)
+        for ti, task in enumerate(cfg.tasks):
+            while col.done[task] < cfg.episodes_per_task:
+                k, res = _next_attempt(col, cfg, pool, inflight, ti)
                 frames += res["frames"]
                 n_attempts += 1
-                cfg_seed, cfg_idx = train[k]
-                attempts[task].append(dict(config_seed=cfg_seed, config_index=cfg_idx,
-                                           success=res["success"], length=res["length"]))
-                if not res["success"]:
-                    _write_json(meta_path, meta)
-                    continue
-                episodes.append(dict(episode_index=len(episodes), task=task, config_seed=cfg_seed,
-                                     config_index=cfg_idx, success=True, length=res["length"]))
-                _write_json(meta_path, meta)  # before the episode: resume cuts back to num_episodes
-                index = writer.add_episode(res["data"], task=INSTRUCTIONS[task])
-                if index != episodes[-1]["episode_index"]:
-                    raise RuntimeError(f"{out}: writer numbered episode {index}, expected "
-                                       f"{episodes[-1]['episode_index']}")
-                done[task] += 1
-                bar.update(1)
-                bar.set_postfix(task=task, frames_per_s=f"{frames / (time.perf_counter() - start):.0f}", refresh=False)
-        writer.finalize()
+                if col.record(task, k, res):
+                    bar.update(1)
+                    bar.set_postfix(task=task, frames_per_s=f"{frames / (time.perf_counter() - start):.0f}", refresh=False)
+        col.writer.finalize()
     finally:
         bar.close()
         if pool is not None:
             pool.shutdown(cancel_futures=True)
         close_cached_env()
     seconds = time.perf_counter() - start
-    summary = dict(out=str(out), tasks=len(tasks), episodes=len(episodes), attempts=n_attempts,
+    episodes = col.episodes
+    summary = dict(out=str(out), tasks=len(cfg.tasks), episodes=len(episodes), attempts=n_attempts,
                    frames_rendered=frames, seconds=round(seconds, 3),
                    frames_per_second=round(frames / max(seconds, 1e-9), 1),
                    mean_length=float(np.mean([e["length"] for e in episodes])) if episodes else 0.0)
-    meta["complete"] = True
-    meta["summary"] = summary
-    _write_json(meta_path, meta)
+    col.meta["complete"] = True
+    col.meta["summary"] = summary
+    _write_json(col.meta_path, col.meta)
     return summary
+
+
+@dataclass
+class _Collection:
+    """A collection being written: its dataset writer, its record (meta/vidman_collection.json) and, per
+    task, the successes so far (``done``) and the next training configuration to try (``next_k``)."""
+
+    out: Path
+    writer: object  # LeRobotWriter
+    meta: dict  # the record; its "episodes" and "attempts" are the lists below
+    episodes: list
+    attempts: dict
+    train: list  # the training configurations, in split order
+    max_attempts: int
+    done: dict
+    next_k: dict
+
+    @property
+    def meta_path(self) -> Path:
+        return self.out / COLLECTION_FILE
+
+    @classmethod
+    def open(cls, cfg: CollectConfig, out: Path) -> "_Collection":
+        """A new collection in ``out``, or the interrupted one there (same settings), resumed."""
+        from vidman.data.lerobot import LeRobotWriter
+
+        tasks = cfg.tasks
+        settings = dict(tasks=tasks, episodes_per_task=cfg.episodes_per_task, cameras=list(cfg.cameras), size=cfg.size,
+                        seed=cfg.seed, max_steps=cfg.max_steps, fps=cfg.fps, n_eval_configs=cfg.n_eval_configs,
+                        video_only=bool(cfg.video_only))
+        max_attempts = MAX_ATTEMPT_FACTOR * cfg.episodes_per_task + 20
+        train, evals = split_configs(cfg.seed, max_attempts, cfg.n_eval_configs)
+        meta_path = out / COLLECTION_FILE
+        resume = meta_path.exists()
+        if resume and read_collection(out).get("complete"):
+            raise FileExistsError(f"{out} already holds a finished collection ({meta_path}); "
+                                  "choose a new output directory or delete it")
+        writer = LeRobotWriter(out, fps=cfg.fps, features=features(cfg.cameras, cfg.size, cfg.video_only),
+                               robot_type="sawyer", codec="h264", resume=resume)
+        episodes, attempts = _resume_state(out, settings, writer.num_episodes) if resume else ([], {})
+        meta = dict(format="vidman_collection", complete=False, **settings,
+                    instructions={t: INSTRUCTIONS[t] for t in tasks}, episodes=episodes, attempts=attempts,
+                    eval_configs={t: [list(c) for c in evals] for t in tasks})
+        done = {t: sum(e["task"] == t for e in episodes) for t in tasks}
+        next_k = {t: len(attempts.get(t, [])) for t in tasks}
+        for t in tasks:
+            attempts.setdefault(t, [])
+        return cls(out, writer, meta, episodes, attempts, train, max_attempts, done, next_k)
+
+    def record(self, task: str, k: int, res: dict) -> bool:
+        """Record attempt ``k`` of ``task``; append its episode to the dataset if it succeeded (whether it did)."""
+        cfg_seed, cfg_idx = self.train[k]
+        self.attempts[task].append(dict(config_seed=cfg_seed, config_index=cfg_idx, success=res["success"],
+                                        length=res["length"]))
+        if not res["success"]:
+            _write_json(self.meta_path, self.meta)
+            return False
+        self.episodes.append(dict(episode_index=len(self.episodes), task=task, config_seed=cfg_seed,
+                                  config_index=cfg_idx, success=True, length=res["length"]))
+        _write_json(self.meta_path, self.meta)  # before the episode: resume cuts back to num_episodes
+        index = self.writer.add_episode(res["data"], task=INSTRUCTIONS[task])
+        if index != self.episodes[-1]["episode_index"]:
+            raise RuntimeError(f"{self.out}: writer numbered episode {index}, expected "
+                               f"{self.episodes[-1]['episode_index']}")
+        self.done[task] += 1
+        return True
+
+
+def _next_attempt(col: _Collection, cfg: CollectConfig, pool, inflight: dict, ti: int) -> tuple[int, dict]:
+    """The next attempt of task ``cfg.tasks[ti]`` (k, expert_episode's result), strictly in configuration
+    order: from the pool (topped up first), or run here without one."""
+    task = cfg.tasks[ti]
+    if pool is not None:
+        _submit(pool, inflight, cfg.tasks[ti:], ti, col.done, col.next_k, col.train, col.max_attempts,
+                2 * cfg.workers, cfg.episodes_per_task, (cfg.cameras, cfg.size, cfg.max_steps, cfg.video_only))
+    if col.next_k[task] >= col.max_attempts and not any(key[0] == ti for key in inflight):
+        raise RuntimeError(f"{task}: the scripted expert succeeded on only {col.done[task]} of "
+                           f"{col.max_attempts} training configurations (seed {cfg.seed})")
+    if pool is not None:
+        k = min(key[1] for key in inflight if key[0] == ti)
+        return k, inflight.pop((ti, k)).result()
+    k = col.next_k[task]
+    col.next_k[task] += 1
+    return k, expert_episode(task, col.train[k], cfg.cameras, cfg.size, cfg.max_steps, cfg.video_only)
 
 
 def _submit(pool, inflight: dict, upcoming: list[str], first: int, done: dict, next_k: dict, train: list,
