@@ -87,22 +87,38 @@ class PredictConfig:
 
 def predict_video(run_dir: str, data: str, cfg: PredictConfig | None = None) -> dict:
     """Sample future frames for held-out windows; write a PNG grid and PSNR/SSIM vs the copy baseline."""
-    cfg = cfg or PredictConfig()
-    episodes, samples, steps, guidance, seed = cfg.episodes, cfg.samples, cfg.steps, cfg.guidance, cfg.seed
-    out, fid_weights, fvd_weights = cfg.out, cfg.fid_weights, cfg.fvd_weights
-    from vidman.evaluation.video import paired_psnr_gain, video_prediction_metrics
-    from vidman.models.text import TextEncoder
-    from vidman.models.world_model import history_anchor, load_world_model, mse_per_frame
+    from vidman.models.world_model import load_world_model
 
-    out = Path(out) if out else Path(run_dir) / "video_pred"
+    cfg = cfg or PredictConfig()
+    out = Path(cfg.out) if cfg.out else Path(run_dir) / "video_pred"
     out.mkdir(parents=True, exist_ok=True)
     model, tokenizer, text_cfg, image_size = load_world_model(run_dir)
-    w = model.cfg.window
     run = read_run(run_dir)
-    cams = _camera_maps(run, [data])
+    encoded, eps, cur, batch = _held_out_video_windows(model.cfg.window, run, data, tokenizer, text_cfg, image_size, cfg)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    pred = model.sample(batch["video"], batch["text"], batch["text_mask"], steps=cfg.steps, guidance=cfg.guidance,
+                        generator=gen)
+    truth = _true_frames(data, encoded, cur, model.cfg.window, _camera_maps(run, [data]), image_size)
+    metrics, decoded, anchored = _video_metrics(model.cfg.window, pred, batch["video"], truth, tokenizer, cfg)
+    metrics["settings"] = {"ddim_steps": cfg.steps, "guidance": cfg.guidance, "samples": int(len(cur)),
+                           "episodes": eps.tolist(), "seed": cfg.seed}
+    m = model.cfg.window.history
+    # columns: true history | true future | predicted future, decoded | the same, history-anchored
+    _write_grid(truth[:, :m], truth[:, m:], decoded[:, m:], anchored, path=out / "grid.png")
+    save_json(out / "metrics.json", _jsonable(metrics))
+    return _video_summary(metrics, out / "grid.png", cfg)
+
+
+def _held_out_video_windows(w, run: dict, data: str, tokenizer, text_cfg, image_size: int, cfg: PredictConfig):
+    """The dataset's latents, the episodes scored (``cfg.episodes``; else the run's held-out episodes in
+    this dataset, else its last two), the current frames of up to ``cfg.samples`` windows inside them,
+    and their batch."""
+    from vidman.models.text import TextEncoder
+
     encoded = encode_datasets([data], w.cameras, tokenizer, TextEncoder(text_cfg), image_size, with_actions=False,
-                              camera_maps=cams, latent_dtype=run.get("latent_dtype", "float32"))
+                              camera_maps=_camera_maps(run, [data]), latent_dtype=run.get("latent_dtype", "float32"))
     present = np.unique(encoded.episode)
+    episodes = cfg.episodes
     if episodes is None:  # the run's held-out episodes that belong to this dataset, else its last two
         episodes = [e for e in run.get("val_episodes") or [] if e in present] or present[-2:]
     eps = np.asarray(episodes)
@@ -110,27 +126,40 @@ def predict_video(run_dir: str, data: str, cfg: PredictConfig | None = None) -> 
     if unknown:
         raise InvalidInput(f"{data}: no episodes {unknown}; it has episodes 0..{present[-1]}")
     offs = w.frame_offsets
-    cur = _window_starts(encoded, eps, samples, (-offs[0], offs[-1]))
+    cur = _window_starts(encoded, eps, cfg.samples, (-offs[0], offs[-1]))
     source = WindowSource(encoded, w, frames=cur, with_actions=False)
-    batch = source.batch(np.arange(len(cur)))
-    gen = torch.Generator().manual_seed(seed)
-    pred = model.sample(batch["video"], batch["text"], batch["text_mask"], steps=steps, guidance=guidance, generator=gen)
-    m, per, cam = w.history, w.num_frames, w.cameras[0]
-    meta = load_source(data)  # a LeRobot dataset or a video index
+    return encoded, eps, cur, source.batch(np.arange(len(cur)))
+
+
+def _true_frames(data: str, encoded, cur: np.ndarray, w, cams: list[dict] | None, image_size: int) -> torch.Tensor:
+    """The real frames (B, T, 3, S, S) of the first camera in the windows at ``cur``, decoded from the dataset's
+    videos (only the episodes they fall in) and resized as the model's were."""
     from vidman.data.windows import window_indices
 
-    idx, _ = window_indices(cur, encoded.ep_from[cur], encoded.ep_to[cur], offs)  # (B, m+n)
+    meta = load_source(data)  # a LeRobot dataset or a video index
+    idx, _ = window_indices(cur, encoded.ep_from[cur], encoded.ep_to[cur], w.frame_offsets)  # (B, m+n)
     used = np.unique(encoded.episode[idx.reshape(-1)])  # decode only these episodes, not the dataset
+    cam = w.cameras[0]
     key = (cams[0] if cams else {}).get(cam, cam)
     # resized as read (each frame on its own: the same values), so a video index's frames of several sizes stack
     real = torch.cat([resize_frames(torch.from_numpy(f), image_size) for _, f in source_frames(meta, key, episodes=used.tolist())])
     starts = np.cumsum(np.r_[0, [meta.episodes[e]["length"] for e in used]])[:-1]  # where each begins in `real`
     at = starts[np.searchsorted(used, encoded.episode[idx])] + idx - encoded.ep_from[idx]  # (B, m+n) rows of `real`
-    truth = real[torch.as_tensor(at.reshape(-1))].unflatten(0, idx.shape)  # (B, T, 3, S, S)
+    return real[torch.as_tensor(at.reshape(-1))].unflatten(0, idx.shape)  # (B, T, 3, S, S)
+
+
+def _video_metrics(w, pred: torch.Tensor, video: torch.Tensor, truth: torch.Tensor, tokenizer, cfg: PredictConfig):
+    """The predicted futures (first camera) scored against the real ones: decoded, beside copying the last
+    history frame (real and through the VAE), the VAE's own reconstruction, latent MSE, history-anchored
+    decoding, FID / FVD where their weights are given. Returns (metrics, decoded, anchored)."""
+    from vidman.evaluation.video import fid, fvd, paired_psnr_gain, video_prediction_metrics
+    from vidman.models.world_model import history_anchor, mse_per_frame
+
+    m, per, b = w.history, w.num_frames, len(pred)
     with torch.inference_mode():
         lat = pred[:, :, :per].permute(0, 2, 1, 3, 4).flatten(0, 1)  # first camera's frames (B*T, C, h, w)
-        decoded = tokenizer.decode(lat).clamp(0, 1).unflatten(0, (len(cur), per))  # (B, T, 3, S, S)
-        recon = tokenizer.decode(batch["video"][:, :, :per].permute(0, 2, 1, 3, 4).flatten(0, 1)).clamp(0, 1).unflatten(0, (len(cur), per))
+        decoded = tokenizer.decode(lat).clamp(0, 1).unflatten(0, (b, per))  # (B, T, 3, S, S)
+        recon = tokenizer.decode(video[:, :, :per].permute(0, 2, 1, 3, 4).flatten(0, 1)).clamp(0, 1).unflatten(0, (b, per))
     # model vs the real future, beside copying the real last history frame; the prediction also carries
     # the VAE's reconstruction error, so the copy baseline is also given through the same VAE, and the
     # VAE's own reconstruction of the future is the ceiling
@@ -139,7 +168,7 @@ def predict_video(run_dir: str, data: str, cfg: PredictConfig | None = None) -> 
     metrics["vae_reconstruction"] = video_prediction_metrics(recon[:, m:], truth[:, m:])["model"]
     # the dynamics alone, free of the VAE's reconstruction error: future latents vs the true ones,
     # beside the last history latent copied forward
-    z_true, z_pred = batch["video"][:, :, :per], pred[:, :, :per]  # (B, C, T, h, w), first camera
+    z_true, z_pred = video[:, :, :per], pred[:, :, :per]  # (B, C, T, h, w), first camera
     z_copy = history_anchor(z_true, w)  # every frame replaced by the last history frame
     lat_model = mse_per_frame(z_pred[:, :, m:], z_true[:, :, m:]).tolist()
     lat_copy = mse_per_frame(z_copy[:, :, m:], z_true[:, :, m:]).tolist()
@@ -152,16 +181,15 @@ def predict_video(run_dir: str, data: str, cfg: PredictConfig | None = None) -> 
     copy = metrics["copy_last_frame"]
     metrics["gain_over_copy"] = {"decoded": paired_psnr_gain(metrics["model"], copy),
                                  "anchored": paired_psnr_gain(metrics["anchored"], copy)}
-    from vidman.evaluation.video import fid, fvd
-
     # FID / FVD need feature-extractor weights that cannot ship here: computed only when given
-    metrics["fid"] = fid(truth[:, m:].flatten(0, 1), decoded[:, m:].flatten(0, 1), fid_weights) if fid_weights else None
-    metrics["fvd"] = fvd(truth, torch.cat([truth[:, :m], decoded[:, m:]], 1), fvd_weights) if fvd_weights else None
-    metrics["settings"] = {"ddim_steps": steps, "guidance": guidance, "samples": int(len(cur)), "episodes": eps.tolist(), "seed": seed}
-    # columns: true history | true future | predicted future, decoded | the same, history-anchored
-    _write_grid(truth[:, :m], truth[:, m:], decoded[:, m:], anchored, path=out / "grid.png")
-    save_json(out / "metrics.json", _jsonable(metrics))
-    return {"grid": str(out / "grid.png"), "psnr": metrics["model"].get("psnr_mean"),
+    metrics["fid"] = fid(truth[:, m:].flatten(0, 1), decoded[:, m:].flatten(0, 1), cfg.fid_weights) if cfg.fid_weights else None
+    metrics["fvd"] = fvd(truth, torch.cat([truth[:, :m], decoded[:, m:]], 1), cfg.fvd_weights) if cfg.fvd_weights else None
+    return metrics, decoded, anchored
+
+
+def _video_summary(metrics: dict, grid: Path, cfg: PredictConfig) -> dict:
+    """``predict_video``'s return value: the headline figures of ``metrics`` (metrics.json holds them all)."""
+    return {"grid": str(grid), "psnr": metrics["model"].get("psnr_mean"),
             "psnr_copy_last_frame": (metrics["copy_last_frame"] or {}).get("psnr_mean"),
             "psnr_copy_last_frame_decoded": metrics["copy_last_frame_decoded"].get("psnr_mean"),
             "psnr_vae_reconstruction": metrics["vae_reconstruction"].get("psnr_mean"),
@@ -171,8 +199,8 @@ def predict_video(run_dir: str, data: str, cfg: PredictConfig | None = None) -> 
             "gain_over_copy_db": metrics["gain_over_copy"]["decoded"]["gain_db"],
             "gain_over_copy_anchored_db": metrics["gain_over_copy"]["anchored"]["gain_db"],
             "ssim": metrics["model"].get("ssim_mean"), "ssim_copy_last_frame": (metrics["copy_last_frame"] or {}).get("ssim_mean"),
-            "fid": metrics["fid"] if fid_weights else "not computed: pass --fid-weights (a TorchScript Inception feature extractor)",
-            "fvd": metrics["fvd"] if fvd_weights else "not computed: pass --fvd-weights (a TorchScript I3D feature extractor)"}
+            "fid": metrics["fid"] if cfg.fid_weights else "not computed: pass --fid-weights (a TorchScript Inception feature extractor)",
+            "fvd": metrics["fvd"] if cfg.fvd_weights else "not computed: pass --fvd-weights (a TorchScript I3D feature extractor)"}
 
 
 def _jsonable(x):
