@@ -267,7 +267,7 @@ def finetune(data: DataSpec | list[str], out: str | Path, cfg: Stage2Config, *, 
     convention (``per_dataset_stats``); camera roles map each dataset's cameras (``encode_datasets``).
     ``cotrain`` (``cfg.variant == "cotrain"`` only): action-free video datasets (or video indexes) whose
     windows join every batch for the video loss alone (``CotrainSource``)."""
-    from vidman.models.vidman import VidManNet, VidManPolicy
+    from vidman.models.vidman import VidManNet, VidManPolicy, VidManPolicyConfig
 
     spec = DataSpec.of(data)
     videos = DataSpec.of(cotrain) if cotrain else None
@@ -312,10 +312,10 @@ def finetune(data: DataSpec | list[str], out: str | Path, cfg: Stage2Config, *, 
         source = CotrainSource(source, _video_source(videos, window, tokenizer, text, image_size, cfg, encoded.fps))
     result = train(net, source, tcfg, out, params=net.trainable_parameters(), desc="stage 2: action fine-tuning")
     _ema_into(net, out)
-    text_cache = {t: (encoded.text[i], encoded.text_mask[i]) for i, t in enumerate(encoded.tasks)}
-    policy = VidManPolicy(net, tokenizer, normalizer, text_cache, text_cfg, seed=cfg.seed)
-    policy.fps = encoded.fps
-    policy.input_image_size = _input_image_size(encoded.frame_sizes, (*window.cameras, *window.wrist_cameras))
+    config = VidManPolicyConfig(policy=pcfg, text=text_cfg, instructions=list(encoded.tasks), fps=encoded.fps,
+                                input_image_size=_input_image_size(encoded.frame_sizes, (*window.cameras, *window.wrist_cameras)))
+    policy = VidManPolicy(config, normalizer, tokenizer=tokenizer, net=net, seed=cfg.seed)
+    policy.load_text(encoded.text, encoded.text_mask)
     if is_main_process():
         policy.save_pretrained(out / "model", extra={"val_episodes": val_eps.tolist(), "data": [str(Path(d).resolve()) for d in data]})
         save_json(out / "train_result.json", result)
