@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Issue #29's data-efficiency study on the 4 tasks the pilot chose (pilot.sh writes PILOT/choice.json).
+#   bash experiments/data_efficiency/run.sh PILOT OUT [SEEDS]
+# N = 3 and 10 labelled demos a task, M = 0 and 100 action-free videos a task (seed-2 configurations,
+# neither the demos' nor the evaluation's), 5 videos of every other MT50 task; arms VidMan, co-train,
+# VidMan-GPT (M = 100), stage 2 from scratch, image BC; the quickstart's budget (1000 + 1200 steps at batch
+# 32, tiny preset), 8 shifted views for every arm, 30 held-out episodes a task and seed, 300-step limit.
+# SEEDS (default 3). Resumable, and re-running with more seeds adds them: `vidman data-efficiency` skips
+# what is done. Python and source: experiments/env.sh.
+set -euo pipefail
+source "$(dirname "$0")/../env.sh"
+PILOT=$1 OUT=$2 SEEDS=${3:-3}
+TASKS=$("$PY" -c "import json, sys; print(','.join(json.load(open(sys.argv[1]))['chosen']))" "$PILOT/choice.json")
+$V data-efficiency --out "$OUT" --tasks "$TASKS" --demos 3,10 --videos 0,100 --seeds "$SEEDS" \
+  --stage1-steps 1000 --stage2-steps 1200 --eval-episodes 30 --shift-views 8 --shift-pad 4 --workers 1
