@@ -264,6 +264,7 @@ def lerobot_worker(job: Job, tmp: Path) -> dict:
     else:
         chunks["default"] = chunk_seconds(produce, obs, job.chunks)
     return {"step_s": step_s, "data_s": data_s, "chunk_s": chunks, "batch_size": cfg.batch_size,
+            "video_backend": str(getattr(dataset, "video_backend", None)),
             "params": sum(p.numel() for p in policy.parameters()),
             "chunk_actions": int(getattr(cfg.policy, "n_action_steps", 0) or 0),
             "horizon": int(getattr(cfg.policy, "chunk_size", 0) or getattr(cfg.policy, "horizon", 0) or 0)}
