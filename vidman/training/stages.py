@@ -237,6 +237,15 @@ def stage2_parts(cfg: Stage2Config, *, init: str | Path | None = None, vae: str 
     return wcfg, None, tokenizer, text, text_cfg, p.image_size
 
 
+def _cotrain_spec(cotrain, cfg: Stage2Config) -> DataSpec | None:
+    """The co-training videos as a DataSpec, refused unless the variant's video loss reads them."""
+    videos = DataSpec.of(cotrain) if cotrain else None
+    if videos is not None and cfg.variant != "cotrain":
+        raise InvalidInput(f"cotrain data {videos.roots} is read by the video loss of variant 'cotrain' alone, "
+                           f"not by {cfg.variant!r}: pass --variant cotrain, or leave out --cotrain-data")
+    return videos
+
+
 def _cotrain_fields(videos: DataSpec) -> dict:
     """run.json's record of the co-training videos (a resumed run with others is refused)."""
     return {"cotrain_data": [str(Path(r).resolve()) for r in videos.roots],
@@ -269,11 +278,7 @@ def finetune(data: DataSpec | list[str], out: str | Path, cfg: Stage2Config, *, 
     windows join every batch for the video loss alone (``CotrainSource``)."""
     from vidman.models.vidman import VidManNet, VidManPolicy, VidManPolicyConfig
 
-    spec = DataSpec.of(data)
-    videos = DataSpec.of(cotrain) if cotrain else None
-    if videos is not None and cfg.variant != "cotrain":
-        raise InvalidInput(f"cotrain data {videos.roots} is read by the video loss of variant 'cotrain' alone, "
-                           f"not by {cfg.variant!r}: pass --variant cotrain, or leave out --cotrain-data")
+    spec, videos = DataSpec.of(data), _cotrain_spec(cotrain, cfg)
     data, weights, camera_maps, grippers = spec.roots, spec.weights, spec.camera_maps, spec.grippers
     out = Path(out)
     p = run_preset(cfg.preset)
