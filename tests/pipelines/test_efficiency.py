@@ -94,6 +94,7 @@ def test_each_arm_trains_on_its_data_once_and_the_study_resumes(tmp_path, monkey
     assert ("cotrain", 2, 0) not in rows and ("gpt", 2, 0) not in rows
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["runs"]["n2m3/cotrain"]["0"]["run"] == "runs/n2m3/cotrain/seed0"  # no machine path
+    assert len(saved["commits"]) == 1 and saved["runs"]["n2m3/cotrain"]["0"]["commit"] == saved["commits"][0]
     assert saved["command"].startswith("vidman data-efficiency --out . --tasks drawer-close-v3 --demos 2,4 --videos 0,3")
     md = (tmp_path / "results.md").read_text()
     assert "| VidMan co-train | 2 | 3 | 0 | 0.70 | **0.70** |" in md and (tmp_path / "efficiency.png").stat().st_size > 1000

@@ -47,7 +47,10 @@ class Study:
     """One study directory: its collections, VAE and runs (``EfficiencyConfig``)."""
 
     def __init__(self, out: str | Path, cfg: EfficiencyConfig, console):
+        from vidman.runs import code_version
+
         self.out, self.cfg, self.console = Path(out), cfg, console
+        self.commit = code_version()  # the code this process runs: each run records it (a resumed study may mix)
         self.out.mkdir(parents=True, exist_ok=True)
         write_profile(self.out, "data-efficiency", self.profile_record())
         self.phases = Phases(self.out)
@@ -103,7 +106,7 @@ class Study:
                         self.console)
         return s1, _train_seconds(s1)
 
-    def train(self, n: int, m: int, arm: str, seed: int) -> dict:
+    def _train(self, n: int, m: int, arm: str, seed: int) -> dict:
         """Train one arm of one cell and seed; {"run", "seconds", "stage1_seconds"}."""
         from vidman.training.bc import train_bc
         from vidman.training.stages import finetune
@@ -129,6 +132,9 @@ class Study:
             ",".join(self.cfg.tasks), self.cfg.eval_episodes, seed, self.cfg.workers, self.cfg.max_steps,
             videos_per_task=1))), self.console)
         return {**trained, "closed_loop": closed}
+
+    def train(self, n: int, m: int, arm: str, seed: int) -> dict:
+        return {**self._train(n, m, arm, seed), "commit": self.commit}
 
 
 def command_of(cfg: EfficiencyConfig) -> str:
@@ -196,6 +202,7 @@ def write_study_results(study: Study, command: str, seconds: float) -> dict:
     records = collect_records(study)
     results = {"study": "data efficiency (issue #29)", "config": dataclasses.asdict(cfg), "command": command,
                "machine": machine_info(), "seconds_this_process": seconds,
+               "commits": sorted({r.get("commit", "unknown") for by_seed in records.values() for r in by_seed.values()}),
                "rows": summarize_efficiency(records, cfg.tasks),
                "runs": {f"{cell(n, m)}/{arm}": {str(k): v for k, v in by_seed.items()} for (n, m, arm), by_seed in records.items()}}
     save_json(study.out / "results.json", results)
@@ -214,7 +221,7 @@ def render_efficiency(results: dict) -> str:
              + f" | **{fmt(r['mean'])}** | {fmt(r['train_minutes'], 0)} ({fmt(r['stage1_minutes'], 0)}) |" for r in results["rows"]]
     eps = results["config"]["eval_episodes"]
     return (f"Closed-loop success, mean ± std over seeds, {eps} held-out episodes a task and seed "
-            f"(`{results['command']}`)\n\n" + head + "\n".join(lines) + "\n")
+            f"(`{results['command']}`; vidman {', '.join(results['commits'])})\n\n" + head + "\n".join(lines) + "\n")
 
 
 def plot_efficiency(results: dict, out_png: str | Path) -> Path:
