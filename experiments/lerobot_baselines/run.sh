@@ -6,7 +6,8 @@
 # POLICY: act | diffusion; STEPS: optimizer steps at batch 8; EPISODES: held-out configurations per
 # task (default 10). Resumable: a finished training or evaluation is not redone, and an interrupted
 # training resumes from its last checkpoint (SAVE_FREQ, default STEPS, sets how often one is written;
-# a longer STEPS than a finished run's continues it). EVAL=0 trains without evaluating.
+# a longer STEPS than a finished run's continues it). EVAL=0 trains without evaluating. A STEPS whose
+# checkpoint a longer run already wrote (SAVE_FREQ) scores that checkpoint: RUN/eval-STEPS.
 # LeRobot's environment: LEROBOT_VENV (default: this clone's .venv-lerobot, `bash scripts/setup_env.sh lerobot`).
 # The only changes to LeRobot's defaults are what this offline machine forces: no pretrained ResNet
 # weights (--policy.pretrained_backbone_weights=null), and so GroupNorm for diffusion
@@ -79,8 +80,9 @@ p, n = sys.argv[1], int(sys.argv[2])
 c = json.load(open(p)); c["num_inference_steps"] = n; json.dump(c, open(p, "w"), indent=4)
 PY
 fi
-if [ ! -f "$RUN/eval/eval.json" ]; then
+EV="$RUN/eval-$(printf '%06d' "$STEPS")"  # one evaluation per checkpoint scored (a longer run keeps the earlier ones)
+if [ ! -f "$EV/eval.json" ]; then
   PYTHONPATH=$SRC "$LV/bin/python" -m lerobot_policy_vidman.vidman_eval --policy "$CKPT" --data "$Q/data/target" \
-    --out "$RUN/eval" --seed "$SEED" --episodes-per-task "$EPISODES" --videos-per-task 1 > "$RUN/eval.log" 2>&1
+    --out "$EV" --seed "$SEED" --episodes-per-task "$EPISODES" --videos-per-task 1 > "$EV.log" 2>&1
 fi
-tail -1 "$RUN/eval.log"
+tail -1 "$EV.log"
