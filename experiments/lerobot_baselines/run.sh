@@ -55,22 +55,7 @@ if [ ! -f "$CKPT/model.safetensors" ]; then
       --batch_size=8 --num_workers=0 --output_dir="$RUN/train" "${common[@]}" > "$RUN/train.log" 2>&1
   fi
   echo "$(( $(date +%s) - start ))" >> "$RUN/train_segments.txt"  # seconds of each training segment
-  "$PY" - "$RUN" "$POLICY" "$SEED" "$STEPS" <<'PY'
-import json, re, sys
-from pathlib import Path
-run, policy, seed, steps = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-losses = {}  # step: [step, loss, l1_loss or null] from lerobot-train's log lines, one every 50 steps
-for line in (run / "train.log").read_text().splitlines():
-    head, _, tail = line.partition(" step:")
-    if tail and (loss := re.search(r" loss:([0-9.]+)", tail)):
-        step = int(re.findall(r"(\d+)/\d+ \[", head)[-1])  # the progress bar's count (the log rounds to "1K")
-        l1 = re.search(r" l1_loss:([0-9.]+)", tail)
-        losses[step] = [step, float(loss[1]), float(l1[1]) if l1 else None]  # a resumed segment's repeats win
-losses = sorted(losses.values())
-seconds = sum(int(x) for x in (run / "train_segments.txt").read_text().split())
-json.dump({"policy": policy, "seed": seed, "steps": steps, "batch_size": 8, "train_seconds": seconds,
-           "loss": losses}, open(run / "train.json", "w"))
-PY
+  "$PY" "$(dirname "$0")/record.py" train-json "$RUN" "$POLICY" "$SEED" "$STEPS"  # the loss curve, steps and seconds
 fi
 [ "${EVAL:-1}" = 1 ] || exit 0  # EVAL=0: train only
 if [ "$POLICY" = diffusion ]; then  # evaluation-time denoising steps (see above)
