@@ -68,6 +68,8 @@ README_EXPECTED = {
     "vidman collect metaworld --tasks mt50 --episodes-per-task 5 --cameras corner --video-only --out mw_videos":
         ("_cmd_collect_metaworld", {"tasks": "mt50", "episodes_per_task": 5, "cameras": ("corner",),
                                     "video_only": True, "out": "mw_videos"}),
+    "vidman finetune --data DS --out s2 --init s1 --variant cotrain --cotrain-data mw_videos footage/videos.jsonl":
+        ("_cmd_finetune", {"variant": "cotrain", "cotrain_data": ["mw_videos", "footage/videos.jsonl"], "init": "s1"}),
     "vidman pretrain --data DS --out s1 --cameras front":
         ("_cmd_pretrain", {"steps": 1500, "window": {"cameras": ("front",)}}),
     "vidman serve vidman_quickstart/stage2 --host 127.0.0.1 --port 8000":
