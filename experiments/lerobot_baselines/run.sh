@@ -26,22 +26,9 @@ case "$POLICY" in
   diffusion) extra=(--policy.pretrained_backbone_weights=null --policy.use_group_norm=true) ;;
   *) echo "POLICY must be act or diffusion, got $POLICY" >&2; exit 2 ;;
 esac
-# the episodes vidman trains on: split_episodes holds out every 5th episode of each task (val_every 5)
-TRAIN_EPS=$("$PY" - "$Q/data/target" <<'PY'
-import json, sys
-import pyarrow.parquet as pq
-from pathlib import Path
-meta = Path(sys.argv[1]) / "meta" / "episodes"
-rows = sorted((r["episode_index"], r["tasks"][0]) for f in sorted(meta.rglob("*.parquet"))
-              for r in pq.read_table(f, columns=["episode_index", "tasks"]).to_pylist())
-count, keep = {}, []
-for ep, task in rows:
-    count[task] = count.get(task, 0) + 1
-    if count[task] % 5:
-        keep.append(ep)
-print(json.dumps(keep).replace(" ", ""))
-PY
-)
+# the episodes vidman trains on (benchmarks/policy_costs.py train_episodes: every 5th episode of each task held out)
+TRAIN_EPS=$("$PY" -c 'import json, sys; sys.path.insert(0, sys.argv[1]); from policy_costs import train_episodes
+print(json.dumps(train_episodes(sys.argv[2])).replace(" ", ""))' "$REPO/benchmarks" "$Q/data/target")
 if [ ! -f "$CKPT/model.safetensors" ]; then
   LAST="$RUN/train/checkpoints/last/pretrained_model/train_config.json"
   common=(--steps="$STEPS" --save_freq="${SAVE_FREQ:-$STEPS}" --log_freq=50 --trackio.enable=false)
