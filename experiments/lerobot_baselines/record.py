@@ -5,6 +5,9 @@
     python experiments/lerobot_baselines/record.py record RUN COMMAND OUT_JSON
         the record for docs/results/lerobot_baselines/: the training so far and the evaluation of every
         scored checkpoint (RUN/eval-STEPS), with COMMAND, the run.sh line(s) that made it (no machine paths)
+    python experiments/lerobot_baselines/record.py table RECORD.json [RECORD.json ...]
+        the markdown table over seeds of those records: one row per checkpoint scored in them (mean ± std
+        over the seeds that scored it, the count named), with the loss and training hours at that step
 """
 
 import json
@@ -52,6 +55,30 @@ def record(run: Path, command: str, out: Path) -> dict:
     return rec
 
 
+def loss_at(train: dict, step: int) -> float | None:
+    """The loss logged at ``step`` (or the last one before it)."""
+    before = [loss for s, loss, _ in train["loss"] if s <= step]
+    return before[-1] if before else None
+
+
+def table(records: list[dict]) -> str:
+    """Success per scored checkpoint over the records' seeds: a markdown table (mean ± std, seeds named)."""
+    from vidman.evaluation.tables import fmt, mean_std
+    steps = sorted({int(k) for r in records for k in r["eval"]})
+    tasks = sorted({t for r in records for e in r["eval"].values() for t in e["tasks"]})
+    lines = ["| steps (batch 8) | seeds | loss | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " | mean |",
+             "|---" * (len(tasks) + 4) + "|"]
+    for step in steps:
+        scored = [r for r in records if str(step) in r["eval"]]
+        evs = [r["eval"][str(step)] for r in scored]
+        seeds = ", ".join(str(r["train"]["seed"]) for r in scored)
+        loss = fmt(mean_std([loss_at(r["train"], step) for r in scored]))
+        per_task = [fmt(mean_std([e["tasks"].get(t, {}).get("success_rate") for e in evs])) for t in tasks]
+        lines.append(f"| {step} | {seeds} | {loss} | " + " | ".join(per_task)
+                     + f" | **{fmt(mean_std([e['mean_success'] for e in evs]))}** |")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     what, args = sys.argv[1], sys.argv[2:]
     if what == "train-json":
@@ -59,5 +86,8 @@ if __name__ == "__main__":
     elif what == "record":
         rec = record(Path(args[0]), args[1], Path(args[2]))
         print({k: v["mean_success"] for k, v in rec["eval"].items()}, "last loss", rec["train"]["loss"][-1])
+    elif what == "table":
+        print(table([json.loads(Path(a).read_text()) for a in args]))
     else:
-        sys.exit(f"usage: record.py train-json RUN POLICY SEED STEPS | record RUN COMMAND OUT_JSON (got {what!r})")
+        sys.exit(f"usage: record.py train-json RUN POLICY SEED STEPS | record RUN COMMAND OUT_JSON | table RECORD.json... "
+                 f"(got {what!r})")

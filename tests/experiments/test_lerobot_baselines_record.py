@@ -1,0 +1,43 @@
+"""experiments/lerobot_baselines/record.py: the loss curve over resumed lerobot-train segments, and the
+table over seeds of the scored checkpoints."""
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _record():
+    spec = importlib.util.spec_from_file_location("lrb_record", ROOT / "experiments" / "lerobot_baselines" / "record.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _line(count: int, total: int, step: str, loss: float, l1: float) -> str:
+    # lerobot-train's progress bar and its log line share a terminal line, as in train.log
+    return (f"Training:  12%|#         | {count}/{total} [04:36<25:05,  4.30s/step]INFO 2026-12-21 14:30:24 ot_train.py:887 "
+            f"step:{step} smpl:400 ep:5 epch:0.14 loss:{loss} grdn:267.759 lr:1.0e-05 l1_loss:{l1} kld_loss:1.190")
+
+
+def test_losses_of_puts_a_resumed_segment_after_the_first(tmp_path):
+    log = tmp_path / "train.log"
+    log.write_text("\n".join([
+        "INFO ot_train.py:784 cfg.steps=400 (400)", _line(50, 400, "50", 12.5, 0.69), _line(400, 400, "400", 2.7, 0.41),
+        "INFO ot_train.py:784 cfg.steps=2000 (2K)",  # --resume from step 400: the bar counts 1600 from 0
+        _line(50, 1600, "450", 2.5, 0.39), _line(1600, 1600, "2K", 1.2, 0.21)]))
+    assert _record().losses_of(log) == [[50, 12.5, 0.69], [400, 2.7, 0.41], [450, 2.5, 0.39], [2000, 1.2, 0.21]]
+
+
+def _rec(seed: int, success: dict[int, dict[str, float]]) -> dict:
+    return {"train": {"seed": seed, "loss": [[400, 2.0 + seed, None], [1200, 1.0 + seed, None]]},
+            "eval": {str(k): {"mean_success": sum(t.values()) / len(t),
+                              "tasks": {name: {"success_rate": v} for name, v in t.items()}} for k, t in success.items()}}
+
+
+def test_table_is_mean_and_std_over_the_seeds_that_scored_each_checkpoint():
+    recs = [_rec(0, {400: {"a-v3": 0.0, "b-v3": 0.2}, 1200: {"a-v3": 0.4, "b-v3": 1.0}}),
+            _rec(1, {1200: {"a-v3": 0.6, "b-v3": 0.8}})]
+    lines = _record().table(recs).splitlines()
+    assert lines[0] == "| steps (batch 8) | seeds | loss | a | b | mean |"
+    assert lines[2] == "| 400 | 0 | 2.00 | 0.00 | 0.20 | **0.10** |"  # one seed: no spread shown
+    assert lines[3] == "| 1200 | 0, 1 | 1.50 ± 0.50 | 0.50 ± 0.10 | 0.90 ± 0.10 | **0.70 ± 0.00** |"
