@@ -3,6 +3,7 @@ import functools
 import json
 
 import numpy as np
+import pytest
 
 from vidman.evaluation.closed_loop import evaluate_metaworld
 from vidman.models import load_policy
@@ -10,7 +11,7 @@ from vidman.serving.client import Client, make_client
 from vidman.serving.server import ServerThread
 from vidman.sim.metaworld import INSTRUCTIONS, MetaWorldEnv
 
-from tests.helpers.tiny import tiny_policy
+from tests.helpers.tiny import tiny_bc_policy, tiny_policy
 
 TASK = "reach-v3"
 
@@ -32,6 +33,34 @@ def test_select_action_over_a_metaworld_episode_encodes_each_frame_once():
     env.close()
     assert pol.t == 24
     assert pol.history.encoded == 8  # one encode per chunk (every s = 3 steps): history frames are reused
+
+
+def _rollout(pol, lazy: bool, steps: int = 14):
+    """The actions of one episode on an env of eager or lazy frames, and the frames it rendered."""
+    env = MetaWorldEnv(TASK, cameras=("corner", "gripperPOV"), size=16, max_steps=steps, lazy_frames=lazy)
+    renders, render = [], env.render
+    env.render = lambda cam: renders.append(cam) or render(cam)
+    obs, acts, done = env.reset((0, 4)), [], False
+    pol.reset()
+    while not done:
+        acts.append(pol.select_action(obs))
+        obs, _, _, done = env.step(acts[-1])
+    env.close()
+    return np.stack(acts), renders
+
+
+@pytest.mark.parametrize("make, kw, renders", [
+    (tiny_policy, {}, 2 * 5),  # s = 3, a chunk every 3 steps: only the frames of the 5 predictions are read
+    # a chunk every 2 steps, s = 3: the odd steps' frames are read by the window 3 steps on (t = 13's would be at 16)
+    (tiny_policy, {"wrist_history": True, "n_action_steps": 2}, 2 * 7 + 2 * 7),
+    (tiny_bc_policy, {}, 2 * 5),
+])
+def test_lazy_frames_give_the_same_actions_and_render_only_what_the_windows_read(make, kw, renders):
+    pol = make(instructions=(INSTRUCTIONS[TASK],), **kw)
+    eager, all_frames = _rollout(pol, lazy=False)
+    lazy, read = _rollout(pol, lazy=True)
+    np.testing.assert_array_equal(lazy, eager)  # bit-identical
+    assert len(all_frames) == 2 * 15 and len(read) == renders
 
 
 def test_server_gives_the_same_chunks_and_eval_as_in_process(tmp_path):

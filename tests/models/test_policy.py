@@ -113,3 +113,13 @@ def test_bc_policy_guards_state_and_actions_as_vidman_does():
         pol.predict_action_chunk(obs)
     low, high = pol.state_range(10.0)
     np.testing.assert_allclose(low, -10.0) and np.testing.assert_allclose(high, 10.0)
+
+
+def test_history_knows_which_frames_between_predictions_a_later_window_reads():
+    from vidman.models.policy import History
+
+    h = History(interval=3, history=2, stride=3)
+    assert [t for t in range(12) if h.read_later(t, every=3)] == [0, 3, 6, 9]  # only prediction steps: none between
+    assert [t for t in range(8) if h.read_later(t, every=2)] == [1, 3, 5, 7]
+    assert [t for t in range(7) if History(2, 3, 1).read_later(t, every=4)] == [0, 2, 4, 6]  # t + 2j for j = 1, 2
+    assert not any(History(3, 1, 3).read_later(t, every=3) for t in range(6))  # m = 1: the current frame only

@@ -134,3 +134,37 @@ def test_wrapper_frames_equal_oriented_renders(env):
             np.testing.assert_array_equal(obs["images"][cam], upright(cam, ref.render()))
     finally:
         ref.close()
+
+
+def test_lazy_frames_render_what_is_read_the_same_pixels_and_refuse_a_moved_env():
+    eager = MetaWorldEnv("push-v3", cameras=("corner", "gripperPOV"), size=32, max_steps=20)
+    lazy = MetaWorldEnv("push-v3", cameras=("corner", "gripperPOV"), size=32, max_steps=20, lazy_frames=True)
+    renders = []
+    render = lazy.render
+    lazy.render = lambda cam: renders.append(cam) or render(cam)
+    try:
+        a, b = eager.reset((0, 2)), lazy.reset((0, 2))
+        assert isinstance(a["images"], dict) and renders == []  # nothing rendered until read
+        assert set(b["images"]) == {"corner", "gripperPOV"} and "topview" not in b["images"] and renders == []
+        act = np.array([0.3, -0.2, 0.1, 0.5], np.float32)
+        for _ in range(3):  # steps whose frames nobody reads: never rendered
+            a, b = eager.step(act)[0], lazy.step(act)[0]
+        np.testing.assert_array_equal(b["images"]["gripperPOV"], a["images"]["gripperPOV"])
+        assert renders == ["gripperPOV"]
+        b["images"]["gripperPOV"]
+        assert renders == ["gripperPOV"]  # read twice, rendered once
+        full = dict(b["images"])
+        assert renders == ["gripperPOV", "corner"]
+        np.testing.assert_array_equal(full["corner"], a["images"]["corner"])
+        with pytest.raises(KeyError):
+            b["images"]["topview"]
+        old = b
+        lazy.step(act)
+        np.testing.assert_array_equal(old["images"]["corner"], a["images"]["corner"])  # read before the step: kept
+        stale = lazy.reset((0, 1))  # its frames unread, then the env moves on
+        lazy.step(act)
+        with pytest.raises(RuntimeError, match="push-v3: frame 'corner' of an earlier observation read after the environment"):
+            stale["images"]["corner"]
+    finally:
+        eager.close()
+        lazy.close()

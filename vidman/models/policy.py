@@ -103,6 +103,11 @@ class History:
                 self.raw.pop(s)
                 self.latents.pop(s, None)
 
+    def read_later(self, step: int, every: int) -> bool:
+        """Whether the window of a later prediction, one every ``every`` steps from step 0 (the action
+        queue's schedule), reads the frame of ``step``: some prediction step step + j*s with 1 <= j < m."""
+        return any((step + j * self.interval) % every == 0 for j in range(1, self.history))
+
     def steps(self) -> list[int]:
         """Stored steps used for the m history frames, oldest first (nearest stored step <= target)."""
         known = sorted(self.raw)
@@ -328,10 +333,14 @@ class Policy:
 
     def select_action(self, obs: dict) -> np.ndarray:
         """Receding horizon: predict a chunk, execute its first ``executed_steps`` actions (``ActionQueue``);
-        the frames of the steps in between still go into the history."""
-        return self.action_queue.next(
-            lambda t: self.predict_action_chunk({**obs, "step": t}, self.history),
-            lambda t: self.history.observe({c: obs["images"][c] for c in self.history_cameras}, t))
+        the frames of the steps in between go into the history when a later prediction's window reads them.
+        The others are never read, so an environment with lazy frames (``sim.metaworld.Frames``) never renders them."""
+        return self.action_queue.next(lambda t: self.predict_action_chunk({**obs, "step": t}, self.history),
+                                      lambda t: self._observe_between(obs, t))
+
+    def _observe_between(self, obs: dict, t: int) -> None:
+        if self.history.read_later(t, self.action_queue.n_action_steps):
+            self.history.observe({c: obs["images"][c] for c in self.history_cameras}, t)
 
     def warmup(self) -> None:
         """One dummy inference so the first real request pays no allocation cost."""

@@ -95,6 +95,8 @@ class Client:
     def predict_action_chunk(self, obs: dict, history: RemoteHistory | None = None) -> np.ndarray:
         """(H, A) float32 un-normalised actions for ``obs``; a new ``history`` token starts an episode."""
         request = dict(obs)
+        if "images" in obs:
+            request["images"] = dict(obs["images"])  # a plain map on the wire, also of an env's lazy frames (sim.metaworld.Frames)
         if history is not None and history is not self._history:
             request["reset"] = True
             self._history = history

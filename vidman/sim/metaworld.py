@@ -17,6 +17,7 @@ import atexit
 import difflib
 import warnings
 import os
+from collections.abc import Mapping
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the mujoco import
 
@@ -169,11 +170,44 @@ def upright(camera: str, frame: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(frame[::-1, ::-1]) if camera in ROTATED_CAMERAS else frame
 
 
+class Frames(Mapping):
+    """An observation's images, camera -> (H, W, 3) uint8, each rendered when first read.
+
+    A policy that predicts every few steps reads few frames, and rendering is most of a rollout's
+    simulator time. A frame is a pure function of the simulator state (docs/guide/reliability.md), so
+    rendering it later gives the same pixels, as long as the state has not moved: reading a frame after
+    the environment stepped or reset is an error, not the new state's frame. ``dict(frames)`` renders all."""
+
+    def __init__(self, env: MetaWorldEnv) -> None:
+        self._env, self._version, self._frames = env, env._version, {}
+
+    def __getitem__(self, camera: str) -> np.ndarray:
+        if camera not in self._frames:
+            if camera not in self._env.cameras:
+                raise KeyError(camera)
+            if self._env._version != self._version:
+                raise RuntimeError(f"{self._env.task}: frame {camera!r} of an earlier observation read after the environment "
+                                   "moved on; read (or copy) an observation's images before the next step or reset")
+            self._frames[camera] = self._env.render(camera)
+        return self._frames[camera]
+
+    def __iter__(self):
+        return iter(self._env.cameras)
+
+    def __len__(self) -> int:
+        return len(self._env.cameras)
+
+    def __repr__(self) -> str:
+        return f"Frames({list(self._env.cameras)}, rendered={list(self._frames)})"
+
+
 class MetaWorldEnv:
     """One Meta-World task with fast offscreen rendering and vidman's observation dict.
 
     reset(config) -> obs; step(action) -> (obs, reward, success, done); expert_action() -> (4,).
     With ``raw_obs=True`` the obs dict also carries ``"_raw"`` (39,) for the scripted expert only.
+    With ``lazy_frames=True`` its images are ``Frames``, rendered when read and readable only until the
+    next step (closed-loop rollouts, whose policies read few frames); otherwise a dict rendered at once.
     """
 
     def __init__(
@@ -184,11 +218,13 @@ class MetaWorldEnv:
         max_steps: int = 500,
         raw_obs: bool = False,
         fast_render: bool = True,
+        lazy_frames: bool = False,
     ) -> None:
         resolve_tasks([task])
         self.check_settings(cameras, size, max_steps)
         self.cameras = tuple(cameras)
         self.task, self.size, self.max_steps, self.raw_obs = task, size, max_steps, raw_obs
+        self.lazy_frames = lazy_frames
         self.instruction = INSTRUCTIONS[task]
         self._env = self._make(0)
         self._tasks: dict[int, list] = {0: list(self._env.get_wrapper_attr("tasks"))}  # seed -> 50 Tasks
@@ -198,6 +234,7 @@ class MetaWorldEnv:
         self._raw: np.ndarray | None = None
         self._policy = None
         self._t = 0
+        self._version = 0  # bumped by every reset and step: an earlier observation's unread frames are stale
 
     @staticmethod
     def check_settings(cameras: tuple[str, ...] | list[str], size: int, max_steps: int) -> None:
@@ -251,8 +288,9 @@ class MetaWorldEnv:
         return upright(camera, self._renderer.render())
 
     def _obs(self) -> dict:
+        self._version += 1
         obs = {
-            "images": {c: self.render(c) for c in self.cameras},
+            "images": Frames(self) if self.lazy_frames else {c: self.render(c) for c in self.cameras},
             "state": self._raw[0:4].astype(np.float32),  # hand xyz + gripper opening only
             "instruction": self.instruction,
         }
@@ -294,6 +332,7 @@ class MetaWorldEnv:
 
     def close(self) -> None:
         # Free the GL context explicitly: letting __del__ do it at interpreter exit raises EGL errors.
+        self._version = getattr(self, "_version", 0) + 1  # no frame is rendered after this
         if getattr(self, "_renderer", None) is not None:
             self._renderer.close()
             self._renderer = None
@@ -311,13 +350,14 @@ class MetaWorldEnv:
 _CACHED: dict = {}
 
 
-def cached_env(task: str, cameras: tuple[str, ...], size: int, max_steps: int, raw_obs: bool = False) -> MetaWorldEnv:
+def cached_env(task: str, cameras: tuple[str, ...], size: int, max_steps: int, raw_obs: bool = False,
+               lazy_frames: bool = False) -> MetaWorldEnv:
     """A process-wide env, rebuilt only when the task or settings change (workers see tasks in order)."""
-    key = (task, tuple(cameras), size, max_steps, raw_obs)
+    key = (task, tuple(cameras), size, max_steps, raw_obs, lazy_frames)
     if _CACHED.get("key") != key:
         if "env" in _CACHED:
             _CACHED.pop("env").close()
-        _CACHED.update(key=key, env=MetaWorldEnv(task, cameras, size, max_steps, raw_obs=raw_obs))
+        _CACHED.update(key=key, env=MetaWorldEnv(task, cameras, size, max_steps, raw_obs=raw_obs, lazy_frames=lazy_frames))
         if not _CACHED.get("atexit"):
             # Registered after mujoco.egl's own atexit hook, so it runs first (LIFO) while EGL is alive.
             atexit.register(close_cached_env)

@@ -105,7 +105,8 @@ def _init_worker(make_policy: Callable[[], Any], threads: int = 1) -> None:
 def run_episode(policy: Any, task: str, config: tuple[int, int], cameras: tuple[str, ...], size: int,
                 max_steps: int, seed: int, video: str | None = None) -> EpisodeResult:
     """One episode of ``policy`` on ``config``; writes an mp4 (cameras side by side) when asked."""
-    env = cached_env(task, cameras, size, max_steps, raw_obs=bool(getattr(policy, "needs_raw_obs", False)))
+    # lazy frames: a policy that predicts every few steps reads (so renders) few of them; the video reads all
+    env = cached_env(task, cameras, size, max_steps, raw_obs=bool(getattr(policy, "needs_raw_obs", False)), lazy_frames=True)
     _seed_everything(seed)
     policy.reset()
     obs = env.reset(config)
