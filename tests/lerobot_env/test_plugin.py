@@ -158,3 +158,28 @@ def test_lerobot_eval_runs_a_vidman_policy_in_lerobots_metaworld(tmp_path):
     text = json.dumps(info)
     assert "pc_success" in text or "success" in text
     shutil.rmtree(tmp_path / "eval" / "videos", ignore_errors=True)
+
+
+def test_vidman_eval_scores_a_lerobot_act_trained_on_a_vidman_collection(tmp_path):
+    """run.sh's path for the comparison with LeRobot's own policies: lerobot-train --policy.type=act on a vidman
+    Meta-World collection, then ``python -m lerobot_policy_vidman.vidman_eval`` runs it under vidman's evaluator
+    on the collection's held-out configurations (lazy frames: the adapter reads every camera on every step)."""
+    pytest.importorskip("metaworld")
+    data = tmp_path / "data"
+    _run([str(BIN / "vidman"), "collect", "metaworld", "--tasks", "reach-v3", "--episodes-per-task", "2", "--cameras",
+          "corner,gripperPOV", "--image-size", "32", "--seed", "0", "--workers", "1", "--out", str(data)], tmp_path)
+    _run([str(BIN / "lerobot-train"), "--policy.type=act", "--policy.pretrained_backbone_weights=null", "--policy.device=cpu",
+          "--policy.push_to_hub=false", "--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64",
+          "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1", "--policy.chunk_size=10", "--policy.n_action_steps=10",
+          "--dataset.repo_id=local/reach", f"--dataset.root={data}", "--steps=2", "--batch_size=2", "--num_workers=0",
+          "--save_freq=2", f"--output_dir={tmp_path / 'act'}", NO_LOGGER], tmp_path)
+    ckpt = tmp_path / "act" / "checkpoints" / "000002" / "pretrained_model"
+    out = tmp_path / "eval"
+    log = _run([sys.executable, "-m", "lerobot_policy_vidman.vidman_eval", "--policy", str(ckpt), "--data", str(data),
+                "--out", str(out), "--episodes-per-task", "2", "--max-steps", "12", "--videos-per-task", "1"], tmp_path)
+    res = json.loads((out / "eval.json").read_text())
+    assert res["settings"]["lerobot_policy"] == "ACTPolicy" and res["settings"]["cameras"] == ["corner", "gripperPOV"]
+    assert len(res["episodes"]) == 2 and all(1 <= e["length"] <= 12 for e in res["episodes"])
+    printed = [json.loads(line) for line in log.splitlines() if line.startswith('{"mean_success"')]
+    assert printed and printed[-1]["tasks"].keys() == {"reach-v3"}
+    assert list(out.rglob("*.mp4"))  # the recorded episode (every frame read)
