@@ -122,6 +122,25 @@ def test_train_bc_from_the_cli_with_shifted_views_then_evaluate_offline(tmp_path
     assert "--seconds: not allowed with argument --steps" in capsys.readouterr().err
 
 
+def test_a_seconds_budget_counts_the_timing_probe_once(tmp_path):
+    """--seconds: 20 timed steps set the step count, the budgeted run resumes from them, and the seconds it
+    reports are one clock over both (the probe's counted once), as its metrics' last time says."""
+    from vidman import cli
+    from tests.helpers.lerobot_fixtures import write_tiny_dataset
+
+    root, run = write_tiny_dataset(tmp_path / "tiny"), tmp_path / "bc"
+    assert cli.main(["train-bc", "--data", str(root), "--out", str(run), "--seconds", "2", "--model", "tiny", "--image-size",
+                     "16", "--batch-size", "4", "--chunk", "4"]) == 0
+    budget = json.loads((run / "budget.json").read_text())
+    result = json.loads((run / "train_result.json").read_text())
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert result["step"] == budget["steps"] > bcmod.PROBE_STEPS
+    assert rows[0]["step"] <= bcmod.PROBE_STEPS < rows[-1]["step"]
+    times = [r["time"] for r in rows]
+    assert times == sorted(times)  # the budgeted run's clock goes on from the probe's
+    assert result["seconds"] > budget["probe_seconds"] and abs(result["seconds"] - times[-1]) < 0.5
+
+
 def test_train_bc_flags_resolve_to_vidmans_window_with_what_is_given():
     from vidman.cli import bc_config_of, build_parser
 

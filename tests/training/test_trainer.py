@@ -41,6 +41,14 @@ def test_resume_is_bit_identical(tmp_path):
     assert len(list((tmp_path / "b" / "checkpoints").iterdir())) == 2  # keep_checkpoints
 
 
+def test_a_resumed_run_reports_the_training_seconds_of_all_its_segments(tmp_path):
+    first = train(Toy(), ToySource(), _cfg(10), tmp_path)  # "killed" after step 10
+    second = train(Toy(), ToySource(), _cfg(20), tmp_path)  # another process resumes it
+    assert second["seconds"] > first["seconds"] > 0  # all segments, not the last one's
+    times = [json.loads(l)["time"] for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert times == sorted(times) and times[10] > times[9] >= first["seconds"] * 0.5  # one clock over both segments
+
+
 def test_half_written_checkpoint_is_ignored(tmp_path):
     train(Toy(), ToySource(), _cfg(5), tmp_path)
     (tmp_path / "checkpoints" / "step-0000010.tmp").mkdir()  # a crash mid-save

@@ -86,8 +86,7 @@ def train_bc(data: list[str], out: str | Path, cfg: BCTrainConfig, *, progress: 
                                "image_size": image_size, "text": to_dict(text_cfg), "budget_seconds": seconds,
                                **augment_record(cfg)},
                    data, val_episodes=val_eps.tolist())
-    result = train(net, source, tcfg, out, desc="bc: image behaviour cloning")
-    result["seconds"] += probe_seconds
+    result = train(net, source, tcfg, out, desc="bc: image behaviour cloning")  # its seconds include the probe's: it resumed from it
     _ema_into(net, out)
     config = BCPolicyConfig(bc=net_cfg, window=window, instructions=list(encoded.tasks), text=text_cfg, fps=encoded.fps)
     policy = BCPolicy(config, normalizer, net=net, seed=seed)

@@ -206,7 +206,8 @@ def train(
     """Train ``model`` for ``cfg.steps`` steps, resuming from ``run_dir``'s latest checkpoint.
 
     params: the (name, parameter) pairs to optimise (default: all with requires_grad).
-    Returns {"step", "loss" (mean of the last logged window), "seconds"}.
+    Returns {"step", "loss" (mean of the last logged window), "seconds"}: the training seconds of every
+    segment of a resumed run (checkpoints carry them), so a resumed run reports what it cost in all.
     """
     # One function on purpose: the order of set-up (precision, resume, sharding, optimizer, EMA, prepare)
     # and of each step's operations is what makes resume and multi-process runs bit-identical, and it is
@@ -242,10 +243,10 @@ def train(
     named = params if params is not None else [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
         raise ValueError("train(): the model has no trainable parameters")
-    start = 0
+    start, before = 0, 0.0
     ckpt, loaded = resume_checkpoint(run_dir)
     if ckpt is not None:
-        start = loaded["state"]["step"]
+        start, before = loaded["state"]["step"], float(loaded["state"].get("seconds", 0.0))
         conflicts = schedule_conflicts(loaded["state"].get("config", {}), cfg, start)
         if conflicts:
             raise InvalidInput(f"{ckpt} was trained with other settings: " + "; ".join(conflicts)
@@ -287,7 +288,7 @@ def train(
 
     log = MetricsLog(run_dir, cfg, acc.is_main_process, start)
     bar = progress_bar(cfg, start, desc, acc.is_main_process)
-    t0, window, step = time.time(), [], start
+    t0, window, step = time.time() - before, [], start  # time.time() - t0: training seconds so far, all segments
     with DeferredInterrupt() as interrupt:
         try:
             for step in range(start, cfg.steps):
@@ -325,7 +326,8 @@ def train(
                     bar.update(1)
                     bar.set_postfix(loss=f"{metrics_sum['loss']:.4f}", refresh=False)
                 saved = done % cfg.ckpt_every == 0 or done == cfg.steps
-                extra = {"processes": processes, "mixed_precision": mp, **({"fsdp": True} if fsdp else {})}
+                extra = {"processes": processes, "mixed_precision": mp, "seconds": time.time() - t0,
+                         **({"fsdp": True} if fsdp else {})}
                 if saved:
                     _checkpoint(acc, run_dir, done, model, ema, optimizer, scheduler, cfg, extra, fsdp)
                 acc.wait_for_everyone()
