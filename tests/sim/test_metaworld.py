@@ -146,6 +146,7 @@ def test_lazy_frames_render_what_is_read_the_same_pixels_and_refuse_a_moved_env(
         a, b = eager.reset((0, 2)), lazy.reset((0, 2))
         assert isinstance(a["images"], dict) and renders == []  # nothing rendered until read
         assert set(b["images"]) == {"corner", "gripperPOV"} and "topview" not in b["images"] and renders == []
+        assert "corner" in b["images"] and renders == []  # a membership test renders nothing
         act = np.array([0.3, -0.2, 0.1, 0.5], np.float32)
         for _ in range(3):  # steps whose frames nobody reads: never rendered
             a, b = eager.step(act)[0], lazy.step(act)[0]

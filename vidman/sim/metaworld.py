@@ -191,6 +191,9 @@ class Frames(Mapping):
             self._frames[camera] = self._env.render(camera)
         return self._frames[camera]
 
+    def __contains__(self, camera: object) -> bool:  # without rendering (Mapping's default reads the frame)
+        return camera in self._env.cameras
+
     def __iter__(self):
         return iter(self._env.cameras)
 
