@@ -1,7 +1,8 @@
 """The records of run.sh's LeRobot runs.
 
     python experiments/lerobot_baselines/record.py train-json RUN POLICY SEED STEPS
-        RUN/train.json: the loss curve from lerobot-train's log, the steps and training seconds (run.sh calls it)
+        RUN/train.json: the loss curve from lerobot-train's log, the steps and the training seconds of its
+        segments, from the log's timestamps (run.sh calls it)
     python experiments/lerobot_baselines/record.py record RUN COMMAND OUT_JSON
         the record for docs/results/lerobot_baselines/: the training so far and the evaluation of every
         scored checkpoint (RUN/eval-STEPS), with COMMAND, the run.sh line(s) that made it (no machine paths)
@@ -13,6 +14,7 @@
 import json
 import re
 import sys
+from datetime import datetime
 from pathlib import Path
 
 
@@ -34,9 +36,28 @@ def losses_of(log: Path) -> list[list]:
     return sorted(out.values())
 
 
+def training_segments(log: Path) -> list[dict]:
+    """Each lerobot-train segment of a run: from its "Start offline training" line to its last "Checkpoint
+    policy after step N" line (the log's timestamps). A segment stopped from outside (a session's end) counts
+    up to the checkpoint the next segment resumed from; the steps it took after that were lost and are not
+    counted, nor is a segment that wrote no checkpoint."""
+    stamp = r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ot_train\.py:\d+ "
+    out: list[dict] = []
+    for line in log.read_text(errors="replace").replace("\r", "\n").splitlines():
+        if m := re.search(stamp + "Start offline training", line):
+            out.append({"start": m[1], "checkpoint": None, "step": None})
+        elif (m := re.search(stamp + r"Checkpoint policy after step (\d+)", line)) and out:
+            out[-1].update(checkpoint=m[1], step=int(m[2]))
+    for seg in out:
+        seg["seconds"] = ((datetime.fromisoformat(seg["checkpoint"]) - datetime.fromisoformat(seg["start"])).total_seconds()
+                          if seg["checkpoint"] else 0.0)
+    return out
+
+
 def train_json(run: Path, policy: str, seed: int, steps: int) -> dict:
-    seconds = sum(int(x) for x in (run / "train_segments.txt").read_text().split())
-    rec = {"policy": policy, "seed": seed, "steps": steps, "batch_size": 8, "train_seconds": seconds,
+    segments = training_segments(run / "train.log")
+    rec = {"policy": policy, "seed": seed, "steps": steps, "batch_size": 8,
+           "train_seconds": sum(seg["seconds"] for seg in segments), "segments": segments,
            "loss": losses_of(run / "train.log")}
     (run / "train.json").write_text(json.dumps(rec))
     return rec
@@ -44,7 +65,9 @@ def train_json(run: Path, policy: str, seed: int, steps: int) -> dict:
 
 def record(run: Path, command: str, out: Path) -> dict:
     train = json.loads((run / "train.json").read_text())
-    train["loss"] = losses_of(run / "train.log")  # a training still running has logged further
+    train["loss"] = losses_of(run / "train.log")  # a training still running (or stopped from outside) has logged further
+    train["segments"] = training_segments(run / "train.log")
+    train["train_seconds"] = sum(seg["seconds"] for seg in train["segments"])
     train["steps_logged"] = train["loss"][-1][0] if train["loss"] else 0
     evals = {int(ev.parent.name.split("-")[1]): json.loads(ev.read_text()) for ev in sorted(run.glob("eval-*/eval.json"))}
     rec = {"study": f"LeRobot's {train['policy']} on the quickstart's target demos, trained towards its loss plateau "

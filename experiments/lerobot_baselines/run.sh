@@ -32,7 +32,6 @@ print(json.dumps(train_episodes(sys.argv[2])).replace(" ", ""))' "$REPO/benchmar
 if [ ! -f "$CKPT/model.safetensors" ]; then
   LAST="$RUN/train/checkpoints/last/pretrained_model/train_config.json"
   common=(--steps="$STEPS" --save_freq="${SAVE_FREQ:-$STEPS}" --log_freq=50 --trackio.enable=false)
-  start=$(date +%s)
   if [ -f "$LAST" ]; then  # continue the run from its last checkpoint
     "$LV/bin/lerobot-train" --resume=true --config_path="$LAST" "${common[@]}" >> "$RUN/train.log" 2>&1
   else
@@ -41,7 +40,6 @@ if [ ! -f "$CKPT/model.safetensors" ]; then
       --dataset.repo_id=local/quickstart_target --dataset.root="$Q/data/target" --dataset.episodes="$TRAIN_EPS" --seed="$SEED" \
       --batch_size=8 --num_workers=0 --output_dir="$RUN/train" "${common[@]}" > "$RUN/train.log" 2>&1
   fi
-  echo "$(( $(date +%s) - start ))" >> "$RUN/train_segments.txt"  # seconds of each training segment
   "$PY" "$(dirname "$0")/record.py" train-json "$RUN" "$POLICY" "$SEED" "$STEPS"  # the loss curve, steps and seconds
 fi
 [ "${EVAL:-1}" = 1 ] || exit 0  # EVAL=0: train only

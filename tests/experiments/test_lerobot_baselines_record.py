@@ -41,3 +41,17 @@ def test_table_is_mean_and_std_over_the_seeds_that_scored_each_checkpoint():
     assert lines[0] == "| steps (batch 8) | seeds | loss | a | b | mean |"
     assert lines[2] == "| 400 | 0 | 2.00 | 0.00 | 0.20 | **0.10** |"  # one seed: no spread shown
     assert lines[3] == "| 1200 | 0, 1 | 1.50 ± 0.50 | 0.50 ± 0.10 | 0.90 ± 0.10 | **0.70 ± 0.00** |"
+
+
+def test_training_segments_count_each_segment_up_to_its_last_checkpoint(tmp_path):
+    log = tmp_path / "train.log"
+    log.write_text("\n".join([
+        "Training:   0%|  | 0/400 [00:00<?, ?step/s]INFO 2026-12-21 15:07:20 ot_train.py:841 Start offline training on a fixed dataset",
+        "INFO 2026-12-21 15:31:59 ot_train.py:929 Checkpoint policy after step 400",
+        "INFO 2026-12-21 21:15:50 ot_train.py:841 Start offline training on a fixed dataset",  # stopped by a session's end
+        "INFO 2026-12-21 21:34:21 ot_train.py:929 Checkpoint policy after step 800",  # ... after this checkpoint
+        "INFO 2026-12-21 21:55:36 ot_train.py:841 Start offline training on a fixed dataset",  # killed before any checkpoint
+        "Training:  1%|  | 9/1200 [00:30<1:00:00]\rINFO 2026-12-21 21:57:54 ot_train.py:841 Start offline training on a fixed dataset",
+        "INFO 2026-12-21 22:52:41 ot_train.py:929 Checkpoint policy after step 2000"]))
+    segs = _record().training_segments(log)
+    assert [(s["step"], s["seconds"]) for s in segs] == [(400, 1479.0), (800, 1111.0), (None, 0.0), (2000, 3287.0)]
