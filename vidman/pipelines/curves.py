@@ -29,8 +29,9 @@ def kept_steps(run_dir: str | Path) -> list[int]:
 
 
 def wallclock(run_dir: str | Path) -> dict[int, float]:
-    """Training seconds at each logged step of a run (a resumed run's clock restarts: its segments are
-    chained), plus the stage-1 run's training seconds for a two-stage run."""
+    """Training seconds at each logged step of a run, plus the stage-1 run's training seconds for a two-stage run.
+    Since 3871fd9 a resumed run's clock goes on from its checkpoint; in runs from before, it restarted, and the
+    segments are chained here."""
     run_dir = Path(run_dir)
     info = read_run(run_dir)
     offset = 0.0
@@ -39,7 +40,7 @@ def wallclock(run_dir: str | Path) -> dict[int, float]:
     out, prev = {0: offset}, 0.0  # step 0: the clock's start
     for line in (run_dir / "metrics.jsonl").read_text().splitlines():
         row = json.loads(line)
-        if row["time"] < prev:  # a new training process (resume, or BC's probe then the budgeted run)
+        if row["time"] < prev:  # a new training process in a run from before 3871fd9 (resume, or BC's probe then its run)
             offset += prev
         prev = row["time"]
         out[int(row["step"])] = offset + row["time"]
