@@ -7,9 +7,13 @@
 # 32, tiny preset), 8 shifted views for every arm, 30 held-out episodes a task and seed, 300-step limit.
 # SEEDS (default 3). Resumable, and re-running with more seeds adds them: `vidman data-efficiency` skips
 # what is done. Python and source: experiments/env.sh.
+# PILOT: the pilot's directory (its choice.json) or the committed record docs/results/data_efficiency/pilot.json.
+# ADOPT=RESULTS_JSON: an earlier study's results.json (e.g. the committed docs/results/data_efficiency/results.json)
+# whose scored runs count as done, so a study whose OUT was lost goes on from its record (vidman data-efficiency --adopt).
 set -euo pipefail
 source "$(dirname "$0")/../env.sh"
 PILOT=$1 OUT=$2 SEEDS=${3:-3}
-TASKS=$("$PY" -c "import json, sys; print(','.join(json.load(open(sys.argv[1]))['chosen']))" "$PILOT/choice.json")
-$V data-efficiency --out "$OUT" --tasks "$TASKS" --demos 3,10 --videos 0,100 --seeds "$SEEDS" \
+CHOICE=$PILOT; [ -d "$PILOT" ] && CHOICE=$PILOT/choice.json
+TASKS=$("$PY" -c "import json, sys; d = json.load(open(sys.argv[1])); print(','.join(d.get('choice', d)['chosen']))" "$CHOICE")
+$V data-efficiency ${ADOPT:+--adopt "$ADOPT"} --out "$OUT" --tasks "$TASKS" --demos 3,10 --videos 0,100 --seeds "$SEEDS" \
   --stage1-steps 1000 --stage2-steps 1200 --eval-episodes 30 --shift-views 8 --shift-pad 4 --workers 1

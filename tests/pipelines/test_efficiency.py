@@ -107,6 +107,32 @@ def test_each_arm_trains_on_its_data_once_and_the_study_resumes(tmp_path, monkey
         eff.data_efficiency(tmp_path, _cfg(stage1_steps=11, stage2_steps=20), Console(quiet=True))
 
 
+def test_a_lost_study_goes_on_from_its_committed_results(tmp_path, monkeypatch):
+    f = _Fakes(monkeypatch)
+    cfg = _cfg(stage1_steps=10, stage2_steps=20)
+    eff.data_efficiency(tmp_path / "lost", cfg, Console(quiet=True))
+    record = tmp_path / "lost" / "results.json"
+    f.calls.clear()
+    res = eff.data_efficiency(tmp_path / "new", _cfg(stage1_steps=10, stage2_steps=20, seeds=2), Console(quiet=True),
+                              adopt=record)
+    assert {c[0].split("/")[-1] for c in f.of("closed")} == {"seed1"} and len(f.of("closed")) == 12  # seed 0 adopted
+    assert f.of("bc") == [("n2m0", 150.0, 8), ("n4m0", 150.0, 8)]  # seed 1's BC budget from its own vidman run
+    rows = {(r["arm"], r["n"], r["m"]): r for r in res["rows"]}
+    assert rows[("cotrain", 2, 3)]["seeds"] == [0, 1] and rows[("bc", 4, 3)]["seeds"] == [0, 1]
+    saved = json.loads((tmp_path / "new" / "results.json").read_text())
+    assert saved["runs"]["n2m3/cotrain"]["0"]["adopted"] and "adopted" not in saved["runs"]["n2m3/cotrain"]["1"]
+    assert saved["runs"]["n2m3/cotrain"]["0"]["run"] == "runs/n2m3/cotrain/seed0"
+    n = len(f.calls)
+    eff.data_efficiency(tmp_path / "new", _cfg(stage1_steps=10, stage2_steps=20, seeds=2), Console(quiet=True),
+                        adopt=record)
+    assert len(f.calls) == n  # adopting again changes nothing
+    with pytest.raises(InvalidInput, match="results.json holds runs of other settings: stage2_steps=20 there, 30 now"):
+        eff.data_efficiency(tmp_path / "other", _cfg(stage1_steps=10, stage2_steps=30), Console(quiet=True), adopt=record)
+    (tmp_path / "not.json").write_text("{}")
+    with pytest.raises(InvalidInput, match="not.json is not a data-efficiency results.json"):
+        eff.data_efficiency(tmp_path / "other2", cfg, Console(quiet=True), adopt=tmp_path / "not.json")
+
+
 def test_bad_study_settings_are_refused():
     with pytest.raises(InvalidInput, match="unknown arms \\['bcx'\\]"):
         _cfg(arms=("vidman", "bcx"))

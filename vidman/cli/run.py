@@ -27,7 +27,7 @@ def _cmd_data_efficiency(a) -> None:
     cfg = E(a.tasks, demos=a.demos, videos=a.videos, arms=a.arms, seeds=a.seeds, first_seed=a.first_seed,
                            stage1_steps=a.stage1_steps, stage2_steps=a.stage2_steps, eval_episodes=a.eval_episodes,
                            shift_views=a.shift_views, shift_pad=a.shift_pad, workers=a.workers)
-    data_efficiency(a.out, cfg)
+    data_efficiency(a.out, cfg, adopt=a.adopt)
 
 def _cmd_serve(a) -> None:
     from vidman.serving.server import ServerConfig, serve
@@ -81,6 +81,8 @@ def add_pipeline_commands(sub) -> None:
     p.add_argument("--shift-views", type=int, default=E.shift_views, help="shifted views of every arm (0: none)")
     p.add_argument("--shift-pad", type=_positive, default=E.shift_pad, help="the most pixels a view moves each way")
     p.add_argument("--workers", type=_positive, default=E.workers, help="simulator processes")
+    p.add_argument("--adopt", default=None, metavar="RESULTS_JSON",
+                   help="an earlier study's results.json (same settings): its scored runs count as done here (default: none)")
 
 
 def _ints(text: str) -> tuple[int, ...]:

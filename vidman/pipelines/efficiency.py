@@ -18,18 +18,25 @@ Layout (every step a phase of OUT/phases.json, skipped when done; training resum
   OUT/stage1/n{N}m{M}[-gpt]/seed{k}                stage-1 runs
   OUT/runs/n{N}m{M}/{arm}/seed{k}                  stage-2 and BC runs (stage2_only, bc: under m0 ... of the first M)
   OUT/results.{json,md}, OUT/efficiency.png        the table and the plot (success against N, a line an arm and M)
+
+``--adopt RESULTS`` takes the scored runs of an earlier study's results.json (same settings) as done, so
+a study whose directory was lost goes on from its committed record instead of redoing them; such runs
+are marked ``"adopted": true`` (their run directories are not in OUT), and the runs trained after them
+use this directory's own collections and VAE.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 from pathlib import Path
 
+from vidman.errors import InvalidInput
 from vidman.evaluation.runs import EvalConfig, eval_metaworld
 from vidman.evaluation.tables import fmt, mean_std
-from vidman.io import atomic_write_text, save_json
+from vidman.io import atomic_write_text, read_json, save_json
 from vidman.pipelines.ablate import _train_seconds, bc_config, stage1_config, stage2_config
 from vidman.pipelines.ablation_axes import VARIANTS
 from vidman.pipelines.profiles import ARMS, VIDEO_FREE, EfficiencyConfig  # noqa: F401  (re-exported)
@@ -136,6 +143,36 @@ class Study:
     def train(self, n: int, m: int, arm: str, seed: int) -> dict:
         return {**self._train(n, m, arm, seed), "commit": self.commit}
 
+    def adopt(self, results_json: str | Path) -> list[str]:
+        """Take the scored runs of an earlier study's results.json as done (see the module's docstring);
+        refuse one made with other settings. Returns the tags adopted (runs already done here are kept)."""
+        path = Path(results_json)
+        rec = read_json(path)
+        if "config" not in rec or "runs" not in rec:
+            raise InvalidInput(f"{path} is not a data-efficiency results.json (it has no 'config' and 'runs')")
+        mine, theirs = dataclasses.asdict(self.cfg), json.loads(json.dumps(rec["config"]))
+        mine = json.loads(json.dumps(mine))
+        changed = [k for k in ADOPT_MUST_MATCH if theirs.get(k) != mine[k]]
+        if changed:
+            raise InvalidInput(f"{path} holds runs of other settings: "
+                               + ", ".join(f"{k}={theirs.get(k)!r} there, {mine[k]!r} now" for k in changed))
+        adopted = []
+        for by_seed in rec["runs"].values():
+            for r in by_seed.values():
+                tag = r["run"].removeprefix("runs/")  # n{N}m{M}/{arm}/seed{k}: a video-free arm's run once, under its own M
+                if f"{tag}: closed loop" in self.phases.done or f"{tag}: train" in self.phases.done:
+                    continue
+                trained = {k: v for k, v in r.items() if k != "closed_loop"}
+                self.phases.record(f"{tag}: train", {**trained, "run": str(self.out / r["run"]), "adopted": True})
+                self.phases.record(f"{tag}: closed loop", r["closed_loop"])
+                adopted.append(tag)
+        return sorted(adopted)
+
+
+# what an adopted run must share with this study (seeds, arms and workers may differ)
+ADOPT_MUST_MATCH = ("tasks", "others", "others_per_task", "stage1_steps", "stage2_steps", "eval_episodes",
+                    "shift_views", "shift_pad", "max_steps", "vae_steps")
+
 
 def command_of(cfg: EfficiencyConfig) -> str:
     """The CLI line that runs ``cfg`` (the output directory as "."; results.json lies in it)."""
@@ -146,14 +183,18 @@ def command_of(cfg: EfficiencyConfig) -> str:
             f"--shift-views {cfg.shift_views} --shift-pad {cfg.shift_pad} --workers {cfg.workers}")
 
 
-def data_efficiency(out: str | Path, cfg: EfficiencyConfig, console=None) -> dict:
+def data_efficiency(out: str | Path, cfg: EfficiencyConfig, console=None, adopt: str | Path | None = None) -> dict:
     """Run (or resume) the study; write OUT/results.{json,md} and OUT/efficiency.png after every scored run,
-    so a study stopped part-way has its table so far."""
+    so a study stopped part-way has its table so far. ``adopt``: an earlier study's results.json whose
+    scored runs count as done (``Study.adopt``)."""
     from rich.console import Console
 
     console = console or Console()
     command = command_of(cfg)
     study = Study(out, cfg, console)
+    if adopt:
+        tags = study.adopt(adopt)
+        console.print(f"adopted {len(tags)} scored runs from {adopt}: {', '.join(tags) or 'none new'}")
     t0 = time.time()
     results = None
     for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):

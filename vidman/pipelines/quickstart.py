@@ -39,10 +39,14 @@ class Phases:
             return self.done[name].get("result")
         console.rule(f"[bold]{name}")
         t0 = time.time()
-        result = fn()
-        self.done[name] = {"seconds": time.time() - t0, "result": result}
-        atomic_write_text(self.path, json.dumps(self.done, indent=2, default=str))
+        result = self.record(name, fn(), time.time() - t0)
         console.print(f"[green]✓ {name}[/green] in {self.done[name]['seconds']:.0f} s")
+        return result
+
+    def record(self, name: str, result, seconds: float = 0.0):
+        """Mark ``name`` done with ``result`` (written at once)."""
+        self.done[name] = {"seconds": seconds, "result": result}
+        atomic_write_text(self.path, json.dumps(self.done, indent=2, default=str))
         return result
 
 
