@@ -41,6 +41,8 @@ def test_collection_reads_back_the_rendered_episodes(dataset):
     for e in eps:
         ref = expert_episode(TASK, (e["config_seed"], e["config_index"]), ("corner",), SIZE, STEPS)
         assert ref["success"] and ref["length"] == e["length"]
+        assert e["frames_sha256"] == ref["frames_sha256"] == {  # the raw frames' digest, re-rendered alike
+            "corner": collect.frames_digest(ref["data"]["observation.images.corner"])}
         sel = cols["episode_index"] == e["episode_index"]
         np.testing.assert_array_equal(cols["frame_index"][sel], np.arange(e["length"]))
         np.testing.assert_array_equal(cols["action"][sel], ref["data"]["action"])  # exact, clipped
@@ -184,10 +186,13 @@ def test_a_video_only_collection_keeps_the_frames_and_no_actions(dataset, tmp_pa
     with pytest.raises(DatasetError, match="'action'"):
         read_columns(meta, ["action"])
     full = json.loads((dataset[0] / COLLECTION_FILE).read_text())
-    assert record["episodes"][0] == full["episodes"][0]  # the same configuration and length as with actions
-    # ... and the same frames, bit for bit (the encoder is deterministic)
-    np.testing.assert_array_equal(decode_video(meta, "observation.images.corner"),
-                                  decode_video(LeRobotMeta.load(dataset[0]), "observation.images.corner", episodes=[0]))
+    # the same configuration and length as with actions, and the same raw frames (their digests) ...
+    assert record["episodes"][0] == full["episodes"][0], "the renderer (or the expert) gave other frames"
+    # ... and the same decoded frames, bit for bit (the encoder is deterministic)
+    a = decode_video(meta, "observation.images.corner")
+    b = decode_video(LeRobotMeta.load(dataset[0]), "observation.images.corner", episodes=[0])
+    assert np.array_equal(a, b), ("the same raw frames encoded to other videos; frames that differ: "
+                                  f"{[i for i in range(len(a)) if not np.array_equal(a[i], b[i])]}")
 
     class Text:  # the latent cache takes any text encoder and tokenizer with these methods
         def encode(self, texts):

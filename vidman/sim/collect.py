@@ -16,11 +16,14 @@ Such a dataset is for stage 1 (``vidman pretrain``), which reads no actions.
 
 Bookkeeping lives in ``meta/vidman_collection.json``; it is rewritten (atomically) before every
 episode is appended, with ``"complete": false`` until the end, so an interrupted run is
-recognisable and re-running the same command resumes after the last complete episode.
+recognisable and re-running the same command resumes after the last complete episode. Each episode's
+entry there holds ``frames_sha256``, the SHA-256 of each camera's raw frames before encoding: two
+collections with equal digests rendered the same pixels, so a difference in their videos is the encoder's.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing as mp
 import time
@@ -64,7 +67,13 @@ def expert_episode(task: str, config: tuple[int, int], cameras: tuple[str, ...],
         data["action"] = np.stack(actions).astype(np.float32)
     # frames rendered: every stored observation plus the final one, per camera
     return {"success": bool(success), "length": len(actions), "frames": (len(actions) + 1) * len(cameras),
-            "data": data}
+            "data": data, "frames_sha256": {c: frames_digest(data[f"observation.images.{c}"]) for c in cameras}}
+
+
+def frames_digest(frames: np.ndarray) -> str:
+    """SHA-256 of a camera's raw frames as rendered (before encoding): the collection record keeps one per
+    episode and camera, so two collections can be compared below the video encoder."""
+    return hashlib.sha256(np.ascontiguousarray(frames).tobytes()).hexdigest()
 
 
 # ------------------------------------------------------------------------- bookkeeping
@@ -241,7 +250,8 @@ class _Collection:
             _write_json(self.meta_path, self.meta)
             return False
         self.episodes.append(dict(episode_index=len(self.episodes), task=task, config_seed=cfg_seed,
-                                  config_index=cfg_idx, success=True, length=res["length"]))
+                                  config_index=cfg_idx, success=True, length=res["length"],
+                                  frames_sha256=res["frames_sha256"]))
         _write_json(self.meta_path, self.meta)  # before the episode: resume cuts back to num_episodes
         index = self.writer.add_episode(res["data"], task=INSTRUCTIONS[task])
         if index != self.episodes[-1]["episode_index"]:
