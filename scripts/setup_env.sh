@@ -2,7 +2,7 @@
 # Build (once; safe to re-run) one of the environments that test vidman's declared version ranges
 # beside the default .venv (Python 3.11, scripts/setup.sh). Each is a plain pip install of vidman and
 # the LeRobot plugin (no --no-deps), checked with `pip check`:
-#   lerobot        .venv-lerobot        Python 3.12, lerobot[dataset,diffusion,metaworld,remote]==0.7.1 (torch 2.14, diffusers 0.39, PyAV 15.1, metaworld 3.0.0)
+#   lerobot        .venv-lerobot        Python 3.12, lerobot[dataset,diffusion,metaworld,remote]==0.7.1 (torch 2.14 or 2.15, diffusers 0.39, PyAV 15.1, metaworld 3.0.0)
 #   lerobot-0.6.1  .venv-lerobot-0.6.1  Python 3.12, lerobot[dataset,diffusion,metaworld]==0.6.1 with vidman's lower bounds:
 #                                       torch 2.7.1, diffusers 0.38.0, transformers 5.22.0, accelerate 1.14.0, PyAV 15.0.0
 #   py3.13         .venv-py3.13         Python 3.13, torch 2.15.0 and the newest release of everything else
