@@ -118,6 +118,12 @@ def test_every_subcommand_is_listed_and_dispatches():
         assert callable(p.get_default("func")), path
 
 
+def test_the_cli_guide_lists_every_subcommand():
+    guide = (Path(__file__).resolve().parents[1] / "docs" / "guide" / "cli.md").read_text()
+    missing = [" ".join(p) for p in SUBCOMMANDS if f"| `vidman {' '.join(p)}" not in guide]
+    assert not missing, f"docs/guide/cli.md has no row for: {missing}"
+
+
 @pytest.mark.parametrize("path", SUBCOMMANDS, ids=" ".join)
 def test_help_of_every_subcommand_explains_every_option_and_shows_defaults(path, capsys):
     with pytest.raises(SystemExit) as e:
