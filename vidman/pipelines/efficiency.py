@@ -150,8 +150,7 @@ class Study:
         rec = read_json(path)
         if "config" not in rec or "runs" not in rec:
             raise InvalidInput(f"{path} is not a data-efficiency results.json (it has no 'config' and 'runs')")
-        mine, theirs = dataclasses.asdict(self.cfg), json.loads(json.dumps(rec["config"]))
-        mine = json.loads(json.dumps(mine))
+        mine, theirs = json.loads(json.dumps(dataclasses.asdict(self.cfg))), rec["config"]  # tuples -> lists, as read back
         changed = [k for k in ADOPT_MUST_MATCH if theirs.get(k) != mine[k]]
         if changed:
             raise InvalidInput(f"{path} holds runs of other settings: "
