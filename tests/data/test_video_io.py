@@ -30,3 +30,37 @@ def test_h264_output_is_the_same_on_one_cpu_as_on_all(tmp_path):
         os.sched_setaffinity(0, cpus)
     assert (tmp_path / "all.mp4").read_bytes() == (tmp_path / "one.mp4").read_bytes()
     np.testing.assert_array_equal(decode_all(tmp_path / "all.mp4"), decode_all(tmp_path / "one.mp4"))
+
+
+def test_x264_keeps_off_its_avx512_kernels_where_it_would_take_them(tmp_path):
+    """x264's AVX-512 kernels made the same frames encode to other bytes now and then; on a CPU that has
+    the five extensions x264 asks for, vidman names its AVX2 set, and elsewhere leaves x264 its own choice."""
+    from vidman.data.video import X264_OPTIONS, cpu_flags, x264_params
+
+    full = {"avx2", "avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}
+    assert x264_params(frozenset(full)) == f"{X264_OPTIONS}:asm=AVX2"
+    assert x264_params(frozenset(full - {"avx512vl"})) == X264_OPTIONS  # x264 would not take AVX-512 there
+    assert x264_params(frozenset()) == X264_OPTIONS  # no /proc/cpuinfo (macOS, Windows), or an ARM CPU
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f\n\nprocessor\t: 1\nflags\t\t: fpu\n")
+    assert cpu_flags(info) == {"fpu", "sse2", "avx2", "avx512f"}  # the first CPU's
+    assert cpu_flags(tmp_path / "absent") == frozenset()
+
+
+def test_x264_is_told_which_kernels_to_use(tmp_path):
+    """The option reaches x264: its log names the kernels it took, without AVX-512 where vidman turned it off."""
+    import av.logging
+
+    from vidman.data import video
+
+    level = av.logging.get_level()
+    av.logging.set_level(av.logging.INFO)  # x264 names its kernels at info level
+    try:
+        with av.logging.Capture() as logs:
+            video.encode_frames(tmp_path / "a.mp4", _moving_texture(3, 32), fps=20)
+    finally:
+        av.logging.set_level(level)
+    caps = [m for _, name, m in logs if name == "libx264" and m.startswith("using cpu capabilities")]
+    assert len(caps) == 1, logs
+    if "asm=" in video.X264_PARAMS:
+        assert "AVX2" in caps[0] and "AVX512" not in caps[0], caps[0]

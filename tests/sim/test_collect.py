@@ -170,6 +170,14 @@ def test_two_collections_with_the_same_seed_are_bit_identical(tmp_path):
         np.testing.assert_array_equal(decode_video(ma, key), decode_video(mb, key))
 
 
+def _packets(path) -> list[bytes]:
+    """A video's H.264 packets in decode order, as bytes (the encoder's output, below the container)."""
+    import av
+
+    with av.open(str(path)) as c:
+        return [bytes(p) for p in c.demux(c.streams.video[0]) if p.size]
+
+
 def test_a_video_only_collection_keeps_the_frames_and_no_actions(dataset, tmp_path):
     """`collect metaworld --video-only`: a real expert episode, its frames alone; stage 1's reader takes it."""
     import torch
@@ -188,11 +196,16 @@ def test_a_video_only_collection_keeps_the_frames_and_no_actions(dataset, tmp_pa
     full = json.loads((dataset[0] / COLLECTION_FILE).read_text())
     # the same configuration and length as with actions, and the same raw frames (their digests) ...
     assert record["episodes"][0] == full["episodes"][0], "the renderer (or the expert) gave other frames"
-    # ... and the same decoded frames, bit for bit (the encoder is deterministic)
-    a = decode_video(meta, "observation.images.corner")
-    b = decode_video(LeRobotMeta.load(dataset[0]), "observation.images.corner", episodes=[0])
-    assert np.array_equal(a, b), ("the same raw frames encoded to other videos; frames that differ: "
-                                  f"{[i for i in range(len(a)) if not np.array_equal(a[i], b[i])]}")
+    # ... the same H.264 packets (the encoder is deterministic) ...
+    key, n = "observation.images.corner", record["episodes"][0]["length"]
+    full_meta = LeRobotMeta.load(dataset[0])
+    pa, pb = _packets(meta.video_file(0, key))[:n], _packets(full_meta.video_file(0, key))[:n]
+    assert pa == pb, ("the same raw frames encoded to other H.264 packets (the encoder's difference); packets that "
+                      f"differ: {[i for i in range(n) if pa[i] != pb[i]]}")
+    # ... and the same decoded frames, bit for bit
+    a, b = decode_video(meta, key), decode_video(full_meta, key, episodes=[0])
+    assert np.array_equal(a, b), ("the same packets decoded to other frames (the decoder's difference); frames that "
+                                  f"differ: {[i for i in range(len(a)) if not np.array_equal(a[i], b[i])]}")
 
     class Text:  # the latent cache takes any text encoder and tokenizer with these methods
         def encode(self, texts):

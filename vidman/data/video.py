@@ -13,6 +13,10 @@ process may run on (its affinity mask), and its bitstream depends on that count,
 encoded under ``taskset -c 0`` (or a 1-CPU container or cpuset) and on 2 CPUs decoded differently in
 every frame (up to 55 of 255 levels). With a fixed count the files are byte-identical on any machine
 and under any load (docs/guide/reliability.md, "Collections are reproducible").
+On a CPU with AVX-512, x264 is also told to keep to its AVX2 kernels (``x264_params``): its AVX-512 ones
+made the same frames encode to other bytes now and then, by what the process's heap held before (one
+encode in 60 to 600, each time one macroblock in a run of frames up to the next keyframe; never with
+``asm=AVX2``, whose bytes equal SSE4.2's; ``benchmarks/encode_repro.py``). Elsewhere x264 picks its own.
 """
 
 from __future__ import annotations
@@ -35,6 +39,35 @@ RGB_KWARGS = {"threads": 1} if int(av.__version__.split(".")[0]) >= 16 else {}
 # Encoder names for the codecs the writer accepts (lerobot's VALID_VIDEO_CODECS minus hevc).
 ENCODERS = {"h264": "libx264", "libx264": "libx264", "av1": "libsvtav1", "libsvtav1": "libsvtav1"}
 ENCODE_THREADS = 1  # libx264 threads: a fixed count makes its output independent of the machine (see above)
+X264_OPTIONS = "scenecut=0"  # keyframes every `gop` frames exactly, so episode reads seek to a fixed grid
+# x264's own name for its kernels up to AVX2 (with AVX, FMA3, BMI1/2 and LZCNT, which every AVX-512 CPU has)
+X264_ASM_WITHOUT_AVX512 = "AVX2"
+
+
+def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> frozenset[str]:
+    """The CPU's feature flags as Linux lists them (``avx2``, ``avx512bw``, ...); none where that file is absent."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            return frozenset(value.split())
+    return frozenset()
+
+
+def x264_params(flags: frozenset[str] | None = None) -> str:
+    """libx264's ``x264-params`` for every encode: AVX-512 kernels off where x264 would use them (see above).
+
+    x264 takes AVX-512 only with F, CD, BW, DQ and VL; on such a CPU ``asm=AVX2`` keeps every other kernel."""
+    flags = cpu_flags() if flags is None else flags
+    if {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"} <= flags:
+        return f"{X264_OPTIONS}:asm={X264_ASM_WITHOUT_AVX512}"
+    return X264_OPTIONS
+
+
+X264_PARAMS = x264_params()
 
 
 class VideoError(ValueError):
@@ -55,7 +88,7 @@ def encode_frames(path: str | Path, frames: np.ndarray, fps: int, codec: str = "
     enc = ENCODERS[codec]
     opts = {"g": str(gop)}
     if enc == "libx264":
-        opts |= {"preset": "veryfast", "crf": str(18 if crf is None else crf), "x264-params": "scenecut=0"}
+        opts |= {"preset": "veryfast", "crf": str(18 if crf is None else crf), "x264-params": X264_PARAMS}
     else:
         opts |= {"preset": "12", "crf": str(30 if crf is None else crf)}
     with av.open(str(path), "w", format="mp4") as container:
