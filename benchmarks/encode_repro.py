@@ -23,6 +23,7 @@ import argparse
 import hashlib
 import json
 import platform
+import shlex
 import sys
 import tempfile
 from collections import Counter
@@ -117,9 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     sse = results["asm=SSE4.2"]["common"] if "asm=SSE4.2" in results else None
     print(f"{'setting':<15} {'x264-params':<32} {'differ':>10}  {'= SSE4.2':>8}  frames that differed (first 5 encodes)")
     for name, r in results.items():
-        print(f"{name:<15} {r['params']:<32} {len(r['differ']):>4} of {r['encodes']:<4} {str(r['common'] == sse):>8}  "
+        print(f"{name:<15} {r['params']:<32} {len(r['differ']):>4} of {r['encodes']:<4} {'-' if sse is None else str(r['common'] == sse):>8}  "
               f"{[d['frames'] for d in r['differ'][:5]]}")
-    print("reproduce: python benchmarks/encode_repro.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    print("reproduce: python benchmarks/encode_repro.py " + shlex.join(argv if argv is not None else sys.argv[1:]))
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "shape": list(frames.shape), "results": results}, indent=1))
     return 1 if results.get("vidman", {}).get("differ") else 0
