@@ -49,11 +49,11 @@ def dirty_heap(rng: np.random.Generator, tmp: Path) -> None:
     """Allocate, fill and free what a collection allocates between episodes."""
     import av
 
-    from vidman.data.video import encode_frames
+    from vidman.data.video import RGB_KWARGS, encode_frames  # RGB_KWARGS: threads=1 where PyAV has it (>= 16)
 
     junk = [rng.integers(0, 256, (int(rng.integers(1, 200)), 1024), dtype=np.uint8) for _ in range(20)]
     frames = [av.VideoFrame.from_ndarray(rng.integers(0, 256, (s, s, 3), dtype=np.uint8), format="rgb24")
-              .reformat(format="yuv420p", threads=1) for s in (32, 48, 64)]
+              .reformat(format="yuv420p", **RGB_KWARGS) for s in (32, 48, 64)]
     encode_frames(tmp / "junk.mp4", rng.integers(0, 256, (5, 32, 32, 3), dtype=np.uint8), fps=10)
     del junk, frames
 
