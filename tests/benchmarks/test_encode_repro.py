@@ -4,7 +4,7 @@ import numpy as np
 from tests.helpers.benchmarks import load_benchmark
 
 
-def test_each_setting_is_encoded_and_compared_with_sse42(tmp_path, capsys, monkeypatch):
+def test_each_setting_is_encoded_and_compared_with_sse42(tmp_path, capsys):
     mod = load_benchmark("encode_repro")
     frames = np.random.default_rng(0).integers(0, 256, (12, 32, 32, 3), dtype=np.uint8)
     from vidman.data.video import encode_frames

@@ -15,7 +15,7 @@ every frame (up to 55 of 255 levels). With a fixed count the files are byte-iden
 and under any load (docs/guide/reliability.md, "Collections are reproducible").
 On a CPU with AVX-512, x264 is also told to keep to its AVX2 kernels (``x264_params``): its AVX-512 ones
 made the same frames encode to other bytes now and then, by what the process's heap held before (one
-encode in 60 to 600, each time one macroblock in a run of frames up to the next keyframe; never with
+encode in 60 to 600, each time in a run of frames up to the next keyframe; never with
 ``asm=AVX2``, whose bytes equal SSE4.2's; ``benchmarks/encode_repro.py``). Elsewhere x264 picks its own.
 """
 
@@ -47,13 +47,13 @@ X264_ASM_WITHOUT_AVX512 = "AVX2"
 def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> frozenset[str]:
     """The CPU's feature flags as Linux lists them (``avx2``, ``avx512bw``, ...); none where that file is absent."""
     try:
-        text = Path(cpuinfo).read_text()
+        with open(cpuinfo) as f:  # the first CPU's line is enough: every CPU lists the same
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "flags":
+                    return frozenset(value.split())
     except OSError:
-        return frozenset()
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "flags":
-            return frozenset(value.split())
+        pass
     return frozenset()
 
 
