@@ -12,9 +12,11 @@ episodes). Settings:
   vidman          ``vidman.data.video.X264_PARAMS``, what the library encodes with on this CPU
   asm=SSE4.2      kernels below AVX, for reference (x264's float kernels differ by SIMD level by design, so
                   another level may give other bytes, but always the same ones)
+  svt-av1         ``codec="av1"`` (libsvtav1, the writer's other codec and lerobot's default), with its own
+                  choice of kernels and threads; not in the default settings
 Prints, per setting, how many encodes differ from the setting's most common bytes and in which frames
-(decoded), and whether that common output equals SSE4.2's. Exit status 1 if vidman's setting ever gave
-other bytes for the same frames.
+(decoded), and whether that common output equals SSE4.2's (H.264 settings). Exit status 1 if one of
+vidman's own settings (vidman, svt-av1) ever gave other bytes for the same frames.
 """
 
 from __future__ import annotations
@@ -58,22 +60,18 @@ def dirty_heap(rng: np.random.Generator, tmp: Path) -> None:
     del junk, frames
 
 
-def run_setting(frames: np.ndarray, params: str, encodes: int, tmp: Path, seed: int) -> dict:
+def run_setting(frames: np.ndarray, codec: str, params: str | None, encodes: int, tmp: Path, seed: int) -> dict:
     from vidman.data import video
 
-    saved, video.X264_PARAMS = video.X264_PARAMS, params
-    try:
-        rng, hashes, paths = np.random.default_rng(seed), [], {}
-        for i in range(encodes):
-            dirty_heap(rng, tmp)
-            path = tmp / f"enc{i % 2}.mp4"
-            video.encode_frames(path, frames, fps=10)
-            data = path.read_bytes()
-            h = hashlib.sha256(data).hexdigest()
-            hashes.append(h)
-            paths.setdefault(h, tmp / f"{h[:16]}.mp4").write_bytes(data)
-    finally:
-        video.X264_PARAMS = saved
+    rng, hashes, paths = np.random.default_rng(seed), [], {}
+    for i in range(encodes):
+        dirty_heap(rng, tmp)
+        path = tmp / f"enc{i % 2}.mp4"
+        video.encode_frames(path, frames, fps=10, codec=codec, x264_params=params)
+        data = path.read_bytes()
+        h = hashlib.sha256(data).hexdigest()
+        hashes.append(h)
+        paths.setdefault(h, tmp / f"{h[:16]}.mp4").write_bytes(data)
     common, _ = Counter(hashes).most_common(1)[0]
     ref = video.decode_all(paths[common])
     differ = []
@@ -81,7 +79,7 @@ def run_setting(frames: np.ndarray, params: str, encodes: int, tmp: Path, seed: 
         if h != common:
             got = video.decode_all(paths[h])
             differ.append({"encode": i, "frames": [t for t in range(len(ref)) if not np.array_equal(ref[t], got[t])]})
-    return {"params": params, "encodes": encodes, "distinct": len(set(hashes)), "common": common, "differ": differ}
+    return {"codec": codec, "params": params, "encodes": encodes, "distinct": len(set(hashes)), "common": common, "differ": differ}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from vidman.data.video import X264_OPTIONS, X264_PARAMS, cpu_flags
 
-    settings = {"x264's choice": X264_OPTIONS, "vidman": X264_PARAMS, "asm=SSE4.2": f"{X264_OPTIONS}:asm=SSE4.2"}
+    settings = {"x264's choice": ("h264", X264_OPTIONS), "vidman": ("h264", X264_PARAMS),
+                "asm=SSE4.2": ("h264", f"{X264_OPTIONS}:asm=SSE4.2"), "svt-av1": ("av1", None)}
     if unknown := [k for k in args.settings.split(",") if k not in settings]:
         p.error(f"--settings: unknown {unknown}; expected some of {sorted(settings)}")
     settings = {k: settings[k] for k in args.settings.split(",")}
@@ -111,19 +110,19 @@ def main(argv: list[str] | None = None) -> int:
           f"AVX-512 flags: {sorted(f for f in flags if f.startswith('avx512')) or 'none'}")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, params in settings.items():
+        for name, (codec, params) in settings.items():
             d = Path(tmp) / name.replace(" ", "_").replace("'", "").replace("=", "_")
             d.mkdir()
-            results[name] = run_setting(frames, params, args.encodes, d, args.seed)
+            results[name] = run_setting(frames, codec, params, args.encodes, d, args.seed)
     sse = results["asm=SSE4.2"]["common"] if "asm=SSE4.2" in results else None
-    print(f"{'setting':<15} {'x264-params':<32} {'differ':>10}  {'= SSE4.2':>8}  frames that differed (first 5 encodes)")
+    print(f"{'setting':<15} {'x264-params (or codec)':<32} {'differ':>10}  {'= SSE4.2':>8}  frames that differed (first 5 encodes)")
     for name, r in results.items():
-        print(f"{name:<15} {r['params']:<32} {len(r['differ']):>4} of {r['encodes']:<4} {'-' if sse is None else str(r['common'] == sse):>8}  "
+        print(f"{name:<15} {r['params'] or r['codec']:<32} {len(r['differ']):>4} of {r['encodes']:<4} {'-' if sse is None or r['codec'] != 'h264' else str(r['common'] == sse):>8}  "
               f"{[d['frames'] for d in r['differ'][:5]]}")
     print("reproduce: python benchmarks/encode_repro.py " + shlex.join(argv if argv is not None else sys.argv[1:]))
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "shape": list(frames.shape), "results": results}, indent=1))
-    return 1 if results.get("vidman", {}).get("differ") else 0
+    return 1 if any(results.get(k, {}).get("differ") for k in ("vidman", "svt-av1")) else 0
 
 
 if __name__ == "__main__":

@@ -19,6 +19,15 @@ def test_each_setting_is_encoded_and_compared_with_sse42(tmp_path, capsys):
     assert all(r["encodes"] == 3 and r["distinct"] >= 1 for r in res["results"].values())
 
 
+def test_svt_av1_is_a_setting_of_its_own(tmp_path, capsys):
+    mod = load_benchmark("encode_repro")
+    from vidman.data.video import encode_frames
+    encode_frames(tmp_path / "in.mp4", np.random.default_rng(1).integers(0, 256, (6, 32, 32, 3), dtype=np.uint8), fps=10)
+    assert mod.main(["--video", str(tmp_path / "in.mp4"), "--encodes", "2", "--settings", "svt-av1"]) == 0
+    row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("svt-av1")]
+    assert len(row) == 1 and " av1 " in row[0] and "of 2" in row[0], row
+
+
 def test_an_unknown_setting_is_named():
     import pytest
     with pytest.raises(SystemExit):

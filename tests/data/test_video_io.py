@@ -47,20 +47,31 @@ def test_x264_keeps_off_its_avx512_kernels_where_it_would_take_them(tmp_path):
     assert cpu_flags(tmp_path / "absent") == frozenset()
 
 
-def test_x264_is_told_which_kernels_to_use(tmp_path):
-    """The option reaches x264: its log names the kernels it took, without AVX-512 where vidman turned it off."""
+def _x264_capabilities(path, **kwargs) -> str:
+    """The kernels x264 says it took for one encode (its log, at info level)."""
     import av.logging
 
     from vidman.data import video
 
     level = av.logging.get_level()
-    av.logging.set_level(av.logging.INFO)  # x264 names its kernels at info level
+    av.logging.set_level(av.logging.INFO)
     try:
         with av.logging.Capture() as logs:
-            video.encode_frames(tmp_path / "a.mp4", _moving_texture(3, 32), fps=20)
+            video.encode_frames(path, _moving_texture(3, 32), fps=20, **kwargs)
     finally:
         av.logging.set_level(level)
     caps = [m for _, name, m in logs if name == "libx264" and m.startswith("using cpu capabilities")]
     assert len(caps) == 1, logs
+    return caps[0]
+
+
+def test_x264_is_told_which_kernels_to_use(tmp_path):
+    """The option reaches x264: its log names the kernels it took, without AVX-512 where vidman turned it off."""
+    from vidman.data import video
+
+    caps = _x264_capabilities(tmp_path / "a.mp4")
     if "asm=" in video.X264_PARAMS:
-        assert "AVX2" in caps[0] and "AVX512" not in caps[0], caps[0]
+        assert "AVX2" in caps and "AVX512" not in caps, caps
+    # an encode's own x264_params replace the module's (what benchmarks/encode_repro.py compares)
+    caps = _x264_capabilities(tmp_path / "b.mp4", x264_params=f"{video.X264_OPTIONS}:asm=SSE4.2")
+    assert "SSE4.2" in caps and "AVX" not in caps, caps

@@ -75,8 +75,10 @@ class VideoError(ValueError):
 
 
 def encode_frames(path: str | Path, frames: np.ndarray, fps: int, codec: str = "h264", gop: int = 10,
-                  crf: int | None = None) -> None:
-    """Encode uint8 frames (T, H, W, 3) into an mp4 at ``fps``; pix_fmt yuv420p, keyframe every ``gop``."""
+                  crf: int | None = None, x264_params: str | None = None) -> None:
+    """Encode uint8 frames (T, H, W, 3) into an mp4 at ``fps``; pix_fmt yuv420p, keyframe every ``gop``.
+
+    ``x264_params`` (libx264 only) replaces ``X264_PARAMS``, this CPU's setting, for this encode."""
     if codec not in ENCODERS:
         raise ValueError(f"unknown video codec {codec!r}; expected one of {sorted(ENCODERS)}")
     frames = np.asarray(frames)
@@ -88,7 +90,7 @@ def encode_frames(path: str | Path, frames: np.ndarray, fps: int, codec: str = "
     enc = ENCODERS[codec]
     opts = {"g": str(gop)}
     if enc == "libx264":
-        opts |= {"preset": "veryfast", "crf": str(18 if crf is None else crf), "x264-params": X264_PARAMS}
+        opts |= {"preset": "veryfast", "crf": str(18 if crf is None else crf), "x264-params": X264_PARAMS if x264_params is None else x264_params}
     else:
         opts |= {"preset": "12", "crf": str(30 if crf is None else crf)}
     with av.open(str(path), "w", format="mp4") as container:
