@@ -72,6 +72,8 @@ def test_x264_is_told_which_kernels_to_use(tmp_path):
     caps = _x264_capabilities(tmp_path / "a.mp4")
     if "asm=" in video.X264_PARAMS:
         assert "AVX2" in caps and "AVX512" not in caps, caps
-    # an encode's own x264_params replace the module's (what benchmarks/encode_repro.py compares)
-    caps = _x264_capabilities(tmp_path / "b.mp4", x264_params=f"{video.X264_OPTIONS}:asm=SSE4.2")
-    assert "SSE4.2" in caps and "AVX" not in caps, caps
+    # an encode's own x264_params replace the module's (what benchmarks/encode_repro.py compares); x264 names
+    # SSE4.2 only on an x86 CPU that has it (elsewhere, an ARM one, it is no kernel level of x264's)
+    if "sse4_2" in video.cpu_flags():
+        caps = _x264_capabilities(tmp_path / "b.mp4", x264_params=f"{video.X264_OPTIONS}:asm=SSE4.2")
+        assert "SSE4.2" in caps and "AVX" not in caps, caps
