@@ -27,7 +27,14 @@ a vidman step is its trainer's (the batch gathered from the latent or frame cach
 clipping, AdamW, EMA). Set-up (datasets, latent caches, text encoder) is not counted.
 
     python benchmarks/policy_costs.py DATA [--vae VAE] [--rounds 3] [--steps 5] [--chunks 5] [--threads 1] \\
-        [--steps-for diffusion=2] [--json OUT.json]
+        [--steps-for diffusion=2] [--preload LIB] [--json OUT.json]
+
+``--preload LIB`` times every policy twice a round, under the system allocator (glibc's malloc) and then
+with LIB preloaded (``LD_PRELOAD``; for jemalloc with ``MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1``,
+memory kept for reuse, unless MALLOC_CONF is set): rows NAME and NAME+LIB, and each LIB row's
+``x_system``, its step and chunk against the same policy's under the system allocator. glibc hands
+allocations above 32 MiB back to the kernel when they are freed, so a network whose activations are that
+large takes fresh zero-filled pages on every step; the LeRobot rows record their page faults a step.
 
 DATA is a LeRobot dataset written by vidman's collector (the quickstart's Q/data/target). The LeRobot
 rows need lerobot (the environment of ``bash scripts/setup_env.sh lerobot``); ``--policies vidman,bc``
@@ -40,6 +47,7 @@ import argparse
 import dataclasses
 import json
 import os
+import resource
 import shlex
 import statistics
 import subprocess
@@ -58,6 +66,7 @@ LEROBOT_BATCH = 8  # run.sh's --batch_size
 DDPM_STEPS = (100, 10)  # diffusion's chunk: its default denoising steps, and the evaluation's (DIFFUSION_INFER_STEPS)
 LABELS = {"act": "LeRobot `act`", "diffusion": "LeRobot `diffusion`", "vidman": "VidMan tiny stage 2",
           "bc": "vidman image BC"}
+JEMALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"  # --preload jemalloc: never hand freed pages back to the kernel
 
 
 # -- the data --------------------------------------------------------------------------------------
@@ -233,9 +242,10 @@ def lerobot_worker(job: Job, tmp: Path) -> dict:
     policy, optimizer, loader, scheduler = accelerator.prepare(policy, optimizer, loader, scheduler)
     meters = {k: AverageMeter(k, ":.3f") for k in ("loss", "grad_norm", "lr", "update_s")}
     tracker = MetricsTracker(cfg.batch_size, dataset.num_frames, dataset.num_episodes, meters)
-    it, step_s, data_s = cycle(loader), [], []
+    it, step_s, data_s, faults = cycle(loader), [], [], []
     policy.train()
     for i in range(job.warmup + job.steps):  # lerobot-train's loop body: next batch, preprocess, update
+        f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         t0 = time.perf_counter()
         batch = next(it)
         t1 = time.perf_counter()
@@ -245,6 +255,7 @@ def lerobot_worker(job: Job, tmp: Path) -> dict:
         if i >= job.warmup:
             step_s.append(time.perf_counter() - t0)
             data_s.append(t1 - t0)
+            faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
     policy = accelerator.unwrap_model(policy).eval()
     adapter = LeRobotPolicyForVidman.__new__(LeRobotPolicyForVidman)  # its from_pretrained without a save
     adapter.policy, adapter.pre, adapter.post = policy, pre, post
@@ -263,7 +274,7 @@ def lerobot_worker(job: Job, tmp: Path) -> dict:
             chunks[f"ddpm{n}"] = chunk_seconds(produce, obs, calls) if calls else []
     else:
         chunks["default"] = chunk_seconds(produce, obs, job.chunks)
-    return {"step_s": step_s, "data_s": data_s, "chunk_s": chunks, "batch_size": cfg.batch_size,
+    return {"step_s": step_s, "data_s": data_s, "faults": faults, "chunk_s": chunks, "batch_size": cfg.batch_size,
             "video_backend": str(getattr(dataset, "video_backend", None)),
             "params": sum(p.numel() for p in policy.parameters()),
             "chunk_actions": int(getattr(cfg.policy, "n_action_steps", 0) or 0),
@@ -292,11 +303,31 @@ def run_job(job: Job, in_process: bool, env: dict) -> dict:
     return json.loads(Path(job.out).read_text())
 
 
+def preload_env(env: dict, lib: str) -> dict:
+    """``env`` with ``lib`` preloaded into the worker (LD_PRELOAD, ahead of any preload already there); for
+    jemalloc, MALLOC_CONF keeps freed memory for reuse unless it is set already."""
+    out = {**env, "LD_PRELOAD": " ".join(x for x in (lib, env.get("LD_PRELOAD", "")) if x)}
+    if "jemalloc" in Path(lib).name:
+        out.setdefault("MALLOC_CONF", JEMALLOC_CONF)
+    return out
+
+
+def row_name(policy: str, lib: str | None) -> str:
+    """A row's key: the policy, and ``+LIB`` (the library's file name) when LIB was preloaded."""
+    return f"{policy}+{Path(lib).name}" if lib else policy
+
+
+def row_label(name: str) -> str:
+    policy, _, lib = name.partition("+")
+    return LABELS[policy] + (f", {lib}" if lib else "")
+
+
 def summarise(rounds: list[dict[str, dict]]) -> dict:
-    """Per policy: every round's figures pooled, their medians, seconds per sample, and the ratios to
-    VidMan's step and chunk (when VidMan was timed)."""
+    """Per row (a policy, or a policy with a preloaded allocator): every round's figures pooled, their
+    medians, seconds per sample, the ratios to VidMan's step and chunk under the system allocator (when
+    VidMan was timed), and a preloaded row's ratios to its own policy under the system allocator."""
     rows = {}
-    for name in POLICIES:
+    for name in dict.fromkeys(k for r in rounds for k in r):
         got = [r[name] for r in rounds if name in r]
         if not got:
             continue
@@ -306,14 +337,20 @@ def summarise(rounds: list[dict[str, dict]]) -> dict:
         rows[name] = {"batch_size": got[0]["batch_size"], "params": got[0]["params"], "step_s": med,
                       "sample_s": med / got[0]["batch_size"], "steps": steps,
                       "chunk_s": {k: statistics.median(v) for k, v in chunks.items() if v}, "chunks": chunks}
-        if "data_s" in got[0]:
-            rows[name]["data_s"] = statistics.median([s for g in got for s in g["data_s"]])
+        for key in ("data_s", "faults"):
+            if key in got[0]:
+                rows[name][key] = statistics.median([s for g in got for s in g[key]])
     if "vidman" in rows:
         v = rows["vidman"]
         for r in rows.values():
             r["step_x_vidman"] = r["step_s"] / v["step_s"]
             r["sample_x_vidman"] = r["sample_s"] / v["sample_s"]
             r["chunk_x_vidman"] = {k: c / v["chunk_s"]["default"] for k, c in r["chunk_s"].items()}
+    for name, r in rows.items():
+        base = rows.get(name.partition("+")[0])
+        if "+" in name and base:
+            r["x_system"] = {"step": r["step_s"] / base["step_s"],
+                             "chunk": {k: c / base["chunk_s"][k] for k, c in r["chunk_s"].items() if k in base["chunk_s"]}}
     return rows
 
 
@@ -324,15 +361,18 @@ def _fmt_s(s: float) -> str:
 def markdown(rows: dict) -> str:
     """The table: parameters, a step at its batch, a sample, a chunk, and each against VidMan's."""
     x = lambda r, k: f" ({r[k]:.1f}x)" if k in r else ""  # noqa: E731
-    lines = ["| policy | parameters | a training step (batch) | a sample | an action chunk |", "|---|---|---|---|---|"]
+    faults = any("faults" in r for r in rows.values())
+    lines = ["| policy | parameters | a training step (batch) | a sample | an action chunk |" + (" page faults a step |" if faults else ""),
+             "|---|---|---|---|---|" + ("---|" if faults else "")]
     for name, r in rows.items():
         chunks = []
         for k, c in r["chunk_s"].items():
             label = {"default": "", "ddpm100": " at 100 DDPM steps", "ddpm10": " at 10 DDPM steps"}[k]
             ratio = f" ({r['chunk_x_vidman'][k]:.1f}x)" if "chunk_x_vidman" in r else ""
             chunks.append(f"{_fmt_s(c)}{label}{ratio}")
-        lines.append(f"| {LABELS[name]} | {r['params'] / 1e6:.1f}M | {_fmt_s(r['step_s'])} ({r['batch_size']}){x(r, 'step_x_vidman')} "
-                     f"| {_fmt_s(r['sample_s'])}{x(r, 'sample_x_vidman')} | {'; '.join(chunks)} |")
+        lines.append(f"| {row_label(name)} | {r['params'] / 1e6:.1f}M | {_fmt_s(r['step_s'])} ({r['batch_size']}){x(r, 'step_x_vidman')} "
+                     f"| {_fmt_s(r['sample_s'])}{x(r, 'sample_x_vidman')} | {'; '.join(chunks)} |"
+                     + (f" {r['faults']:,.0f} |" if "faults" in r else " |" if faults else ""))
     return "\n".join(lines)
 
 
@@ -381,6 +421,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--load", default=None, help="what else ran on the machine meanwhile (recorded as given)")
     ap.add_argument("--json", default=None, help="write the record (commit, command, machine, every timing) here")
     ap.add_argument("--in-process", action="store_true", help="run the workers in this process (tests; no isolation)")
+    ap.add_argument("--preload", default=None, metavar="LIB",
+                    help="also time every policy with LIB preloaded (an allocator such as libjemalloc.so.2), after it under the system allocator")
     a = ap.parse_args(argv)
     names = [p for p in a.policies.split(",") if p]
     bad = [p for p in names if p not in POLICIES]
@@ -388,6 +430,11 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--policies: unknown {bad}; choose from {', '.join(POLICIES)}")
     if min(a.rounds, a.steps, a.chunks) < 1 or a.warmup < 0 or a.ddpm_chunks < 0:
         ap.error("--rounds, --steps and --chunks must be >= 1, --warmup and --ddpm-chunks >= 0")
+    if a.preload and a.in_process:
+        ap.error("--preload needs worker processes (LD_PRELOAD takes effect at a process's start); drop --in-process")
+    if a.preload and not Path(a.preload).is_file():
+        ap.error(f"--preload {a.preload}: no such file (the library's path, e.g. /usr/lib/x86_64-linux-gnu/libjemalloc.so.2 "
+                 "from Debian's libjemalloc2)")
     steps = {n: a.steps for n in names} | _steps_for(a.steps_for, ap)
     env = {**os.environ, "OMP_NUM_THREADS": str(a.threads), "MKL_NUM_THREADS": str(a.threads)}
     from vidman.runs import code_version
@@ -395,7 +442,9 @@ def main(argv: list[str] | None = None) -> dict:
     record = {"commit": code_version(), "command": "python benchmarks/policy_costs.py " + shlex.join(argv if argv is not None else sys.argv[1:]),
               "machine": machine(), "versions": _versions(), "threads": a.threads, "load": a.load,
               "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "policies": names, "warmup": a.warmup, "steps": steps,
-              "chunks": a.chunks, "ddpm_chunks": a.ddpm_chunks, "vae": "given" if a.vae else "untrained, the quickstart's architecture"}
+              "chunks": a.chunks, "ddpm_chunks": a.ddpm_chunks, "vae": "given" if a.vae else "untrained, the quickstart's architecture",
+              "allocators": ["system"] + ([a.preload] if a.preload else []),
+              **({"malloc_conf": preload_env(env, a.preload).get("MALLOC_CONF")} if a.preload else {})}
     t_start = time.time()
     rounds: list[dict[str, dict]] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -404,12 +453,13 @@ def main(argv: list[str] | None = None) -> dict:
         env.setdefault("VIDMAN_CACHE", str(tmp / "cache"))  # the untrained VAE's latents go with the run
         for i in range(a.rounds):
             rounds.append({})
-            for name in names:
-                job = Job(name, str(Path(a.data).resolve()), str(tmp / f"{name}-{i}.json"), steps[name], a.warmup,
+            for name, lib in ((n, lib) for n in names for lib in (None, a.preload)[:1 + bool(a.preload)]):
+                key = row_name(name, lib)
+                job = Job(name, str(Path(a.data).resolve()), str(tmp / f"{key}-{i}.json"), steps[name], a.warmup,
                           a.chunks, a.ddpm_chunks, a.batch_size, vae, a.threads)
                 t = time.time()
-                rounds[-1][name] = res = run_job(job, a.in_process, env)
-                print(f"round {i}: {name} {statistics.median(res['step_s']):.3f} s/step, chunk "
+                rounds[-1][key] = res = run_job(job, a.in_process, preload_env(env, lib) if lib else env)
+                print(f"round {i}: {key} {statistics.median(res['step_s']):.3f} s/step, chunk "
                       + ", ".join(f"{k} {statistics.median(v):.4f} s" for k, v in res["chunk_s"].items() if v)
                       + f" ({time.time() - t:.0f} s)", flush=True)
     rows = summarise(rounds)

@@ -40,12 +40,17 @@ def training_segments(log: Path) -> list[dict]:
     """Each lerobot-train segment of a run: from its "Start offline training" line to its last "Checkpoint
     policy after step N" line (the log's timestamps). A segment stopped from outside (a session's end) counts
     up to the checkpoint the next segment resumed from; the steps it took after that were lost and are not
-    counted, nor is a segment that wrote no checkpoint."""
+    counted, nor is a segment that wrote no checkpoint. Each segment's ``allocator`` is run.sh's line before
+    it (``LD_PRELOAD=... MALLOC_CONF=...``), None in logs from before run.sh wrote one."""
     stamp = r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ot_train\.py:\d+ "
     out: list[dict] = []
+    allocator = None
     for line in log.read_text(errors="replace").replace("\r", "\n").splitlines():
-        if m := re.search(stamp + "Start offline training", line):
-            out.append({"start": m[1], "checkpoint": None, "step": None})
+        if line.startswith("run.sh allocator: "):
+            allocator = line.removeprefix("run.sh allocator: ").strip()
+        elif m := re.search(stamp + "Start offline training", line):
+            out.append({"start": m[1], "checkpoint": None, "step": None, "allocator": allocator})
+            allocator = None
         elif (m := re.search(stamp + r"Checkpoint policy after step (\d+)", line)) and out:
             out[-1].update(checkpoint=m[1], step=int(m[2]))
     for seg in out:

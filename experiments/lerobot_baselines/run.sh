@@ -32,13 +32,18 @@ print(json.dumps(train_episodes(sys.argv[2])).replace(" ", ""))' "$REPO/benchmar
 if [ ! -f "$CKPT/model.safetensors" ]; then
   LAST="$RUN/train/checkpoints/last/pretrained_model/train_config.json"
   common=(--steps="$STEPS" --save_freq="${SAVE_FREQ:-$STEPS}" --log_freq=50 --trackio.enable=false)
+  # the allocator, a line of the log before each segment (record.py's training_segments): a preloaded jemalloc
+  # speeds LeRobot's diffusion up on a CPU (docs/guide/lerobot.md, "Train LeRobot's policies on a CPU")
+  allocator="run.sh allocator: LD_PRELOAD=${LD_PRELOAD:-} MALLOC_CONF=${MALLOC_CONF:-}"
   if [ -f "$LAST" ]; then  # continue the run from its last checkpoint
+    echo "$allocator" >> "$RUN/train.log"
     "$LV/bin/lerobot-train" --resume=true --config_path="$LAST" "${common[@]}" >> "$RUN/train.log" 2>&1
   else
     rm -rf "$RUN/train"
+    echo "$allocator" > "$RUN/train.log"
     "$LV/bin/lerobot-train" --policy.type="$POLICY" "${extra[@]}" --policy.device=cpu --policy.push_to_hub=false \
       --dataset.repo_id=local/quickstart_target --dataset.root="$Q/data/target" --dataset.episodes="$TRAIN_EPS" --seed="$SEED" \
-      --batch_size=8 --num_workers=0 --output_dir="$RUN/train" "${common[@]}" > "$RUN/train.log" 2>&1
+      --batch_size=8 --num_workers=0 --output_dir="$RUN/train" "${common[@]}" >> "$RUN/train.log" 2>&1
   fi
   "$PY" "$(dirname "$0")/record.py" train-json "$RUN" "$POLICY" "$SEED" "$STEPS"  # the loss curve, steps and seconds
 fi

@@ -50,3 +50,33 @@ def test_lerobot_episodes_hold_out_every_fifth_of_each_task(tmp_path):
     data = write_tiny_dataset(tmp_path / "ds", lengths=(5,) * 12)  # tasks a, b, a, a, b, a, ...: 8 of a, 4 of b
     # a's episodes are 0, 2, 3, 5, 6, 8, 9, 11 (its 5th: 6), b's 1, 4, 7, 10 (no 5th): as run.sh chooses
     assert _module().train_episodes(data) == [e for e in range(12) if e != 6]
+
+
+def test_preloaded_allocator_rows_are_keyed_and_compared_with_the_system_allocator():
+    m = _module()
+    env = m.preload_env({"LD_PRELOAD": "libother.so", "PATH": "/bin"}, "/usr/lib/libjemalloc.so.2")
+    assert env["LD_PRELOAD"] == "/usr/lib/libjemalloc.so.2 libother.so" and env["MALLOC_CONF"] == m.JEMALLOC_CONF
+    assert m.preload_env({"MALLOC_CONF": "narenas:1"}, "/x/libjemalloc.so.2")["MALLOC_CONF"] == "narenas:1"  # the user's wins
+    assert "MALLOC_CONF" not in m.preload_env({}, "/x/libtcmalloc_minimal.so.4")
+    assert m.row_name("diffusion", None) == "diffusion" and m.row_name("diffusion", "/x/libjemalloc.so.2") == "diffusion+libjemalloc.so.2"
+
+    def res(step, chunk, faults=None):
+        return {"step_s": [step, step], "chunk_s": {"default": [chunk]}, "params": 10, "batch_size": 8,
+                **({"faults": [faults, faults]} if faults is not None else {})}
+    rounds = [{"act": res(4.0, 0.2, 900_000), "act+libjemalloc.so.2": res(2.0, 0.1, 300),
+               "vidman": res(1.0, 0.05), "vidman+libjemalloc.so.2": res(1.0, 0.05)}] * 2
+    rows = m.summarise(rounds)
+    assert list(rows) == ["act", "act+libjemalloc.so.2", "vidman", "vidman+libjemalloc.so.2"]
+    assert rows["act+libjemalloc.so.2"]["x_system"] == {"step": 0.5, "chunk": {"default": 0.5}}
+    assert "x_system" not in rows["act"] and rows["act"]["step_x_vidman"] == 4.0 and rows["act"]["faults"] == 900_000
+    table = m.markdown(rows)
+    assert "| LeRobot `act`, libjemalloc.so.2 |" in table and "page faults a step |" in table and "900,000 |" in table
+
+
+@pytest.mark.parametrize("extra, message", [(["--preload", "/nonexistent/libjemalloc.so.2"], "no such file"),
+                                            (["--preload", __file__, "--in-process"], "worker processes")])
+def test_preload_errors_name_the_argument(tmp_path, capsys, extra, message):
+    with pytest.raises(SystemExit):
+        _module().main([str(tmp_path), "--policies", "bc", *extra])
+    err = capsys.readouterr().err
+    assert "--preload" in err and message in err

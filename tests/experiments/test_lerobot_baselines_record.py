@@ -55,3 +55,17 @@ def test_training_segments_count_each_segment_up_to_its_last_checkpoint(tmp_path
         "INFO 2026-12-21 22:52:41 ot_train.py:929 Checkpoint policy after step 2000"]))
     segs = _record().training_segments(log)
     assert [(s["step"], s["seconds"]) for s in segs] == [(400, 1479.0), (800, 1111.0), (None, 0.0), (2000, 3287.0)]
+
+
+def test_each_segment_names_the_allocator_run_sh_logged_before_it(tmp_path):
+    log = tmp_path / "train.log"
+    log.write_text("\n".join([
+        "INFO 2026-12-21 15:07:20 ot_train.py:841 Start offline training on a fixed dataset",  # a log from before the line
+        "INFO 2026-12-21 15:31:59 ot_train.py:929 Checkpoint policy after step 400",
+        "run.sh allocator: LD_PRELOAD=/usr/lib/libjemalloc.so.2 MALLOC_CONF=dirty_decay_ms:-1",
+        "INFO 2026-12-21 21:15:50 ot_train.py:841 Start offline training on a fixed dataset",
+        "INFO 2026-12-21 21:34:21 ot_train.py:929 Checkpoint policy after step 800",
+        "run.sh allocator: LD_PRELOAD= MALLOC_CONF=",
+        "INFO 2026-12-21 21:55:36 ot_train.py:841 Start offline training on a fixed dataset"]))
+    assert [s["allocator"] for s in _record().training_segments(log)] == [
+        None, "LD_PRELOAD=/usr/lib/libjemalloc.so.2 MALLOC_CONF=dirty_decay_ms:-1", "LD_PRELOAD= MALLOC_CONF="]
