@@ -362,9 +362,15 @@ def markdown(rows: dict) -> str:
     """The table: parameters, a step at its batch, a sample, a chunk, and each against VidMan's."""
     x = lambda r, k: f" ({r[k]:.1f}x)" if k in r else ""  # noqa: E731
     faults = any("faults" in r for r in rows.values())
-    lines = ["| policy | parameters | a training step (batch) | a sample | an action chunk |" + (" page faults a step |" if faults else ""),
-             "|---|---|---|---|---|" + ("---|" if faults else "")]
+    preloaded = any("x_system" in r for r in rows.values())
+    lines = ["| policy | parameters | a training step (batch) | a sample | an action chunk |" + (" page faults a step |" if faults else "")
+             + (" step / chunk against the system allocator |" if preloaded else ""),
+             "|---|---|---|---|---|" + ("---|" if faults else "") + ("---|" if preloaded else "")]
     for name, r in rows.items():
+        vs = ""
+        if preloaded:
+            xs = r.get("x_system")
+            vs = (f" {xs['step']:.2f}x / " + "; ".join(f"{c:.2f}x" for c in xs["chunk"].values()) + " |") if xs else " |"
         chunks = []
         for k, c in r["chunk_s"].items():
             label = {"default": "", "ddpm100": " at 100 DDPM steps", "ddpm10": " at 10 DDPM steps"}[k]
@@ -372,7 +378,7 @@ def markdown(rows: dict) -> str:
             chunks.append(f"{_fmt_s(c)}{label}{ratio}")
         lines.append(f"| {row_label(name)} | {r['params'] / 1e6:.1f}M | {_fmt_s(r['step_s'])} ({r['batch_size']}){x(r, 'step_x_vidman')} "
                      f"| {_fmt_s(r['sample_s'])}{x(r, 'sample_x_vidman')} | {'; '.join(chunks)} |"
-                     + (f" {r['faults']:,.0f} |" if "faults" in r else " |" if faults else ""))
+                     + (f" {r['faults']:,.0f} |" if "faults" in r else " |" if faults else "") + vs)
     return "\n".join(lines)
 
 

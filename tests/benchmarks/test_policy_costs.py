@@ -71,6 +71,7 @@ def test_preloaded_allocator_rows_are_keyed_and_compared_with_the_system_allocat
     assert "x_system" not in rows["act"] and rows["act"]["step_x_vidman"] == 4.0 and rows["act"]["faults"] == 900_000
     table = m.markdown(rows)
     assert "| LeRobot `act`, libjemalloc.so.2 |" in table and "page faults a step |" in table and "900,000 |" in table
+    assert table.splitlines()[3].endswith("| 300 | 0.50x / 0.50x |") and table.splitlines()[2].endswith("| 900,000 | |")
 
 
 @pytest.mark.parametrize("extra, message", [(["--preload", "/nonexistent/libjemalloc.so.2"], "no such file"),
