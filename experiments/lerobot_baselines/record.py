@@ -9,10 +9,15 @@
     python experiments/lerobot_baselines/record.py table RECORD.json [RECORD.json ...]
         the markdown table over seeds of those records: one row per checkpoint scored in them (mean ± std
         over the seeds that scored it, the count named), with the loss and training hours at that step
+    python experiments/lerobot_baselines/record.py prune-states RUN
+        removes the optimizer state (``training_state``) of every checkpoint but the one ``last`` points to:
+        only a resume reads it, and diffusion's is 2.1 GB a checkpoint; the models stay, to be scored
+        (run.sh calls it after each training segment unless KEEP_STATES=1)
 """
 
 import json
 import re
+import shutil
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -107,6 +112,21 @@ def table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def prune_states(run: Path) -> list[Path]:
+    """Delete ``training_state`` from each of RUN's checkpoints except ``last``'s target; returns what went.
+    Without a ``last`` link (or with a dangling one) nothing is deleted."""
+    ckpts = run / "train" / "checkpoints"
+    last = ckpts / "last"
+    if not last.is_symlink() or not last.resolve().is_dir():
+        return []
+    keep = last.resolve()
+    gone = [d / "training_state" for d in sorted(ckpts.iterdir())
+            if d.name.isdigit() and d.resolve() != keep and (d / "training_state").is_dir()]
+    for state in gone:
+        shutil.rmtree(state)
+    return gone
+
+
 if __name__ == "__main__":
     what, args = sys.argv[1], sys.argv[2:]
     if what == "train-json":
@@ -116,6 +136,8 @@ if __name__ == "__main__":
         print({k: v["mean_success"] for k, v in rec["eval"].items()}, "last loss", rec["train"]["loss"][-1])
     elif what == "table":
         print(table([json.loads(Path(a).read_text()) for a in args]))
+    elif what == "prune-states":
+        print(f"removed the optimizer state of {len(prune_states(Path(args[0])))} checkpoint(s) before the last")
     else:
-        sys.exit(f"usage: record.py train-json RUN POLICY SEED STEPS | record RUN COMMAND OUT_JSON | table RECORD.json... "
+        sys.exit(f"usage: record.py train-json RUN POLICY SEED STEPS | record RUN COMMAND OUT_JSON | table RECORD.json... | prune-states RUN "
                  f"(got {what!r})")

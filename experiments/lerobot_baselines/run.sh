@@ -46,6 +46,8 @@ if [ ! -f "$CKPT/model.safetensors" ]; then
       --batch_size=8 --num_workers=0 --output_dir="$RUN/train" "${common[@]}" >> "$RUN/train.log" 2>&1
   fi
   "$PY" "$(dirname "$0")/record.py" train-json "$RUN" "$POLICY" "$SEED" "$STEPS"  # the loss curve, steps and seconds
+  # a checkpoint's optimizer state is only for resuming (diffusion's: 2.1 GB of its 3.2): keep the last's (KEEP_STATES=1: all)
+  [ "${KEEP_STATES:-0}" = 1 ] || "$PY" "$(dirname "$0")/record.py" prune-states "$RUN"
 fi
 [ "${EVAL:-1}" = 1 ] || exit 0  # EVAL=0: train only
 if [ "$POLICY" = diffusion ]; then  # evaluation-time denoising steps (see above)

@@ -69,3 +69,21 @@ def test_each_segment_names_the_allocator_run_sh_logged_before_it(tmp_path):
         "INFO 2026-12-21 21:55:36 ot_train.py:841 Start offline training on a fixed dataset"]))
     assert [s["allocator"] for s in _record().training_segments(log)] == [
         None, "LD_PRELOAD=/usr/lib/libjemalloc.so.2 MALLOC_CONF=dirty_decay_ms:-1", "LD_PRELOAD= MALLOC_CONF="]
+
+
+def test_prune_states_keeps_the_models_and_the_last_checkpoints_optimizer_state(tmp_path):
+    ckpts = tmp_path / "train" / "checkpoints"
+    for step in ("000500", "001000", "001500"):
+        for part in ("pretrained_model", "training_state"):
+            (ckpts / step / part).mkdir(parents=True)
+            (ckpts / step / part / "x.safetensors").write_bytes(b"0")
+    assert _record().prune_states(tmp_path) == []  # no `last`: nothing is known to be safe to delete
+    (ckpts / "last").symlink_to("001000")  # a run stopped at 1000 whose 1500 save did not finish
+    gone = _record().prune_states(tmp_path)
+    assert gone == [ckpts / "000500" / "training_state", ckpts / "001500" / "training_state"]
+    assert sorted(p.relative_to(ckpts).as_posix() for p in ckpts.glob("*/*")) == [
+        "000500/pretrained_model", "001000/pretrained_model", "001000/training_state", "001500/pretrained_model",
+        "last/pretrained_model", "last/training_state"]
+    (ckpts / "last").unlink()
+    (ckpts / "last").symlink_to("002000")  # dangling
+    assert _record().prune_states(tmp_path) == []
