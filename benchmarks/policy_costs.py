@@ -329,8 +329,6 @@ def summarise(rounds: list[dict[str, dict]]) -> dict:
     rows = {}
     for name in dict.fromkeys(k for r in rounds for k in r):
         got = [r[name] for r in rounds if name in r]
-        if not got:
-            continue
         steps = [s for g in got for s in g["step_s"]]
         chunks = {k: [s for g in got for s in g["chunk_s"][k]] for k in got[0]["chunk_s"]}
         med = statistics.median(steps)
@@ -442,6 +440,7 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--preload {a.preload}: no such file (the library's path, e.g. /usr/lib/x86_64-linux-gnu/libjemalloc.so.2 "
                  "from Debian's libjemalloc2)")
     steps = {n: a.steps for n in names} | _steps_for(a.steps_for, ap)
+    libs = [None] + ([a.preload] if a.preload else [])  # None: the system allocator
     env = {**os.environ, "OMP_NUM_THREADS": str(a.threads), "MKL_NUM_THREADS": str(a.threads)}
     from vidman.runs import code_version
 
@@ -449,7 +448,7 @@ def main(argv: list[str] | None = None) -> dict:
               "machine": machine(), "versions": _versions(), "threads": a.threads, "load": a.load,
               "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "policies": names, "warmup": a.warmup, "steps": steps,
               "chunks": a.chunks, "ddpm_chunks": a.ddpm_chunks, "vae": "given" if a.vae else "untrained, the quickstart's architecture",
-              "allocators": ["system"] + ([a.preload] if a.preload else []),
+              "allocators": [lib or "system" for lib in libs],
               **({"malloc_conf": preload_env(env, a.preload).get("MALLOC_CONF")} if a.preload else {})}
     t_start = time.time()
     rounds: list[dict[str, dict]] = []
@@ -459,7 +458,7 @@ def main(argv: list[str] | None = None) -> dict:
         env.setdefault("VIDMAN_CACHE", str(tmp / "cache"))  # the untrained VAE's latents go with the run
         for i in range(a.rounds):
             rounds.append({})
-            for name, lib in ((n, lib) for n in names for lib in (None, a.preload)[:1 + bool(a.preload)]):
+            for name, lib in ((n, lib) for n in names for lib in libs):
                 key = row_name(name, lib)
                 job = Job(name, str(Path(a.data).resolve()), str(tmp / f"{key}-{i}.json"), steps[name], a.warmup,
                           a.chunks, a.ddpm_chunks, a.batch_size, vae, a.threads)
