@@ -31,7 +31,8 @@ class _Fakes:
         self.calls: list[tuple] = []
         m = monkeypatch
         m.setattr(collect_mod, "collect_metaworld", self.collect)
-        m.setattr(vae_mod, "train_vae_on_dataset", lambda *a, **k: self.calls.append(("vae",)) or {})
+        m.setattr(vae_mod, "train_vae_on_dataset",
+                  lambda data, out, cfg: self.calls.append(("vae", Path(data).name, Path(out).name)) or {})
         m.setattr(stages, "pretrain", self.pretrain)
         m.setattr(stages, "finetune", self.finetune)
         m.setattr(bcmod, "train_bc", self.train_bc)
@@ -48,13 +49,15 @@ class _Fakes:
         return {}
 
     def pretrain(self, data, out, cfg, vae):
-        self.calls.append(("pretrain", Path(out).parent.name, [Path(d).name for d in data], cfg.backbone, cfg.val_every))
+        self.calls.append(("pretrain", Path(out).parent.name, [Path(d).name for d in data], cfg.backbone, cfg.val_every,
+                           Path(vae).name))
         return self._done(out, 100.0)
 
     def finetune(self, data, out, cfg, init=None, vae=None, cotrain=None):
         run = Path(out)
         self.calls.append(("finetune", f"{run.parent.parent.name}/{run.parent.name}", cfg.steps, cfg.variant,
-                           Path(init).parent.name if init else None, [Path(c).name for c in cotrain or []]))
+                           Path(init).parent.name if init else None, [Path(c).name for c in cotrain or []],
+                           Path(vae).name if vae else None))
         return self._done(out, 50.0)
 
     def train_bc(self, data, out, cfg):
@@ -77,17 +80,18 @@ def test_each_arm_trains_on_its_data_once_and_the_study_resumes(tmp_path, monkey
     # demos of seed 0 (the held-out configurations are theirs), videos of another seed, video only
     assert sorted(f.of("collect")) == [("demos2", 2, 0, False), ("demos4", 4, 0, False), ("others", 5, 1, False),
                                        ("videos3", 3, 2, True)]
-    assert f.of("pretrain") == [  # stage 1 on every video of its cell; VidMan-GPT in the M > 0 cells alone
-        ("n2m0", ["demos2", "others"], "stdit", 0), ("n2m3", ["demos2", "videos3", "others"], "stdit", 0),
-        ("n2m3-gpt", ["demos2", "videos3", "others"], "gpt", 0),
-        ("n4m0", ["demos4", "others"], "stdit", 0), ("n4m3", ["demos4", "videos3", "others"], "stdit", 0),
-        ("n4m3-gpt", ["demos4", "videos3", "others"], "gpt", 0)]
-    tune = {c[0]: c[1:] for c in f.of("finetune") if c[0].startswith("n2")}
-    assert tune == {"n2m0/vidman": (20, "adapter", "n2m0", []), "n2m0/stage2_only": (30, "adapter", None, []),
-                    "n2m3/vidman": (20, "adapter", "n2m3", []), "n2m3/cotrain": (20, "cotrain", "n2m3", ["videos3"]),
-                    "n2m3/gpt": (20, "adapter", "n2m3-gpt", [])}
+    assert f.of("vae") == [("demos2", "n2"), ("demos4", "n4")]  # a VAE per N, on that N's demos alone
+    assert f.of("pretrain") == [  # stage 1 on every video of its cell, on its N's VAE; VidMan-GPT in the M > 0 cells alone
+        ("n2m0", ["demos2", "others"], "stdit", 0, "n2"), ("n2m3", ["demos2", "videos3", "others"], "stdit", 0, "n2"),
+        ("n2m3-gpt", ["demos2", "videos3", "others"], "gpt", 0, "n2"),
+        ("n4m0", ["demos4", "others"], "stdit", 0, "n4"), ("n4m3", ["demos4", "videos3", "others"], "stdit", 0, "n4"),
+        ("n4m3-gpt", ["demos4", "videos3", "others"], "gpt", 0, "n4")]
+    tune = {c[0]: c[1:] for c in f.of("finetune") if c[0].startswith("n2")}  # stage 2 reads its stage 1's VAE
+    assert tune == {"n2m0/vidman": (20, "adapter", "n2m0", [], None), "n2m0/stage2_only": (30, "adapter", None, [], "n2"),
+                    "n2m3/vidman": (20, "adapter", "n2m3", [], None),
+                    "n2m3/cotrain": (20, "cotrain", "n2m3", ["videos3"], None), "n2m3/gpt": (20, "adapter", "n2m3-gpt", [], None)}
     assert f.of("bc") == [("n2m0", 150.0, 8), ("n4m0", 150.0, 8)]  # the vidman arm's stage 1 + 2 seconds, same views
-    assert len(f.of("closed")) == 12 and len(f.of("vae")) == 1
+    assert len(f.of("closed")) == 12
     rows = {(r["arm"], r["n"], r["m"]): r for r in res["rows"]}
     assert rows[("bc", 2, 3)]["mean"] == rows[("bc", 2, 0)]["mean"] == (0.8, 0.0, 1)  # a video-free arm in every M row
     assert rows[("cotrain", 4, 3)]["stage1_minutes"][0] == pytest.approx(100 / 60)
@@ -97,7 +101,7 @@ def test_each_arm_trains_on_its_data_once_and_the_study_resumes(tmp_path, monkey
     assert len(saved["commits"]) == 1 and saved["runs"]["n2m3/cotrain"]["0"]["commit"] == saved["commits"][0]
     assert saved["command"].startswith("vidman data-efficiency --out . --tasks drawer-close-v3 --demos 2,4 --videos 0,3")
     md = (tmp_path / "results.md").read_text()
-    assert "| VidMan co-train | 2 | 3 | 0 | 0.70 | **0.70** |" in md and (tmp_path / "efficiency.png").stat().st_size > 1000
+    assert "| VidMan co-train | 2 | 3 | 0 | 0.70 | **0.70** |" in md and "| image BC | 2 | 3 (its M = 0 runs) | 0 |" in md and (tmp_path / "efficiency.png").stat().st_size > 1000
     n = len(f.calls)
     eff.data_efficiency(tmp_path, cfg, Console(quiet=True))
     assert len(f.calls) == n  # resumed: nothing reruns
@@ -128,6 +132,11 @@ def test_a_lost_study_goes_on_from_its_committed_results(tmp_path, monkeypatch):
     assert len(f.calls) == n  # adopting again changes nothing
     with pytest.raises(InvalidInput, match="results.json holds runs of other settings: stage2_steps=20 there, 30 now"):
         eff.data_efficiency(tmp_path / "other", _cfg(stage1_steps=10, stage2_steps=30), Console(quiet=True), adopt=record)
+    old = json.loads(record.read_text())
+    old.pop("vae_scope")
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    with pytest.raises(InvalidInput, match="old.json: its runs' VAE was trained on 'the largest demo set'"):
+        eff.data_efficiency(tmp_path / "other3", cfg, Console(quiet=True), adopt=tmp_path / "old.json")
     (tmp_path / "not.json").write_text("{}")
     with pytest.raises(InvalidInput, match="not.json is not a data-efficiency results.json"):
         eff.data_efficiency(tmp_path / "other2", cfg, Console(quiet=True), adopt=tmp_path / "not.json")
@@ -138,6 +147,7 @@ def test_bad_study_settings_are_refused():
         _cfg(arms=("vidman", "bcx"))
     with pytest.raises(InvalidInput, match="the bc arm's budget is the vidman arm's wall-clock"):
         _cfg(arms=("bc",))
+    assert _cfg(arms=("bc", "stage2_only", "vidman")).arms == ("vidman", "stage2_only", "bc")  # bc after its budget
     with pytest.raises(InvalidInput, match="--demos must be positive"):
         EfficiencyConfig([TASK], demos=(0,))
 

@@ -9,12 +9,14 @@ that are neither the demos' nor the evaluation's). Arms (``ARMS``):
   stage2_only  stage 2 from scratch on the N demos, for stage-1 + stage-2 optimizer steps
   bc           image BC with the same shifted views, at the wall-clock of the same seed's vidman arm
 The VidMan arms take the same stage-2 steps. stage2_only and bc see no video, so they are trained once
-per N and reported in every M row. Every arm is scored by closed-loop success on the same held-out
+per N and reported in every M row. The frame VAE is trained per N on that cell's labelled demos alone, so no
+arm's tokenizer has seen a frame its cell does not hold (one VAE on the largest demo set, as before
+``VAE_SCOPE``, gave the N = 3 arms a tokenizer that had seen the other 7 demos a task). Every arm is scored by closed-loop success on the same held-out
 configurations (those of the demos' collection).
 
 Layout (every step a phase of OUT/phases.json, skipped when done; training resumes from checkpoints):
   OUT/data/demos{N}, OUT/data/videos{M} (video only), OUT/data/others  the collections
-  OUT/vae                                          one frame VAE, on the largest demo set's frames
+  OUT/vae/n{N}                                     the frame VAE of the N cells, on the N demos' frames alone
   OUT/stage1/n{N}m{M}[-gpt]/seed{k}                stage-1 runs
   OUT/runs/n{N}m{M}/{arm}/seed{k}                  stage-2 and BC runs (stage2_only, bc: under m0 ... of the first M)
   OUT/results.{json,md}, OUT/efficiency.png        the table and the plot (success against N, a line an arm and M)
@@ -90,12 +92,13 @@ class Study:
         extra = [t for t in _expand(self.cfg.others) if t not in self.cfg.tasks]
         return self.collect("others", extra, self.cfg.others_per_task, OTHERS_SEED, ("corner",)) if extra else None
 
-    def vae(self) -> Path:
+    def vae(self, n: int) -> Path:
+        """The frame VAE of the N cells, trained on the N demos' frames alone (``VAE_SCOPE``)."""
         from vidman.training.vae import train_vae_on_dataset
 
-        root, vae = self.demos(max(self.cfg.demos)), self.out / "vae"
-        self.phases.run("train VAE", lambda: train_vae_on_dataset(str(root), str(vae), vae_config(self.cfg.profile(1))),
-                        self.console)
+        root, vae = self.demos(n), self.out / "vae" / f"n{n}"
+        self.phases.run(f"train VAE n{n}", lambda: train_vae_on_dataset(str(root), str(vae),
+                                                                        vae_config(self.cfg.profile(1))), self.console)
         return vae
 
     # -- runs --------------------------------------------------------------------------------------
@@ -109,7 +112,7 @@ class Study:
         s1 = self.out / "stage1" / (cell(n, m) + ("-gpt" if arm == "gpt" else "")) / f"seed{seed}"
         data = [str(p) for p in (self.demos(n), self.videos(m), self.others()) if p is not None]
         cfg = stage1_config(v, self.cfg.profile(n), seed)
-        self.phases.run(f"stage 1 {s1.parent.name}/seed{seed}", lambda: str(pretrain(data, s1, cfg, vae=str(self.vae()))),
+        self.phases.run(f"stage 1 {s1.parent.name}/seed{seed}", lambda: str(pretrain(data, s1, cfg, vae=str(self.vae(n)))),
                         self.console)
         return s1, _train_seconds(s1)
 
@@ -124,7 +127,7 @@ class Study:
             train_bc([demos], run, bc_config(VARIANTS["bc"], prof, seed, seconds=ref["seconds"]))
             return {"run": str(run), "seconds": _train_seconds(run), "stage1_seconds": 0.0}
         if arm == "stage2_only":
-            finetune([demos], run, stage2_config(VARIANTS["stage2_only"], prof, seed), vae=str(self.vae()))
+            finetune([demos], run, stage2_config(VARIANTS["stage2_only"], prof, seed), vae=str(self.vae(n)))
             return {"run": str(run), "seconds": _train_seconds(run), "stage1_seconds": 0.0}
         s1, s1_seconds = self.stage1(n, m, arm, seed)
         videos = self.videos(m) if arm == "cotrain" else None
@@ -150,6 +153,9 @@ class Study:
         rec = read_json(path)
         if "config" not in rec or "runs" not in rec:
             raise InvalidInput(f"{path} is not a data-efficiency results.json (it has no 'config' and 'runs')")
+        if rec.get("vae_scope") != VAE_SCOPE:
+            raise InvalidInput(f"{path}: its runs' VAE was trained on {rec.get('vae_scope', 'the largest demo set')!r}, "
+                               f"this study's on {VAE_SCOPE!r}; such runs cannot be adopted")
         mine, theirs = json.loads(json.dumps(dataclasses.asdict(self.cfg))), rec["config"]  # tuples -> lists, as read back
         changed = [k for k in ADOPT_MUST_MATCH if theirs.get(k) != mine[k]]
         if changed:
@@ -169,6 +175,7 @@ class Study:
 
 
 # what an adopted run must share with this study (seeds, arms and workers may differ)
+VAE_SCOPE = "the cell's N labelled demos"  # the frames each cell's VAE trains on (results.json's "vae_scope")
 ADOPT_MUST_MATCH = ("tasks", "others", "others_per_task", "stage1_steps", "stage2_steps", "eval_episodes",
                     "shift_views", "shift_pad", "max_steps", "vae_steps")
 
@@ -241,6 +248,7 @@ def write_study_results(study: Study, command: str, seconds: float) -> dict:
     cfg = study.cfg
     records = collect_records(study)
     results = {"study": "data efficiency (issue #29)", "config": dataclasses.asdict(cfg), "command": command,
+               "vae_scope": VAE_SCOPE,
                "machine": machine_info(), "seconds_this_process": seconds,
                "commits": sorted({r.get("commit", "unknown") for by_seed in records.values() for r in by_seed.values()}),
                "rows": summarize_efficiency(records, cfg.tasks),
@@ -256,11 +264,13 @@ def render_efficiency(results: dict) -> str:
     tasks = results["config"]["tasks"]
     head = ("| arm | N | M | seeds | " + " | ".join(t.removesuffix("-v3") for t in tasks)
             + " | mean | training min (stage 1) |\n|" + "---|" * (len(tasks) + 6) + "\n")
-    lines = [f"| {LABELS[r['arm']]} | {r['n']} | {r['m']} | {','.join(map(str, r['seeds']))} | "
+    first_m = results["config"]["videos"][0]
+    m_cell = lambda r: f"{r['m']} (its M = {first_m} runs)" if r["arm"] in VIDEO_FREE and r["m"] != first_m else r["m"]  # noqa: E731
+    lines = [f"| {LABELS[r['arm']]} | {r['n']} | {m_cell(r)} | {','.join(map(str, r['seeds']))} | "
              + " | ".join(fmt(r["tasks"][t]) for t in tasks)
              + f" | **{fmt(r['mean'])}** | {fmt(r['train_minutes'], 0)} ({fmt(r['stage1_minutes'], 0)}) |" for r in results["rows"]]
     eps = results["config"]["eval_episodes"]
-    return (f"Closed-loop success, mean ± std over seeds, {eps} held-out episodes a task and seed "
+    return (f"Closed-loop success, mean ± population std over seeds, {eps} held-out episodes a task and seed "
             f"(`{results['command']}`; vidman {', '.join(results['commits'])})\n\n" + head + "\n".join(lines) + "\n")
 
 

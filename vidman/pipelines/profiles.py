@@ -149,6 +149,7 @@ class EfficiencyConfig:
             raise InvalidInput(f"data-efficiency: --demos must be positive counts, got {list(self.demos)}")
         if not self.videos or min(self.videos) < 0:
             raise InvalidInput(f"data-efficiency: --videos must be counts >= 0, got {list(self.videos)}")
+        self.arms = tuple(a for a in ARMS if a in self.arms)  # the order they run in: bc's budget needs vidman's run
         if "bc" in self.arms and "vidman" not in self.arms:
             raise InvalidInput("data-efficiency: the bc arm's budget is the vidman arm's wall-clock; add the vidman arm")
 
