@@ -142,6 +142,20 @@ def test_a_lost_study_goes_on_from_its_committed_results(tmp_path, monkeypatch):
         eff.data_efficiency(tmp_path / "other2", cfg, Console(quiet=True), adopt=tmp_path / "not.json")
 
 
+def test_a_relative_study_directory_resumes_from_another_working_directory(tmp_path, monkeypatch):
+    f = _Fakes(monkeypatch)
+    cfg = _cfg(stage1_steps=10, stage2_steps=20, demos=(2,), videos=(0,))
+    (tmp_path / "a").mkdir()
+    monkeypatch.chdir(tmp_path / "a")
+    eff.data_efficiency("study", cfg, Console(quiet=True))
+    done = json.loads((tmp_path / "a" / "study" / "phases.json").read_text())
+    assert Path(done["n2m0/vidman/seed0: train"]["result"]["run"]).is_absolute()
+    monkeypatch.chdir(tmp_path)
+    n = len(f.calls)
+    res = eff.data_efficiency("a/study", cfg, Console(quiet=True))
+    assert len(f.calls) == n and res["runs"]["n2m0/bc"]["0"]["run"] == "runs/n2m0/bc/seed0"
+
+
 def test_bad_study_settings_are_refused():
     with pytest.raises(InvalidInput, match="unknown arms \\['bcx'\\]"):
         _cfg(arms=("vidman", "bcx"))

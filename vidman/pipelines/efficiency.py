@@ -58,7 +58,7 @@ class Study:
     def __init__(self, out: str | Path, cfg: EfficiencyConfig, console):
         from vidman.runs import code_version
 
-        self.out, self.cfg, self.console = Path(out), cfg, console
+        self.out, self.cfg, self.console = Path(out).resolve(), cfg, console  # runs named absolute: resumable from any cwd
         self.commit = code_version()  # the code this process runs: each run records it (a resumed study may mix)
         self.out.mkdir(parents=True, exist_ok=True)
         write_profile(self.out, "data-efficiency", self.profile_record())
