@@ -154,6 +154,7 @@ class _Fakes:
     def _done(out, seconds):
         Path(out).mkdir(parents=True, exist_ok=True)
         (Path(out) / "train_result.json").write_text(json.dumps({"seconds": seconds}))
+        (Path(out) / "run.json").write_text(json.dumps({"code_version": "abc1234"}))
         return Path(out)
 
     def pretrain(self, data, out, cfg, vae):
@@ -198,6 +199,8 @@ def test_runs_each_phase_once_and_resumes(tmp_path, monkeypatch):
     assert res["variants"]["vidman"]["seconds"] == (150.0, 0.0, 2)
     assert res["variants"]["clean"]["success"] is None
     assert (tmp_path / "results.md").exists() and (tmp_path / "results.html").exists()
+    assert res["commits"] == ["abc1234"] and res["runs"]["bc"][1]["commit"] == "abc1234"  # each run's code, named
+    assert "(vidman abc1234)" in (tmp_path / "results.md").read_text()
 
     n = len(f.calls)
     again = ab.ablate(str(tmp_path), "ablate-smoke", ["vidman", "clean", "interval1", "bc"], seeds=2, workers=1)

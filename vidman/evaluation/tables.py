@@ -109,7 +109,8 @@ def render_markdown(results: dict) -> str:
     m = results["machine"]
     lines += ["", f"Machine: {m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, python {m['python']}. "
               f"Compute: {_phase_minutes(results):.1f} min, the sum of every phase's time (data, VAE, training, "
-              "evaluation; over all resumptions).", "", f"Command: `{results['command']}`", ""]
+              "evaluation; over all resumptions).", "", f"Command: `{results['command']}`"
+              + (f" (vidman {', '.join(results['commits'])})" if results.get("commits") else ""), ""]
     return "\n".join(lines)
 
 

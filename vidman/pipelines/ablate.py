@@ -144,7 +144,8 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
     if v.closed_loop:
         closed = phases.run(f"{tag}: closed loop", lambda: _eval_summary(eval_metaworld(
             run, EvalConfig(",".join(targets), prof.eval_episodes, seed, workers, prof.max_steps))), console)
-    return {"seconds": trained["seconds"], "offline": offline, "closed_loop": closed}
+    return {"seconds": trained["seconds"], "offline": offline, "closed_loop": closed,
+            "commit": read_json(Path(run) / "run.json").get("code_version", "unknown")}  # the code it trained at
 
 
 def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[str] | None = None, seeds: int = 1,
@@ -183,6 +184,7 @@ def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[st
                + (f" --shift-views {shift_views} --shift-pad {shift_pad}" if shift_views else ""))
     results = {"budget": budget, "profile": asdict(prof), "tasks": targets, "pretrain_tasks": extra,
                "seeds": seed_list, "variants": summary, "runs": records,
+               "commits": sorted({r["commit"] for by_seed in records.values() for r in by_seed.values()}),
                **({"augmented": AUGMENTED} if prof.shift_views else {}),
                "command": command, "argv": _portable_argv(sys.argv, out), "machine": machine_info(),
                "seconds": time.time() - t_start,
