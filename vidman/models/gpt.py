@@ -32,6 +32,13 @@ What differs:
   * video prediction (``sample``) rolls out the n future frames one frame time after another; it is
     deterministic, so the DDIM step count and generator are not used.
 
+Where it departs from the paper's VidMan-GPT (Sec. 4.1: "autoregressively predicts the next images and
+actions in the first stage [...] We only predict a single frame and the corresponding action. We
+discarded the diffusion scheduler and used random masking to reconstruct images to calculate the video
+loss"): stage 1 here is video only, like VidMan's own stage 1 (it predicts no action, so it can train on
+action-free video, and the two backbones see the same supervision), and it regresses the next frame's
+latents without random masking. Actions come from stage 2 alone, as for STDiT.
+
 ``WorldModelConfig.prediction_type``, ``num_train_timesteps`` and ``beta_schedule`` are diffusion
 settings and do not apply to this backbone.
 
