@@ -10,10 +10,13 @@
 # PILOT: the pilot's directory (its choice.json) or the committed record docs/results/data_efficiency/pilot.json.
 # ADOPT=RESULTS_JSON: an earlier study's results.json (e.g. the committed docs/results/data_efficiency/results.json)
 # whose scored runs count as done, so a study whose OUT was lost goes on from its record (vidman data-efficiency --adopt).
+# DEMOS=3 (or 10): only those N's cells, to run the study as two processes on two cores, each in its own OUT
+# (the second OUT's data/ and vae/n10 may be links to the first's); then move the second's runs/ and stage1/
+# into the first and run it again with ADOPT=SECOND_OUT/results.json to get one table.
 set -euo pipefail
 source "$(dirname "$0")/../env.sh"
 PILOT=$1 OUT=$2 SEEDS=${3:-3}
 CHOICE=$PILOT; [ -d "$PILOT" ] && CHOICE=$PILOT/choice.json
 TASKS=$("$PY" -c "import json, sys; d = json.load(open(sys.argv[1])); print(','.join(d.get('choice', d)['chosen']))" "$CHOICE")
-$V data-efficiency ${ADOPT:+--adopt "$ADOPT"} --out "$OUT" --tasks "$TASKS" --demos 3,10 --videos 0,100 --seeds "$SEEDS" \
+$V data-efficiency ${ADOPT:+--adopt "$ADOPT"} --out "$OUT" --tasks "$TASKS" --demos "${DEMOS:-3,10}" --videos 0,100 --seeds "$SEEDS" \
   --stage1-steps 1000 --stage2-steps 1200 --eval-episodes 30 --shift-views 8 --shift-pad 4 --workers 1
