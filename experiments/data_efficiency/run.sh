@@ -10,9 +10,9 @@
 # PILOT: the pilot's directory (its choice.json) or the committed record docs/results/data_efficiency/pilot.json.
 # ADOPT=RESULTS_JSON: an earlier study's results.json (e.g. the committed docs/results/data_efficiency/results.json)
 # whose scored runs count as done, so a study whose OUT was lost goes on from its record (vidman data-efficiency --adopt).
-# DEMOS=3 (or 10): only those N's cells, to run the study as two processes on two cores, each in its own OUT
-# (the second OUT's data/ and vae/n10 may be links to the first's); then move the second's runs/ and stage1/
-# into the first and run it again with ADOPT=SECOND_OUT/results.json to get one table.
+# DEMOS=3 (or 10): only those N's cells, to run the study as two processes on two cores, each in its own OUT;
+# to join them, move the DEMOS=3 OUT's runs/ and stage1/ into the DEMOS=10 OUT (the one of the largest N, whose
+# profile.json a joined study keeps) and run this again there with DEMOS=3,10 ADOPT=THE_DEMOS_3_OUT/results.json.
 set -euo pipefail
 source "$(dirname "$0")/../env.sh"
 PILOT=$1 OUT=$2 SEEDS=${3:-3}

@@ -142,6 +142,25 @@ def test_a_lost_study_goes_on_from_its_committed_results(tmp_path, monkeypatch):
         eff.data_efficiency(tmp_path / "other2", cfg, Console(quiet=True), adopt=tmp_path / "not.json")
 
 
+def test_a_study_split_by_n_across_two_processes_joins_into_one_table(tmp_path, monkeypatch):
+    import shutil
+
+    f = _Fakes(monkeypatch)
+    eff.data_efficiency(tmp_path / "a", _cfg(stage1_steps=10, stage2_steps=20, demos=(2,)), Console(quiet=True))
+    eff.data_efficiency(tmp_path / "b", _cfg(stage1_steps=10, stage2_steps=20, demos=(4,)), Console(quiet=True))
+    for sub in ("runs", "stage1"):  # run.sh's header: the smaller N's runs and stage 1 moved into the largest N's OUT
+        for d in (tmp_path / "a" / sub).iterdir():
+            shutil.move(str(d), str(tmp_path / "b" / sub / d.name))
+    n = len(f.calls)
+    res = eff.data_efficiency(tmp_path / "b", _cfg(stage1_steps=10, stage2_steps=20), Console(quiet=True),
+                              adopt=tmp_path / "a" / "results.json")
+    assert len(f.calls) == n  # nothing reruns
+    assert {(r["n"], r["m"]) for r in res["rows"]} == {(2, 0), (2, 3), (4, 0), (4, 3)}
+    assert res["runs"]["n2m3/gpt"]["0"]["run"] == "runs/n2m3/gpt/seed0" and (tmp_path / "b" / "runs/n2m3/gpt/seed0").is_dir()
+    with pytest.raises(InvalidInput, match="demos_per_task=2 there, 4 now"):  # the other way round: refused, by name
+        eff.data_efficiency(tmp_path / "a", _cfg(stage1_steps=10, stage2_steps=20), Console(quiet=True))
+
+
 def test_a_relative_study_directory_resumes_from_another_working_directory(tmp_path, monkeypatch):
     f = _Fakes(monkeypatch)
     cfg = _cfg(stage1_steps=10, stage2_steps=20, demos=(2,), videos=(0,))
