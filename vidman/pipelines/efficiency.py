@@ -289,15 +289,18 @@ def plot_efficiency(results: dict, out_png: str | Path) -> Path:
     for r in results["rows"]:  # a video-free arm's rows repeat under every M: drawn once
         if r["mean"] is not None and not (r["arm"] in VIDEO_FREE and r["m"] != first_m):
             lines.setdefault((r["arm"], r["m"]), []).append((r["n"], r["mean"][0], r["mean"][1]))
-    for (arm, m), pts in sorted(lines.items(), key=lambda kv: (ARMS.index(kv[0][0]), kv[0][1])):
+    ns = sorted({r["n"] for r in results["rows"]})
+    step = 0.025 * (ns[-1] - ns[0] if len(ns) > 1 else 4)  # lines set a little apart at each N, so none hides another
+    for i, ((arm, m), pts) in enumerate(sorted(lines.items(), key=lambda kv: (ARMS.index(kv[0][0]), kv[0][1]))):
         pts.sort()
         label = LABELS[arm] + ("" if arm in VIDEO_FREE else f", M = {m}")
-        ax.errorbar([p[0] for p in pts], [p[1] for p in pts], yerr=[p[2] for p in pts], marker="o", capsize=3,
+        dx = (i - (len(lines) - 1) / 2) * step
+        ax.errorbar([p[0] + dx for p in pts], [p[1] for p in pts], yerr=[p[2] for p in pts], marker="o", capsize=3,
                     linestyle="-" if arm in VIDEO_FREE or m else "--", label=label)
     ax.set_xlabel("labelled demos a task (N)")
     ax.set_ylabel("closed-loop success")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_xticks(sorted({r["n"] for r in results["rows"]}))
+    ax.set_xticks(ns)
     ax.legend(fontsize=7)
     ax.set_title(f"data efficiency: {len(results['config']['tasks'])} Meta-World tasks")
     return _finish(fig, out_png)
