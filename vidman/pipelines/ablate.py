@@ -144,8 +144,13 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
     if v.closed_loop:
         closed = phases.run(f"{tag}: closed loop", lambda: _eval_summary(eval_metaworld(
             run, EvalConfig(",".join(targets), prof.eval_episodes, seed, workers, prof.max_steps))), console)
-    return {"seconds": trained["seconds"], "offline": offline, "closed_loop": closed,
-            "commit": read_json(Path(run) / "run.json").get("code_version", "unknown")}  # the code it trained at
+    return {"seconds": trained["seconds"], "offline": offline, "closed_loop": closed, "commit": _run_commit(run)}
+
+
+def _run_commit(run: str | Path) -> str:
+    """The code a run trained at (its run.json's code_version); "unknown" where the run has no run.json."""
+    path = Path(run) / "run.json"
+    return read_json(path).get("code_version", "unknown") if path.exists() else "unknown"
 
 
 def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[str] | None = None, seeds: int = 1,
