@@ -34,6 +34,7 @@ from vidman.io import read_json
 from vidman.pipelines.ablation_axes import VARIANTS, Variant, paper_axes, resolve_variants
 from vidman.pipelines.profiles import ABLATE_PROFILES, Profile, ablate_profile  # noqa: F401  (re-exported)
 from vidman.pipelines.quickstart import Phases, _eval_summary, _expand, _offline_summary, prepare_data, write_profile
+from vidman.runs import read_run
 from vidman.training.configs import BCTrainConfig, Stage1Config, Stage2Config, check_shifts
 from vidman.training.stages import finetune, pretrain
 
@@ -149,8 +150,10 @@ def run_variant(v: Variant, prof: Profile, seed: int, out: Path, phases: Phases,
 
 def _run_commit(run: str | Path) -> str:
     """The code a run trained at (its run.json's code_version); "unknown" where the run has no run.json."""
-    path = Path(run) / "run.json"
-    return read_json(path).get("code_version", "unknown") if path.exists() else "unknown"
+    try:
+        return read_run(run).get("code_version", "unknown")
+    except MissingInput:
+        return "unknown"
 
 
 def ablate(out: str = "vidman_ablate", budget: str = "ablate", variants: list[str] | None = None, seeds: int = 1,

@@ -9,10 +9,10 @@ that are neither the demos' nor the evaluation's). Arms (``ARMS``):
   stage2_only  stage 2 from scratch on the N demos, for stage-1 + stage-2 optimizer steps
   bc           image BC with the same shifted views, at the wall-clock of the same seed's vidman arm
 The VidMan arms take the same stage-2 steps. stage2_only and bc see no video, so they are trained once
-per N and reported in every M row. The frame VAE is trained per N on that cell's labelled demos alone, so no
-arm's tokenizer has seen a frame its cell does not hold (one VAE on the largest demo set, as before
-``VAE_SCOPE``, gave the N = 3 arms a tokenizer that had seen the other 7 demos a task). Every arm is scored by closed-loop success on the same held-out
-configurations (those of the demos' collection).
+per N and reported in every M row. The frame VAE is trained per N on that N's labelled demos alone
+(``VAE_SCOPE``), so no arm's tokenizer has seen a frame its cell does not hold; the one VAE on the largest
+demo set that came before gave the N = 3 arms a tokenizer that had seen 7 more demos a task. Every arm is
+scored by closed-loop success on the same held-out configurations (those of the demos' collection).
 
 Layout (every step a phase of OUT/phases.json, skipped when done; training resumes from checkpoints):
   OUT/data/demos{N}, OUT/data/videos{M} (video only), OUT/data/others  the collections
@@ -174,8 +174,8 @@ class Study:
         return sorted(adopted)
 
 
-# what an adopted run must share with this study (seeds, arms and workers may differ)
 VAE_SCOPE = "the cell's N labelled demos"  # the frames each cell's VAE trains on (results.json's "vae_scope")
+# what an adopted run must share with this study (seeds, arms and workers may differ)
 ADOPT_MUST_MATCH = ("tasks", "others", "others_per_task", "stage1_steps", "stage2_steps", "eval_episodes",
                     "shift_views", "shift_pad", "max_steps", "vae_steps")
 
@@ -265,13 +265,18 @@ def render_efficiency(results: dict) -> str:
     head = ("| arm | N | M | seeds | " + " | ".join(t.removesuffix("-v3") for t in tasks)
             + " | mean | training min (stage 1) |\n|" + "---|" * (len(tasks) + 6) + "\n")
     first_m = results["config"]["videos"][0]
-    m_cell = lambda r: f"{r['m']} (its M = {first_m} runs)" if r["arm"] in VIDEO_FREE and r["m"] != first_m else r["m"]  # noqa: E731
+    m_cell = lambda r: f"{r['m']} (its M = {first_m} runs)" if _repeated(r, results) else r["m"]  # noqa: E731
     lines = [f"| {LABELS[r['arm']]} | {r['n']} | {m_cell(r)} | {','.join(map(str, r['seeds']))} | "
              + " | ".join(fmt(r["tasks"][t]) for t in tasks)
              + f" | **{fmt(r['mean'])}** | {fmt(r['train_minutes'], 0)} ({fmt(r['stage1_minutes'], 0)}) |" for r in results["rows"]]
     eps = results["config"]["eval_episodes"]
     return (f"Closed-loop success, mean ± population std over seeds, {eps} held-out episodes a task and seed "
             f"(`{results['command']}`; vidman {', '.join(results['commits'])})\n\n" + head + "\n".join(lines) + "\n")
+
+
+def _repeated(row: dict, results: dict) -> bool:
+    """A video-free arm's row under an M other than the first: the same runs as its first-M row."""
+    return row["arm"] in VIDEO_FREE and row["m"] != results["config"]["videos"][0]
 
 
 def plot_efficiency(results: dict, out_png: str | Path) -> Path:
@@ -285,9 +290,8 @@ def plot_efficiency(results: dict, out_png: str | Path) -> Path:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     lines: dict[tuple[str, int], list] = {}
-    first_m = results["config"]["videos"][0]
     for r in results["rows"]:  # a video-free arm's rows repeat under every M: drawn once
-        if r["mean"] is not None and not (r["arm"] in VIDEO_FREE and r["m"] != first_m):
+        if r["mean"] is not None and not _repeated(r, results):
             lines.setdefault((r["arm"], r["m"]), []).append((r["n"], r["mean"][0], r["mean"][1]))
     ns = sorted({r["n"] for r in results["rows"]})
     step = 0.025 * (ns[-1] - ns[0] if len(ns) > 1 else 4)  # lines set a little apart at each N, so none hides another
